@@ -1,0 +1,77 @@
+"""The interface every ddpwm task implements, on top of ``gymnasium.Env``.
+
+Observation: ``{"visual": (S, S, 3) uint8 RGB, "proprio": (P,) float32}``; ``render()`` returns the same
+image. Beyond gymnasium, a planner and the data tools need to place the world in a given state, score a state
+against a goal, sample evaluation instances and run the data-collection policy; those are the methods below.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from typing import Any, Callable
+
+import gymnasium as gym
+import numpy as np
+
+
+class TaskEnv(gym.Env):
+    """Base class of the five tasks. Subclasses set the class attributes and implement the abstract methods."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    #: short name used in configs and dataset metadata ("pusht", "wall", ...)
+    name: str = ""
+    #: dimension of one env action, of the proprioceptive vector and of the full simulator state
+    action_dim: int = 0
+    proprio_dim: int = 0
+    state_dim: int = 0
+    #: env steps per world-model step used by DINO-WM for this task (5 for the planar tasks, 1 for MPM ones)
+    default_frameskip: int = 1
+    #: metric that plan.py reports: "success_rate" or "chamfer"
+    primary_metric: str = "success_rate"
+
+    @abstractmethod
+    def get_state(self) -> np.ndarray:
+        """Full simulator state as a flat float array (a copy)."""
+
+    @abstractmethod
+    def set_state(self, state: np.ndarray) -> None:
+        """Place the world in ``state`` (as returned by ``get_state``); raises ``ValueError`` on a wrong shape."""
+
+    @abstractmethod
+    def eval_state(self, goal_state: np.ndarray, state: np.ndarray) -> dict[str, Any]:
+        """Score ``state`` against ``goal_state``: a dict with ``success`` (bool) and the task's distances."""
+
+    @abstractmethod
+    def sample_start_goal(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """An evaluation instance (start state, goal state) drawn with ``rng``, as DINO-WM samples them."""
+
+    @abstractmethod
+    def data_policy(self, rng: np.random.Generator) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
+        """The policy that collects this task's offline dataset: ``obs -> action`` (may keep its own state)."""
+
+    def observation(self) -> dict[str, np.ndarray]:
+        """The observation of the current state (what ``reset``/``step`` return)."""
+        return {"visual": self.render(), "proprio": self.proprio()}
+
+    @abstractmethod
+    def proprio(self) -> np.ndarray:
+        """Proprioceptive vector of the current state, float32 of shape (proprio_dim,)."""
+
+    def check_action(self, action: Any) -> np.ndarray:
+        """Validate an action: wrong shape or NaN/inf raise ``ValueError`` naming the env; returns float64."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"{self.name}: action must have shape ({self.action_dim},), got {a.shape}: {action!r}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{self.name}: action must be finite, got {a.tolist()}")
+        return a
+
+    def check_state(self, state: Any) -> np.ndarray:
+        """Validate a state for ``set_state``: length and finiteness; returns float64."""
+        s = np.asarray(state, dtype=np.float64).reshape(-1)
+        if s.shape != (self.state_dim,):
+            raise ValueError(f"{self.name}: state must have {self.state_dim} values, got {s.size}")
+        if not np.all(np.isfinite(s)):
+            raise ValueError(f"{self.name}: state must be finite, got {s.tolist()}")
+        return s
