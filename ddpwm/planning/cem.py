@@ -1,0 +1,208 @@
+"""Trajectory optimisers behind one interface: the Cross-Entropy Method (Algorithm 1) and a gradient planner.
+
+Both optimise a batch of B independent problems (one per episode) in the world model's normalised action
+space. ``rollout_cost(actions (B, S, H, Da)) -> cost (B, S)`` evaluates S candidate sequences of every problem
+in one call, so B episodes x S samples go through one batched ``WorldModel.rollout``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import torch
+
+log = logging.getLogger(__name__)
+
+RolloutCost = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class PlanResult:
+    """What a planner returns for a batch of B problems."""
+
+    actions: torch.Tensor  # (B, H, Da) the final mean (CEM) / best sequence (gradient), normalised space
+    cost: torch.Tensor  # (B,) cost of the returned plan's distribution: mean elite cost (CEM) / best cost
+    cost_history: list[torch.Tensor] = field(default_factory=list)  # per iteration, (B,) mean elite cost
+    nonfinite: int = 0  # how many sampled costs were NaN/inf (reported, never used as elites)
+
+
+def _generators(
+    generator: torch.Generator | Sequence[torch.Generator] | None, default: torch.Generator, batch: int
+) -> list[torch.Generator] | torch.Generator:
+    if generator is None:
+        return default
+    if isinstance(generator, torch.Generator):
+        return generator
+    gens = list(generator)
+    if len(gens) != batch:
+        raise ValueError(f"planner: got {len(gens)} generators for a batch of {batch} problems")
+    return gens
+
+
+def _randn(shape: tuple[int, ...], gens: list[torch.Generator] | torch.Generator, device, dtype) -> torch.Tensor:
+    """Standard normal (B, ...): from one generator, or row b from generator b (then a problem's samples do
+    not depend on which other problems share the batch)."""
+    if isinstance(gens, torch.Generator):
+        return torch.randn(shape, generator=gens, device=device, dtype=dtype)
+    return torch.stack([torch.randn(shape[1:], generator=g, device=device, dtype=dtype) for g in gens])
+
+
+def _check_costs(cost: torch.Tensor, batch: int, samples: int) -> torch.Tensor:
+    if not isinstance(cost, torch.Tensor) or cost.shape != (batch, samples):
+        shape = tuple(cost.shape) if isinstance(cost, torch.Tensor) else type(cost).__name__
+        raise ValueError(f"rollout_cost must return a ({batch}, {samples}) tensor, got {shape}")
+    return cost
+
+
+class CEMPlanner:
+    """Cross-Entropy Method over action sequences (paper Algorithm 1, DINO-WM's settings as defaults).
+
+    A diagonal Gaussian N(mu, sigma^2) over the (H, Da) sequence, mu0 = 0, sigma0 = ``init_std``. Each of the
+    ``iterations`` draws ``num_samples`` sequences (sample 0 is mu itself), keeps the ``num_elites`` cheapest and
+    sets mu, sigma to the elites' mean and standard deviation. The output is the final mu.
+
+    A non-finite cost is logged with its problem and sample index and never becomes an elite; if every sample
+    of a problem is non-finite the planner raises.
+    """
+
+    def __init__(
+        self,
+        horizon: int = 5,
+        num_samples: int = 300,
+        num_elites: int = 30,
+        iterations: int = 30,
+        init_std: float = 1.0,
+        seed: int = 0,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if not 1 <= num_elites <= num_samples:
+            raise ValueError(f"CEMPlanner: need 1 <= num_elites <= num_samples, got {num_elites}, {num_samples}")
+        if horizon < 1 or iterations < 1 or init_std <= 0:
+            raise ValueError(
+                f"CEMPlanner: horizon, iterations must be >= 1 and init_std > 0, got {horizon}, {iterations}, {init_std}"
+            )
+        self.horizon = horizon
+        self.num_samples = num_samples
+        self.num_elites = num_elites
+        self.iterations = iterations
+        self.init_std = init_std
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
+
+    @torch.no_grad()
+    def plan(
+        self,
+        rollout_cost: RolloutCost,
+        batch: int,
+        action_dim: int,
+        init_mean: torch.Tensor | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+        device: torch.device | str = "cpu",
+    ) -> PlanResult:
+        """Optimise ``batch`` problems; ``init_mean`` (B, H, Da) warm-starts mu (default zeros).
+
+        ``generator``: one for the batch, or one per problem (default: the planner's own).
+        """
+        B, S, H, E = batch, self.num_samples, self.horizon, self.num_elites
+        gens = _generators(generator, self.generator, B)
+        mu = torch.zeros(B, H, action_dim, device=device) if init_mean is None else init_mean.to(device).clone()
+        if mu.shape != (B, H, action_dim):
+            raise ValueError(f"CEMPlanner: init_mean must be ({B}, {H}, {action_dim}), got {tuple(mu.shape)}")
+        sigma = torch.full_like(mu, self.init_std)  # (B, H, Da)
+        history, nonfinite, elite_cost = [], 0, None
+        for it in range(self.iterations):
+            eps = _randn((B, S, H, action_dim), gens, device, mu.dtype)  # (B, S, H, Da)
+            samples = mu[:, None] + sigma[:, None] * eps
+            samples[:, 0] = mu
+            cost = _check_costs(rollout_cost(samples), B, S).float()  # (B, S)
+            finite = torch.isfinite(cost)
+            if not finite.all():
+                nonfinite += int((~finite).sum())
+                for b in torch.nonzero(~finite.all(dim=1)).flatten().tolist():
+                    bad = torch.nonzero(~finite[b]).flatten().tolist()
+                    if not finite[b].any():
+                        raise FloatingPointError(
+                            f"CEM iteration {it}: every one of the {S} sampled costs of problem {b} is NaN/inf "
+                            f"(the world model's rollout or the goal embedding is not finite)"
+                        )
+                    log.warning("CEM iteration %d, problem %d: non-finite cost for samples %s (excluded)", it, b, bad)
+            ranked = torch.where(finite, cost, torch.full_like(cost, float("inf")))
+            elite_val, elite_idx = ranked.topk(E, dim=1, largest=False)  # (B, E)
+            valid = torch.isfinite(elite_val)  # (B, E): fewer than E finite samples -> fewer elites
+            elites = samples.gather(1, elite_idx[..., None, None].expand(-1, -1, H, action_dim))  # (B, E, H, Da)
+            w = valid.float()[..., None, None]  # (B, E, 1, 1)
+            n = w.sum(dim=1)  # (B, 1, 1)
+            mu = (elites * w).sum(dim=1) / n
+            var = ((elites - mu[:, None]).pow(2) * w).sum(dim=1) / (n - 1).clamp(min=1)  # unbiased, as torch.std
+            sigma = var.sqrt()
+            elite_cost = (torch.where(valid, elite_val, 0.0)).sum(dim=1) / valid.sum(dim=1)  # (B,)
+            history.append(elite_cost.cpu())
+        return PlanResult(actions=mu, cost=elite_cost, cost_history=history, nonfinite=nonfinite)
+
+
+class GradientPlanner:
+    """Gradient descent on the action sequences through the differentiable world model (DINO-WM's GD planner).
+
+    ``num_samples`` sequences per problem start from N(0, init_std^2) and are optimised by Adam for
+    ``iterations`` steps on the summed cost; the cheapest sequence at the end is returned. Same interface as
+    ``CEMPlanner``; ``rollout_cost`` must be differentiable with respect to the actions.
+    """
+
+    def __init__(
+        self,
+        horizon: int = 5,
+        num_samples: int = 16,
+        iterations: int = 100,
+        lr: float = 0.1,
+        init_std: float = 1.0,
+        seed: int = 0,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if horizon < 1 or iterations < 1 or num_samples < 1 or lr <= 0:
+            raise ValueError(
+                f"GradientPlanner: horizon, iterations, num_samples >= 1 and lr > 0 required, "
+                f"got {horizon}, {iterations}, {num_samples}, {lr}"
+            )
+        self.horizon = horizon
+        self.num_samples = num_samples
+        self.iterations = iterations
+        self.lr = lr
+        self.init_std = init_std
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
+
+    def plan(
+        self,
+        rollout_cost: RolloutCost,
+        batch: int,
+        action_dim: int,
+        init_mean: torch.Tensor | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+        device: torch.device | str = "cpu",
+    ) -> PlanResult:
+        """Optimise ``batch`` problems; ``init_mean`` (B, H, Da) is added to the initial samples."""
+        B, S, H = batch, self.num_samples, self.horizon
+        gens = _generators(generator, self.generator, B)
+        x = self.init_std * _randn((B, S, H, action_dim), gens, device, torch.float32)  # (B, S, H, Da)
+        x[:, 0] = 0.0
+        if init_mean is not None:
+            x = x + init_mean.to(device)[:, None]
+        x.requires_grad_(True)
+        opt = torch.optim.Adam([x], lr=self.lr)
+        history = []
+        with torch.enable_grad():
+            for it in range(self.iterations):
+                cost = _check_costs(rollout_cost(x), B, S)
+                if not torch.isfinite(cost).all():
+                    bad = torch.nonzero(~torch.isfinite(cost)).tolist()
+                    raise FloatingPointError(f"gradient planner iteration {it}: non-finite cost at (problem, sample) {bad}")
+                opt.zero_grad(set_to_none=True)
+                cost.sum().backward()
+                opt.step()
+                history.append(cost.detach().min(dim=1).values.cpu())
+        with torch.no_grad():
+            cost = _check_costs(rollout_cost(x), B, S)
+            cost = torch.where(torch.isfinite(cost), cost, torch.full_like(cost, float("inf")))
+            best_cost, best = cost.min(dim=1)  # (B,)
+            actions = x.detach()[torch.arange(B), best]  # (B, H, Da)
+        return PlanResult(actions=actions, cost=best_cost, cost_history=history)
