@@ -157,6 +157,42 @@ class TrajectoryDataset:
     def __getitem__(self, i: int) -> fmt.Episode:
         return self.episode(i)
 
+    def frames(self, i: int, steps) -> np.ndarray:
+        """Frames ``steps`` of the episode at position i as (len(steps), S, S, 3) uint8, reading only the chunks
+        of the time range they span."""
+        ref = self.refs[i]
+        steps = np.asarray(steps, np.int64)
+        if steps.size == 0:
+            raise ValueError("frames() needs at least one step")
+        if steps.min() < 0 or steps.max() >= ref.length:
+            raise IndexError(f"{ref.shard}: episode {ref.index}: steps {steps.tolist()} outside [0, {ref.length})")
+        dt, S = self.meta["dt_ns"], self.meta["image_size"]
+        want = {int(t): k for k, t in enumerate(steps)}
+        out = np.zeros((len(steps), S, S, 3), np.uint8)
+        found = set()
+        where = f"{ref.shard}: episode {ref.index}"
+        try:
+            for _, _, m in self._reader(ref.shard).iter_messages(
+                    topics=[fmt.CAMERA_TOPIC], start_time=ref.start_time + int(steps.min()) * dt,
+                    end_time=ref.start_time + int(steps.max()) * dt + 1):
+                step = (m.log_time - ref.start_time) // dt
+                if step in want:
+                    img = fmt.CompressedImage()
+                    img.ParseFromString(m.data)
+                    arr = fmt.decode_png(img.data)
+                    if arr is None or arr.shape != (S, S, 3):
+                        raise fmt.DatasetFormatError(f"{where}: field camera, step {step}: undecodable image")
+                    for k in [k for k, t in enumerate(steps) if t == step]:
+                        out[k] = arr
+                    found.add(step)
+        except fmt.DatasetFormatError:
+            raise
+        except Exception as e:
+            raise fmt.DatasetFormatError(f"{where}: corrupt data (truncated or damaged chunk): {e!r}") from None
+        if len(found) != len(want):
+            raise fmt.DatasetFormatError(f"{where}: field camera: steps {sorted(set(want) - found)} missing")
+        return out
+
     # -- reading -------------------------------------------------------------------------------------------
     def _reader(self, shard: Path) -> SeekingReader:
         if self._pid != os.getpid():  # forked or unpickled in a worker: never share file offsets

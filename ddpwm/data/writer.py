@@ -12,8 +12,9 @@ from mcap_protobuf.schema import register_schema
 
 from ddpwm.data import format as fmt
 
-#: chunks also close at every episode end, so this only bounds the chunk size inside long episodes
-CHUNK_SIZE = 4 * 2**20
+#: chunks also close at every episode end; this bounds a chunk inside an episode, so reading a few frames
+#: (windows served straight from the MCAP files) decompresses about 0.5 MiB
+CHUNK_SIZE = 512 * 2**10
 
 
 def dataset_record(

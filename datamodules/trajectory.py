@@ -1,0 +1,322 @@
+"""``TrajectoryDataModule``: windows of frames, actions and proprio from a ddpwm MCAP dataset folder.
+
+A window is ``T = num_hist + num_pred`` frames taken every ``frameskip`` env steps from one episode (windows
+start at every ``window_stride``-th step). Its model-step actions are the ``frameskip`` env actions between
+consecutive window frames, concatenated (Push-T: 5 x 2 = 10 values). Episodes are split into train/val with
+a seeded permutation; action and proprio are z-scored per env dimension with training-split statistics, which
+are also written to ``stats.json`` beside the shards (keyed by dataset fingerprint, split seed and val fraction).
+
+Batches are served whole: the sampler yields lists of window ids and :class:`WindowSet` gathers them with one
+vectorised NumPy index per field (memmap rows for images/tokens), because per-item ``__getitem__`` + collate
+costs more than the data itself at thousands of windows per second.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import uuid
+import warnings
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, SequentialSampler
+
+from ddpwm.data.cache import dataset_fingerprint, feature_cache, frame_offsets, image_cache, resize_frames
+from ddpwm.data.reader import TrajectoryDataset
+
+log = logging.getLogger(__name__)
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded train/val split of n episode positions (sorted); val gets round(n * val_fraction), at least one
+    when ``val_fraction > 0`` and n >= 2, and never all of them."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    perm = np.random.default_rng(seed).permutation(n)
+    n_val = int(round(n * val_fraction))
+    if val_fraction > 0 and n >= 2:
+        n_val = min(max(n_val, 1), n - 1)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def window_index(offsets: np.ndarray, lengths: np.ndarray, episodes: np.ndarray, num_frames: int, frameskip: int,
+                 stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Global frame rows of every window: (W, T) frame rows and (W, T-1, frameskip) action rows.
+
+    Action row r is the env action taken at frame row r, so a model step from window frame k to k+1 uses action
+    rows ``frame_k + 0 ... frame_k + frameskip - 1``.
+    """
+    span = (num_frames - 1) * frameskip + 1
+    starts = [offsets[e] + np.arange(0, lengths[e] - span + 1, stride) for e in episodes if lengths[e] >= span]
+    first = np.concatenate(starts).astype(np.int64) if starts else np.zeros(0, np.int64)
+    frames = first[:, None] + frameskip * np.arange(num_frames)[None]  # (W, T)
+    actions = frames[:, :-1, None] + np.arange(frameskip)[None, None]  # (W, T-1, fs)
+    return frames, actions
+
+
+class WindowSet(Dataset):
+    """Windows over flat per-frame arrays. ``ws[list_of_ids]`` returns a whole batch dict; ``ws[int]`` one window.
+
+    Memmaps are kept as (path, shape, dtype) and opened lazily in each process, so the set pickles cheaply into
+    DataLoader workers.
+    """
+
+    def __init__(self, frames: np.ndarray, actions: np.ndarray, arrays: dict[str, np.ndarray], frameskip: int,
+                 visual: tuple | None = None, tokens: tuple | None = None,
+                 episode_source: tuple[TrajectoryDataset, np.ndarray, int] | None = None):
+        self.frames, self.actions, self.arrays, self.frameskip = frames, actions, arrays, frameskip
+        self._specs = {"visual": visual, "tokens": tokens}
+        self._maps: dict[str, np.memmap] = {}
+        self._pid = os.getpid()
+        self.episode_source = episode_source  # (dataset, frame offsets, image size): visual straight from MCAP
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def _map(self, name: str) -> np.memmap:
+        if self._pid != os.getpid():
+            self._maps, self._pid = {}, os.getpid()
+        if name not in self._maps:
+            path, shape, dtype = self._specs[name]
+            self._maps[name] = np.memmap(path, dtype=dtype, mode="r", shape=shape)
+        return self._maps[name]
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_maps"] = {}
+        return state
+
+    def __getitem__(self, idx) -> dict[str, torch.Tensor]:
+        single = np.ndim(idx) == 0
+        ids = np.atleast_1d(np.asarray(idx, np.int64))
+        fr = self.frames[ids]  # (B, T)
+        B, T = fr.shape
+        act = self.arrays["action"][self.actions[ids]]  # (B, T-1, fs, A)
+        out = {
+            "proprio": self.arrays["proprio"][fr],  # (B, T, P)
+            "action": act.reshape(B, T - 1, -1),  # (B, T-1, fs*A)
+            "state": self.arrays["state"][fr],  # (B, T, state_dim)
+        }
+        flat = fr.reshape(-1)
+        if self._specs["visual"] is not None:
+            out["visual"] = self._map("visual")[flat].reshape(B, T, *self._specs["visual"][1][1:])  # (B,T,3,S,S)
+        elif self.episode_source is not None:
+            out["visual"] = self._visual_from_mcap(flat).reshape(B, T, *self._visual_shape())
+        if self._specs["tokens"] is not None:
+            tok = self._map("tokens")[flat]  # (B*T, N, D) float16
+            out["tokens"] = tok.astype(np.float32).reshape(B, T, *tok.shape[1:])  # (B, T, N, D)
+        batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
+        return {k: v[0] for k, v in batch.items()} if single else batch
+
+    def _visual_shape(self) -> tuple[int, int, int]:
+        size = self.episode_source[2]
+        return (3, size, size)
+
+    def _visual_from_mcap(self, rows: np.ndarray) -> np.ndarray:
+        ds, offsets, size = self.episode_source
+        out = np.zeros((len(rows), 3, size, size), np.uint8)
+        pos = np.searchsorted(offsets, rows, side="right") - 1
+        for p in np.unique(pos):
+            sel = np.nonzero(pos == p)[0]
+            out[sel] = resize_frames(ds.frames(int(p), rows[sel] - offsets[p]), size)
+        return out
+
+
+class TrajectoryDataModule(L.LightningDataModule):
+    """Train/val windows of a ddpwm dataset folder; see the module docstring and docs/ARCHITECTURE.md (Data).
+
+    Args:
+        data_dir: dataset folder of MCAP shards.
+        num_hist, num_pred: frames of history and to predict; a window holds ``num_hist + num_pred`` frames.
+        frameskip: env steps between window frames (model step = frameskip env actions).
+        batch_size: windows per batch.
+        val_fraction, split_seed: the seeded episode split.
+        num_workers: DataLoader workers (windows are gathered a batch at a time in each worker).
+        encoder: an encoder following the contract (``image_size``, ``num_patches``, ``embed_dim``, ``cache_key()``)
+            or None. Sets the image size, and with ``use_cache`` the tokens of the feature cache.
+        use_cache: serve ``tokens`` (B, T, N, D) float32 from the feature cache (needs ``encoder``).
+        return_visual: also serve ``visual`` (default: True without the cache, False with it).
+        image_size: size S of ``visual`` (default: ``encoder.image_size``, else the dataset's).
+        image_cache: serve images from a uint8 frame memmap under the cache root (built once); False decodes
+            them from the MCAP files per batch (slower, no disk beyond the dataset).
+        cache_batch_size, cache_autocast: feature-cache build settings (bf16 autocast is part of the cache key).
+        strict: passed to :class:`~ddpwm.data.TrajectoryDataset`.
+        window_stride: env steps between consecutive window starts.
+        seed: seed of the training sampler's shuffling.
+    """
+
+    def __init__(
+        self,
+        data_dir: str,
+        num_hist: int,
+        num_pred: int = 1,
+        frameskip: int = 1,
+        batch_size: int = 32,
+        val_fraction: float = 0.1,
+        split_seed: int = 42,
+        num_workers: int = 0,
+        encoder: torch.nn.Module | None = None,
+        use_cache: bool = False,
+        return_visual: bool | None = None,
+        image_size: int | None = None,
+        image_cache: bool = True,
+        cache_batch_size: int = 64,
+        cache_autocast: bool = True,
+        strict: bool = True,
+        window_stride: int = 1,
+        seed: int = 0,
+        pin_memory: bool = False,
+        drop_last: bool = True,
+        progress: bool = True,
+    ):
+        super().__init__()
+        if num_hist < 1 or num_pred < 1 or frameskip < 1 or window_stride < 1:
+            raise ValueError(f"num_hist, num_pred, frameskip and window_stride must be >= 1, got "
+                             f"{num_hist}, {num_pred}, {frameskip}, {window_stride}")
+        if use_cache and encoder is None:
+            raise ValueError("use_cache=True needs an encoder to fill the feature cache")
+        self.data_dir = Path(data_dir)
+        self.num_hist, self.num_pred, self.frameskip = num_hist, num_pred, frameskip
+        self.num_frames = num_hist + num_pred
+        self.batch_size, self.val_fraction, self.split_seed = batch_size, val_fraction, split_seed
+        self.num_workers, self.encoder, self.use_cache = num_workers, encoder, use_cache
+        self.return_visual = (not use_cache) if return_visual is None else return_visual
+        self._image_size = image_size
+        self.image_cache, self.cache_batch_size, self.cache_autocast = image_cache, cache_batch_size, cache_autocast
+        self.strict, self.window_stride, self.seed = strict, window_stride, seed
+        self.pin_memory, self.drop_last, self.progress = pin_memory, drop_last, progress
+        self.dataset: TrajectoryDataset | None = None
+        self.stats: dict[str, list[float]] | None = None
+        self.train_set: WindowSet | None = None
+        self.val_set: WindowSet | None = None
+
+    # -- derived sizes (valid after setup) ------------------------------------------------------------------
+    @property
+    def meta(self) -> dict[str, Any]:
+        return self.dataset.meta
+
+    @property
+    def image_size(self) -> int:
+        if self._image_size is not None:
+            return int(self._image_size)
+        if self.encoder is not None:
+            return int(self.encoder.image_size)
+        return int(self.meta["image_size"])
+
+    @property
+    def action_dim(self) -> int:
+        """Model-step action width: frameskip * env action dim."""
+        return self.frameskip * int(self.meta["action_dim"])
+
+    @property
+    def proprio_dim(self) -> int:
+        return int(self.meta["proprio_dim"])
+
+    # -- setup ---------------------------------------------------------------------------------------------
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        ds = TrajectoryDataset(self.data_dir, strict=self.strict)
+        self.dataset = ds
+        offsets = frame_offsets(ds)
+        lengths = np.asarray(ds.episode_lengths, np.int64)
+        F, A = int(offsets[-1]), int(ds.meta["action_dim"])
+        action = np.zeros((F, A), np.float32)  # row r: action taken at frame row r (last frame of an episode: 0)
+        proprio = np.zeros((F, int(ds.meta["proprio_dim"])), np.float32)
+        state = np.zeros((F, int(ds.meta["state_dim"])), np.float32)
+        for i in range(len(ds)):
+            ep = ds.episode(i, images=False)
+            o = offsets[i]
+            action[o:o + lengths[i] - 1] = ep.actions
+            proprio[o:o + lengths[i]] = ep.proprio
+            state[o:o + lengths[i]] = ep.states
+        train_eps, val_eps = split_episodes(len(ds), self.val_fraction, self.split_seed)
+        self.train_episodes, self.val_episodes = train_eps, val_eps
+        self.stats = self._compute_stats(ds, train_eps, offsets, lengths, action, proprio)
+        a_mean, a_std = np.float32(self.stats["action_mean"]), np.float32(self.stats["action_std"])
+        p_mean, p_std = np.float32(self.stats["proprio_mean"]), np.float32(self.stats["proprio_std"])
+        arrays = {"action": (action - a_mean) / a_std, "proprio": (proprio - p_mean) / p_std, "state": state}
+
+        visual = tokens = source = None
+        if self.return_visual and self.image_cache:
+            mm = image_cache(ds, self.image_size, progress=self.progress)
+            visual = (mm.filename, mm.shape, mm.dtype.str)
+        elif self.return_visual:
+            source = (ds, offsets, self.image_size)
+        if self.use_cache:
+            mm = feature_cache(ds, self.encoder, self.image_size, batch_size=self.cache_batch_size,
+                               autocast=self.cache_autocast, progress=self.progress)
+            tokens = (mm.filename, mm.shape, mm.dtype.str)
+
+        def make(eps):
+            fr, ac = window_index(offsets, lengths, eps, self.num_frames, self.frameskip, self.window_stride)
+            return WindowSet(fr, ac, arrays, self.frameskip, visual, tokens, source)
+
+        self.train_set, self.val_set = make(train_eps), make(val_eps)
+        span = (self.num_frames - 1) * self.frameskip + 1
+        short = int((lengths < span).sum())
+        if short:
+            warnings.warn(f"{self.data_dir}: {short} of {len(ds)} episodes are shorter than a window "
+                          f"({span} frames) and give no windows", stacklevel=2)
+        if len(self.train_set) == 0:
+            raise ValueError(f"{self.data_dir}: no training windows of {self.num_frames} frames every "
+                             f"{self.frameskip} steps (episode lengths {sorted(set(lengths.tolist()))})")
+
+    def _compute_stats(self, ds, train_eps, offsets, lengths, action, proprio) -> dict[str, list[float]]:
+        """Per-dimension mean/std (unbiased, + 1e-6 as DINO-WM) of the training episodes' actions and proprio."""
+        a_rows = np.concatenate([np.arange(offsets[e], offsets[e] + lengths[e] - 1) for e in train_eps])
+        p_rows = np.concatenate([np.arange(offsets[e], offsets[e] + lengths[e]) for e in train_eps])
+
+        def mean_std(x):
+            x = x.astype(np.float64)
+            std = x.std(axis=0, ddof=1) if len(x) > 1 else np.zeros(x.shape[1])
+            return x.mean(axis=0).tolist(), (std + 1e-6).tolist()
+
+        am, asd = mean_std(action[a_rows])
+        pm, psd = mean_std(proprio[p_rows])
+        stats = {"action_mean": am, "action_std": asd, "proprio_mean": pm, "proprio_std": psd}
+        self._store_stats(ds, train_eps, stats)
+        return stats
+
+    def _store_stats(self, ds, train_eps, stats) -> None:
+        """Write the statistics into ``stats.json`` beside the shards (atomically); a read-only folder is fine."""
+        path = self.data_dir / "stats.json"
+        key = f"dataset={dataset_fingerprint(ds)}/split_seed={self.split_seed}/val_fraction={self.val_fraction}"
+        entry = {**stats, "train_episodes": [ds.refs[e].index for e in train_eps]}
+        try:
+            table = json.loads(path.read_text()) if path.exists() else {}
+        except (OSError, ValueError):
+            table = {}
+        if table.get(key) == entry:
+            return
+        table[key] = entry
+        tmp = path.with_name(f".stats.json.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        try:
+            tmp.write_text(json.dumps(table, indent=1))
+            os.replace(tmp, path)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            log.warning("could not store normalisation statistics in %s: %s", path, e)
+
+    # -- loaders -------------------------------------------------------------------------------------------
+    def _loader(self, ws: WindowSet, train: bool) -> DataLoader:
+        if train:
+            g = torch.Generator().manual_seed(self.seed)
+            sampler = BatchSampler(RandomSampler(ws, generator=g), self.batch_size, drop_last=self.drop_last
+                                   and len(ws) >= self.batch_size)
+        else:
+            sampler = BatchSampler(SequentialSampler(ws), self.batch_size, drop_last=False)
+        # batch_size=None: each sampled "index" is a list of window ids that WindowSet gathers as one batch
+        return DataLoader(ws, batch_size=None, sampler=sampler, num_workers=self.num_workers,
+                          pin_memory=self.pin_memory, persistent_workers=self.num_workers > 0)
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_set, train=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_set, train=False)

@@ -1,0 +1,195 @@
+"""Memory-mapped caches of a dataset's frames: resized images (uint8) and an encoder's patch tokens (float16).
+
+Encoding every frame with a frozen DINOv2 every epoch dominates training time, so the tokens are computed once
+per (dataset content, encoder ``cache_key()``, image size, compute dtype) and stored as one ``np.memmap`` of
+shape (F, N, D), F = all frames of the dataset in episode order. A cache lives in
+``$DDPWM_CACHE_DIR/<kind>/<key>/`` (default root ``~/.cache/ddpwm``) as ``data.bin`` + ``manifest.json``.
+It is built in a temp folder and renamed into place when complete; on open the manifest's key fields and the
+file size are checked, and anything stale or partial is rebuilt, never used.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ddpwm.data.reader import TrajectoryDataset
+
+log = logging.getLogger(__name__)
+
+CACHE_VERSION = 1
+
+
+def cache_root() -> Path:
+    """``$DDPWM_CACHE_DIR`` or ``~/.cache/ddpwm``."""
+    return Path(os.environ.get("DDPWM_CACHE_DIR", "~/.cache/ddpwm")).expanduser()
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def file_digest(path: Path) -> str:
+    """blake2b of a file's bytes, memoised under the cache root by (path, size, mtime, inode)."""
+    st = path.stat()
+    stamp = [str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ino]
+    memo_dir = cache_root() / "digests"
+    memo = memo_dir / (hashlib.blake2b(str(stamp[0]).encode(), digest_size=16).hexdigest() + ".json")
+    with contextlib.suppress(OSError, ValueError, KeyError):
+        rec = json.loads(memo.read_text())
+        if rec["stamp"] == stamp:
+            return rec["digest"]
+    h = hashlib.blake2b(digest_size=20)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    digest = h.hexdigest()
+    with contextlib.suppress(OSError):
+        memo_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_write_text(memo, json.dumps({"stamp": stamp, "digest": digest}))
+    return digest
+
+
+def dataset_fingerprint(ds: TrajectoryDataset) -> str:
+    """Content fingerprint of the episodes a dataset serves: shard bytes + the episode list (after skips)."""
+    h = hashlib.blake2b(digest_size=16)
+    for shard in sorted({r.shard for r in ds.refs}):
+        h.update(f"{shard.name}:{file_digest(shard)};".encode())
+    h.update(json.dumps([r.index for r in ds.refs]).encode())
+    return h.hexdigest()
+
+
+def frame_offsets(ds: TrajectoryDataset) -> np.ndarray:
+    """(E+1,) int64: episode i's frames are rows ``offsets[i]:offsets[i+1]`` of a frame cache."""
+    return np.concatenate([[0], np.cumsum(ds.episode_lengths)]).astype(np.int64)
+
+
+def resize_frames(images: np.ndarray, size: int) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, 3, size, size) uint8 with OpenCV INTER_AREA (no-op resize if already size)."""
+    if images.shape[1:3] != (size, size):
+        images = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images])
+    return np.ascontiguousarray(images.transpose(0, 3, 1, 2))
+
+
+class MemmapCache:
+    """One cache entry: a (shape, dtype) array in ``<root>/<kind>/<key>/data.bin`` described by a manifest.
+
+    ``open_or_build(fill)`` returns a read-only memmap; ``fill(out)`` writes every row of a writable memmap.
+    """
+
+    def __init__(self, kind: str, key_fields: dict[str, Any], shape: tuple[int, ...], dtype: str):
+        self.key_fields = {"cache_version": CACHE_VERSION, **key_fields, "shape": list(shape), "dtype": dtype}
+        self.key = hashlib.blake2b(json.dumps(self.key_fields, sort_keys=True).encode(), digest_size=16).hexdigest()
+        self.shape, self.dtype = tuple(shape), np.dtype(dtype)
+        self.dir = cache_root() / kind / self.key
+        self.data_path = self.dir / "data.bin"
+
+    def status(self) -> str:
+        """``"ok"``, ``"missing"`` or why the entry is unusable (``"stale: ..."`` / ``"partial: ..."``)."""
+        if not self.dir.exists():
+            return "missing"
+        try:
+            manifest = json.loads((self.dir / "manifest.json").read_text())
+        except (OSError, ValueError) as e:
+            return f"partial: no readable manifest ({e.__class__.__name__})"
+        if manifest.get("key_fields") != self.key_fields or not manifest.get("complete"):
+            return "stale: manifest does not match the requested key"
+        want = int(np.prod(self.shape)) * self.dtype.itemsize
+        size = self.data_path.stat().st_size if self.data_path.exists() else -1
+        if size != want:
+            return f"partial: data.bin has {size} bytes, expected {want}"
+        return "ok"
+
+    def open(self) -> np.memmap:
+        return np.memmap(self.data_path, dtype=self.dtype, mode="r", shape=self.shape)
+
+    def open_or_build(self, fill: Callable[[np.memmap], None]) -> np.memmap:
+        status = self.status()
+        if status == "ok":
+            return self.open()
+        if status != "missing":
+            log.warning("feature cache %s is unusable (%s); rebuilding", self.dir, status)
+        self.dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.dir.with_name(f".{self.key}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        tmp.mkdir()
+        try:
+            out = np.memmap(tmp / "data.bin", dtype=self.dtype, mode="w+", shape=self.shape)
+            fill(out)
+            out.flush()
+            del out
+            manifest = {"key_fields": self.key_fields, "complete": True}
+            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+            if self.dir.exists():
+                shutil.rmtree(self.dir)
+            os.replace(tmp, self.dir)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return self.open()
+
+
+def image_cache(ds: TrajectoryDataset, image_size: int, progress: bool = True) -> np.memmap:
+    """All frames of ``ds`` as (F, 3, S, S) uint8 at ``image_size`` (INTER_AREA), cached."""
+    offsets = frame_offsets(ds)
+    key = {"dataset": dataset_fingerprint(ds), "image_size": int(image_size), "resize": "cv2.INTER_AREA"}
+    cache = MemmapCache("frames", key, (int(offsets[-1]), 3, image_size, image_size), "uint8")
+
+    def fill(out):
+        for i in tqdm(range(len(ds)), desc=f"caching frames at {image_size}px", disable=not progress):
+            out[offsets[i]:offsets[i + 1]] = resize_frames(ds.episode(i).images, image_size)
+
+    return cache.open_or_build(fill)
+
+
+def feature_cache(
+    ds: TrajectoryDataset,
+    encoder: torch.nn.Module,
+    image_size: int,
+    batch_size: int = 64,
+    autocast: bool = True,
+    progress: bool = True,
+) -> np.memmap:
+    """All frames of ``ds`` encoded by ``encoder`` (``forward((B,3,S,S) uint8) -> (B,N,D)``) as an (F, N, D)
+    float16 memmap. ``autocast``: compute under bf16 autocast on the encoder's device (part of the key)."""
+    frames = image_cache(ds, image_size, progress=progress)
+    device = next((p.device for p in encoder.parameters()), torch.device("cpu"))
+    compute = "bfloat16-autocast" if autocast else "float32"
+    key = {
+        "dataset": dataset_fingerprint(ds),
+        "encoder": str(encoder.cache_key()),
+        "image_size": int(image_size),
+        "compute": compute,
+    }
+    shape = (len(frames), int(encoder.num_patches), int(encoder.embed_dim))
+    cache = MemmapCache("features", key, shape, "float16")
+
+    def fill(out):
+        was_training = encoder.training
+        encoder.eval()
+        ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else contextlib.nullcontext()
+        with torch.inference_mode(), ctx:
+            for start in tqdm(range(0, len(frames), batch_size), desc=f"encoding frames ({encoder.cache_key()})",
+                              disable=not progress):
+                x = torch.from_numpy(np.asarray(frames[start:start + batch_size])).to(device)  # (b, 3, S, S)
+                z = encoder(x)  # (b, N, D)
+                if tuple(z.shape[1:]) != shape[1:]:
+                    raise ValueError(f"encoder {encoder.cache_key()} returned tokens of shape {tuple(z.shape)}, "
+                                     f"expected (B, {shape[1]}, {shape[2]}) from num_patches/embed_dim")
+                out[start:start + len(x)] = z.float().cpu().numpy().astype(np.float16)
+        encoder.train(was_training)
+
+    return cache.open_or_build(fill)
