@@ -1,0 +1,137 @@
+"""Transformer building blocks shared by every predictor: pre-LN self/cross attention and MLP.
+
+Attention is computed with ``F.scaled_dot_product_attention`` so the fused kernels are used wherever the
+device has them. The inner attention width (``heads * head_dim``) may differ from the token width, as in the
+ViT of DINO-WM (404-d tokens, 16 heads of 64) and the localizer of DDP-WM (212-d tokens, 3 heads of 64).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class MLP(nn.Module):
+    """Linear -> GELU -> dropout -> Linear -> dropout."""
+
+    def __init__(self, dim: int, hidden: int, dropout: float = 0.0):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.fc2(self.drop(F.gelu(self.fc1(x)))))
+
+
+class Attention(nn.Module):
+    """Multi-head attention of queries ``x`` over keys/values ``context`` (self-attention when it is None).
+
+    ``attn_mask``: bool, True = may attend; broadcastable to (B, heads, Lq, Lk).
+    """
+
+    def __init__(self, dim: int, heads: int, head_dim: int | None = None, dropout: float = 0.0):
+        super().__init__()
+        if head_dim is None:
+            if dim % heads:
+                raise ValueError(f"attention dim {dim} is not divisible by heads {heads}; give head_dim")
+            head_dim = dim // heads
+        self.heads, self.head_dim = heads, head_dim
+        inner = heads * head_dim
+        self.q = nn.Linear(dim, inner)
+        self.kv = nn.Linear(dim, 2 * inner)
+        self.proj = nn.Linear(inner, dim)
+        self.dropout = dropout
+        self.proj_drop = nn.Dropout(dropout)
+
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor | None = None, attn_mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        B, Lq, _ = x.shape
+        context = x if context is None else context
+        Lk = context.shape[1]
+        q = self.q(x).view(B, Lq, self.heads, self.head_dim).transpose(1, 2)  # (B, h, Lq, hd)
+        k, v = self.kv(context).view(B, Lk, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, Lk, hd)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )  # (B, h, Lq, hd)
+        y = y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)
+        return self.proj_drop(self.proj(y))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: x + SA(LN x), then x + MLP(LN x)."""
+
+    def __init__(self, dim: int, heads: int, head_dim: int, mlp_dim: int, dropout: float = 0.0):
+        super().__init__()
+        self.ln1 = nn.LayerNorm(dim)
+        self.attn = Attention(dim, heads, head_dim, dropout)
+        self.ln2 = nn.LayerNorm(dim)
+        self.mlp = MLP(dim, mlp_dim, dropout)
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x), attn_mask=attn_mask)
+        return x + self.mlp(self.ln2(x))
+
+
+class Transformer(nn.Module):
+    """A stack of pre-LN blocks with a final LayerNorm (the ViT body used by every predictor)."""
+
+    def __init__(self, dim: int, depth: int, heads: int, head_dim: int, mlp_dim: int, dropout: float = 0.0):
+        super().__init__()
+        self.blocks = nn.ModuleList(Block(dim, heads, head_dim, mlp_dim, dropout) for _ in range(depth))
+        self.ln_f = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        for block in self.blocks:
+            x = block(x, attn_mask)
+        return self.ln_f(x)
+
+
+class CrossAttention(nn.Module):
+    """One pre-LN cross-attention update: ``x + CA(Q = LN(x + q_pos), K = V = LN(context))``.
+
+    Used by HistoryFusion (Eq. 1) and the LRM (Eq. 3). The residual is taken on ``x`` itself (not on the
+    position-augmented query), so a zero attention output leaves the tokens exactly unchanged.
+    """
+
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"cross-attention dim {dim} is not divisible by heads {heads}")
+        self.ln_q = nn.LayerNorm(dim)
+        self.ln_kv = nn.LayerNorm(dim)
+        self.attn = Attention(dim, heads, dim // heads, dropout)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor,
+        q_pos: torch.Tensor | None = None,
+        attn_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        return x + self.update(x, context, q_pos, attn_mask)
+
+    def update(
+        self,
+        x: torch.Tensor,
+        context: torch.Tensor,
+        q_pos: torch.Tensor | None = None,
+        attn_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The attention branch alone: CA(LN(x + q_pos), LN(context)), same shape as x."""
+        q = x if q_pos is None else x + q_pos
+        return self.attn(self.ln_q(q), self.ln_kv(context), attn_mask)
+
+
+def init_weights(module: nn.Module, std: float = 0.02) -> None:
+    """Truncated-normal init of Linear weights (zero bias) and unit LayerNorms, as ViTs are initialised."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=std)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)

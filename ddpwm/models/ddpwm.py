@@ -1,0 +1,128 @@
+"""DDP-WM: history fusion -> dynamic localization -> sparse primary prediction -> low-rank background correction.
+
+``DDPWMConfig(use_lrm=False)`` is the naive-sparse baseline: the same model without the LRM, the background
+copied from the current frame. The stage methods below are what the three training stages call:
+
+    tokens = wm.embed(z_visual, proprio, action)            # (B, h, N, 404)
+    fused = wm.fuse(tokens)                                  # (B, N, 404)         stage 1 (with localize)
+    logits = wm.localize(fused)                              # (B, N, 4)
+    mask = wm.mask(logits)                                   # (B, N) bool
+    fg, idx, is_fg = wm.predict_foreground(fused, mask, g)   # (B, k, 404), (B, k), (B, k)   stage 2
+    nxt = wm.complete_frame(tokens, fused, fg, idx, is_fg)   # (B, N, 404)         stage 3 (LRM) / copy
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+
+from ddpwm.models.blocks import init_weights
+from ddpwm.models.history_fusion import FusionConfig, HistoryFusion
+from ddpwm.models.localizer import DynamicLocalizer, LocalizerConfig
+from ddpwm.models.lrm import LowRankCorrection, LRMConfig, assemble
+from ddpwm.models.primary import PrimaryConfig, PrimaryPredictor, select_sparse
+from ddpwm.models.world_model import WorldModel, WorldModelConfig, nested
+
+
+@dataclass
+class DDPWMConfig(WorldModelConfig):
+    use_lrm: bool = True  # False: naive sparse (background copied)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+    primary: PrimaryConfig = field(default_factory=PrimaryConfig)
+    lrm: LRMConfig = field(default_factory=LRMConfig)
+
+    def __post_init__(self):
+        self.fusion = nested(FusionConfig, self.fusion)
+        self.localizer = nested(LocalizerConfig, self.localizer)
+        self.primary = nested(PrimaryConfig, self.primary)
+        self.lrm = nested(LRMConfig, self.lrm)
+
+
+class DDPWM(WorldModel):
+    """DDP-WM (``kind == "ddpwm"``) or, with ``use_lrm=False``, the naive sparse model (``"naive_sparse"``)."""
+
+    STAGES = ("localizer", "primary", "lrm")
+
+    def __init__(self, cfg: DDPWMConfig, encoder: nn.Module | None = None):
+        super().__init__(cfg, encoder)
+        self.kind = "ddpwm" if cfg.use_lrm else "naive_sparse"
+        D, N = cfg.token_dim, cfg.num_patches
+        self.fusion = HistoryFusion(cfg.fusion, D, N, cfg.num_hist)
+        self.localizer = DynamicLocalizer(cfg.localizer, cfg.visual_dim, cfg.proprio_emb_dim + cfg.action_emb_dim, N)
+        self.primary = PrimaryPredictor(cfg.primary, D, N)
+        self.lrm = LowRankCorrection(cfg.lrm, D, N) if cfg.use_lrm else None
+        for m in (self.proprio_encoder, self.action_encoder, self.fusion, self.localizer, self.primary, self.lrm):
+            if m is not None:
+                init_weights(m)
+
+    def stage_modules(self, stage: str) -> list[nn.Module]:
+        """Modules trained in a stage: localizer = embeddings + fusion + localizer; primary; lrm."""
+        if stage == "localizer":
+            return [self.proprio_encoder, self.action_encoder, self.fusion, self.localizer]
+        if stage == "primary":
+            return [self.primary]
+        if stage == "lrm":
+            if self.lrm is None:
+                raise ValueError("stage 'lrm' needs use_lrm=True (this is the naive sparse model)")
+            return [self.lrm]
+        raise ValueError(f"stage must be one of {self.STAGES}, got {stage!r}")
+
+    # ---- stages ------------------------------------------------------------------------------------------
+    def fuse(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Eq. 1: tokens (B, h, N, D), current frame last -> fused current frame (B, N, D)."""
+        return self.fusion(tokens)
+
+    def localize(self, fused: torch.Tensor) -> torch.Tensor:
+        """fused (B, N, D) -> sub-patch change logits (B, N, 4)."""
+        return self.localizer(fused)
+
+    def mask(self, logits: torch.Tensor) -> torch.Tensor:
+        """Eq. 2: logits (B, N, 4) -> changed patches (B, N) bool."""
+        return self.localizer.mask(logits)
+
+    def select(self, mask: torch.Tensor, generator: torch.Generator | None = None):
+        """Adaptive sparse size: mask (B, N) -> idx (B, k), is_fg (B, k); k = max(k_min, max changed count)."""
+        return select_sparse(mask, self.cfg.primary.k_min, generator)
+
+    def predict_foreground(self, fused: torch.Tensor, mask: torch.Tensor, generator: torch.Generator | None = None):
+        """fused (B, N, D), mask (B, N) -> fg (B, k, D) next-frame tokens at idx (B, k), is_fg (B, k).
+
+        Only the slots with is_fg are foreground predictions; the others are static padding.
+        """
+        idx, is_fg = self.select(mask, generator)
+        return self.primary(fused, idx, is_fg), idx, is_fg
+
+    def correct_background(self, fused: torch.Tensor, fg: torch.Tensor, idx: torch.Tensor, is_fg: torch.Tensor):
+        """Eq. 3 + assembly: the next frame (B, N, D), foreground from fg, background corrected by the LRM."""
+        return assemble(self.lrm(fused, fg, is_fg), fg, idx, is_fg)
+
+    def complete_frame(self, tokens, fused, fg, idx, is_fg) -> torch.Tensor:
+        """Next frame (B, N, D): LRM-corrected background, or (naive sparse) the current frame's tokens copied."""
+        if self.lrm is None:
+            return assemble(tokens[:, -1], fg, idx, is_fg)
+        return self.correct_background(fused, fg, idx, is_fg)
+
+    def foreground_proprio(self, fg: torch.Tensor, is_fg: torch.Tensor) -> torch.Tensor:
+        """Next proprio embedding (B, Dp): mean of the primary's proprio outputs over the changed slots
+        (over all k slots for a sample with no changed patch)."""
+        dv, dp = self.visual_dim, self.cfg.proprio_emb_dim
+        w = is_fg.float()
+        w = torch.where(w.sum(1, keepdim=True) > 0, w, torch.ones_like(w))  # (B, k)
+        return (fg[..., dv : dv + dp] * w.unsqueeze(-1)).sum(1) / w.sum(1, keepdim=True)
+
+    def step(self, tokens: torch.Tensor, generator: torch.Generator | None = None) -> dict:
+        """One full model step with every intermediate: tokens (B, h, N, D) -> dict of
+        fused (B, N, D), logits (B, N, 4), mask (B, N), fg (B, k, D), idx (B, k), is_fg (B, k), next (B, N, D)."""
+        fused = self.fuse(tokens)
+        logits = self.localize(fused)
+        mask = self.mask(logits)
+        fg, idx, is_fg = self.predict_foreground(fused, mask, generator)
+        nxt = self.complete_frame(tokens, fused, fg, idx, is_fg)
+        return dict(fused=fused, logits=logits, mask=mask, fg=fg, idx=idx, is_fg=is_fg, next=nxt)
+
+    def predict_next(self, tokens: torch.Tensor) -> dict:
+        out = self.step(tokens)
+        return {"visual": out["next"][..., : self.visual_dim], "proprio": self.foreground_proprio(out["fg"], out["is_fg"])}

@@ -1,0 +1,314 @@
+"""Frozen observation encoders: images -> patch tokens (B, N, D).
+
+The default is DINOv2 ViT-S/14 through ``transformers.Dinov2Model`` (timm cannot be used with this project's CPU
+torch). Images are resized to ``image_size`` (196 px -> 14 x 14 = 196 patches, as DINO-WM) and normalised with
+DINO-WM's (0.5, 0.5) by default; the output is the final-LayerNorm patch tokens without CLS
+(DINOv2's ``x_norm_patchtokens``).
+
+Weights (``weights``): a hub id (``facebook/dinov2-small``, read from the local HF cache only unless
+``allow_download``), a local HF-format folder (``save_pretrained``), or the official ``dinov2_vits14_pretrain.pth``
+state dict, whose keys are mapped to the HF names. ``pretrained=false`` builds the same architecture with seeded
+random weights, named "dinov2-random-init" everywhere (``arch`` may shrink it for tests and smoke runs).
+
+Other kinds register themselves in ``ENCODERS`` (``@register_encoder("pretrained")``) and are built by
+``build_encoder(cfg)`` from a config whose ``kind`` selects them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import os
+import re
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+OFFICIAL_VITS14_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth"
+HOW_TO_PROVIDE = (
+    "Provide DINOv2 weights in one of these ways: (1) encoder.weights=/path/to/dinov2_vits14_pretrain.pth "
+    f"(the official state dict, {OFFICIAL_VITS14_URL}); (2) encoder.weights=/path/to/folder holding an HF "
+    "save_pretrained copy of facebook/dinov2-small (config.json + model.safetensors); (3) a hub id already in the "
+    "local HF cache (HF_HOME), or encoder.allow_download=true on a machine with internet; or (4) "
+    "encoder.pretrained=false for seeded random weights (named dinov2-random-init in every result)."
+)
+
+ENCODERS: dict[str, Callable[[dict], "ObservationEncoder"]] = {}
+
+
+def register_encoder(kind: str):
+    """Decorator: register a builder ``fn(cfg: dict) -> ObservationEncoder`` under ``kind``."""
+
+    def deco(fn):
+        ENCODERS[kind] = fn
+        return fn
+
+    return deco
+
+
+def _plain(cfg) -> dict:
+    if dataclasses.is_dataclass(cfg):
+        return dataclasses.asdict(cfg)
+    if hasattr(cfg, "items") and not isinstance(cfg, dict):  # omegaconf DictConfig
+        from omegaconf import OmegaConf
+
+        return OmegaConf.to_container(cfg, resolve=True)
+    return dict(cfg)
+
+
+def build_encoder(cfg) -> "ObservationEncoder":
+    """Build a frozen encoder from a config (dict, DictConfig or dataclass) whose ``kind`` picks the builder."""
+    d = _plain(cfg)
+    kind = d.get("kind", "dinov2")
+    if kind not in ENCODERS:
+        raise ValueError(f"encoder.kind={kind!r} is unknown; registered kinds: {sorted(ENCODERS)}")
+    return ENCODERS[kind](d)
+
+
+class ObservationEncoder(nn.Module):
+    """Base of frozen encoders: preprocessing (resize + normalise), bf16 autocast option, frozen eval mode.
+
+    Sub-classes set ``embed_dim``, ``patch_size``, ``image_size``, ``name`` and implement ``features``.
+    """
+
+    MEANS = {"dino_wm": (0.5, 0.5, 0.5), "imagenet": (0.485, 0.456, 0.406)}
+    STDS = {"dino_wm": (0.5, 0.5, 0.5), "imagenet": (0.229, 0.224, 0.225)}
+
+    def __init__(self, image_size: int, patch_size: int, embed_dim: int, normalize: str, dtype: str):
+        super().__init__()
+        if image_size % patch_size:
+            raise ValueError(f"encoder.image_size={image_size} must be a multiple of the patch size {patch_size}")
+        if normalize not in self.MEANS:
+            raise ValueError(f"encoder.normalize={normalize!r}, expected one of {sorted(self.MEANS)}")
+        if dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"encoder.dtype={dtype!r}, expected 'float32' or 'bfloat16'")
+        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
+        self.num_patches = (image_size // patch_size) ** 2
+        self.normalize, self.dtype = normalize, dtype
+        self.register_buffer("mean", torch.tensor(self.MEANS[normalize]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(self.STDS[normalize]).view(1, 3, 1, 1), persistent=False)
+        self._weights_hash: str | None = None
+
+    def freeze(self) -> "ObservationEncoder":
+        for p in self.parameters():
+            p.requires_grad_(False)
+        return self.eval()
+
+    def train(self, mode: bool = True):  # frozen: always eval (dropout / drop-path off)
+        return super().train(False)
+
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) uint8 or float in [0, 1] -> normalised float (B, 3, S, S)."""
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"encoder expects (B, 3, H, W) images, got {tuple(images.shape)}")
+        x = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
+        if x.shape[-2:] != (self.image_size, self.image_size):
+            x = F.interpolate(x, size=(self.image_size,) * 2, mode="bilinear", antialias=True, align_corners=False)
+        return (x - self.mean) / self.std
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, 3, H, W) uint8|float in [0, 1] -> patch tokens (B, N, embed_dim) float32."""
+        x = self.preprocess(images)
+        ctx = (torch.autocast(x.device.type, dtype=torch.bfloat16) if self.dtype == "bfloat16"
+               else contextlib.nullcontext())
+        with ctx:
+            z = self.features(x)
+        return z.float()
+
+    def cache_key(self) -> str:
+        """Changes whenever the features would: weights (content hash), image size, normalisation, dtype."""
+        if self._weights_hash is None:
+            h = hashlib.sha1()
+            for k, v in sorted(self.state_dict().items()):
+                h.update(k.encode())
+                h.update(v.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+            self._weights_hash = h.hexdigest()[:16]
+        return f"{self.name}-s{self.image_size}-{self.normalize}-{self.dtype}-{self._weights_hash}"
+
+
+# ---- DINOv2 ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DinoV2Config:
+    kind: str = "dinov2"
+    weights: str = "facebook/dinov2-small"  # hub id | local HF folder | official .pth state dict
+    pretrained: bool = True
+    image_size: int = 196
+    normalize: str = "dino_wm"
+    dtype: str = "float32"  # "bfloat16": autocast (about 3x faster on CPU)
+    seed: int = 0  # for pretrained=false
+    allow_download: bool = False
+    arch: dict = field(default_factory=dict)  # Dinov2Config overrides for pretrained=false (e.g. tiny test models)
+
+
+# ViT-S/14 as released (dinov2_vits14): 12 layers, 6 heads of 64, MLP ratio 4, layer scale, 518 px pos-emb.
+VITS14_ARCH = dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, mlp_ratio=4, patch_size=14,
+                   image_size=518, layerscale_value=1.0, layer_norm_eps=1e-6)
+
+
+def _hf_attention_names(model) -> tuple[str, str, str, str]:
+    """The q/k/v/out projection names of the installed transformers' Dinov2 attention (they changed in v5)."""
+    keys = model.state_dict().keys()
+    if "encoder.layer.0.attention.q_proj.weight" in keys:
+        return "attention.q_proj", "attention.k_proj", "attention.v_proj", "attention.o_proj"
+    return ("attention.attention.query", "attention.attention.key", "attention.attention.value",
+            "attention.output.dense")
+
+
+_BLOCK = re.compile(r"^blocks\.(?:\d+\.)?(\d+)\.(.+)$")  # blocks.{i}. or chunked blocks.{c}.{i}.
+_SIMPLE = {
+    "cls_token": "embeddings.cls_token",
+    "mask_token": "embeddings.mask_token",
+    "pos_embed": "embeddings.position_embeddings",
+    "patch_embed.proj.weight": "embeddings.patch_embeddings.projection.weight",
+    "patch_embed.proj.bias": "embeddings.patch_embeddings.projection.bias",
+    "norm.weight": "layernorm.weight",
+    "norm.bias": "layernorm.bias",
+}
+_BLOCK_SIMPLE = {  # official block suffix -> HF layer suffix (attention handled apart)
+    "norm1.weight": "norm1.weight", "norm1.bias": "norm1.bias",
+    "norm2.weight": "norm2.weight", "norm2.bias": "norm2.bias",
+    "ls1.gamma": "layer_scale1.lambda1", "ls2.gamma": "layer_scale2.lambda1",
+    "mlp.fc1.weight": "mlp.fc1.weight", "mlp.fc1.bias": "mlp.fc1.bias",
+    "mlp.fc2.weight": "mlp.fc2.weight", "mlp.fc2.bias": "mlp.fc2.bias",
+}
+
+
+def official_to_hf_state_dict(sd: dict, model) -> dict:
+    """Map an official DINOv2 state dict (``blocks.i.attn.qkv`` ...) to the HF names of ``model``."""
+    q, k, v, o = _hf_attention_names(model)
+    out = {}
+    for name, t in sd.items():
+        if name in _SIMPLE:
+            out[_SIMPLE[name]] = t
+            continue
+        m = _BLOCK.match(name)
+        if m is None:
+            raise KeyError(f"unexpected key {name!r} in the official DINOv2 state dict (register tokens and "
+                           "SwiGLU models are not supported)")
+        i, rest = m.groups()
+        pre = f"encoder.layer.{i}."
+        if rest in _BLOCK_SIMPLE:
+            out[pre + _BLOCK_SIMPLE[rest]] = t
+        elif rest.startswith("attn.qkv."):
+            kind = rest.rsplit(".", 1)[1]  # weight | bias
+            for dst, part in zip((q, k, v), t.chunk(3, dim=0)):
+                out[f"{pre}{dst}.{kind}"] = part
+        elif rest.startswith("attn.proj."):
+            out[f"{pre}{o}.{rest.rsplit('.', 1)[1]}"] = t
+        else:
+            raise KeyError(f"unexpected key {name!r} in the official DINOv2 state dict")
+    return out
+
+
+def hf_to_official_state_dict(model) -> dict:
+    """Inverse of ``official_to_hf_state_dict``: an HF Dinov2Model's weights under the official names."""
+    q, k, v, o = _hf_attention_names(model)
+    sd = model.state_dict()
+    inv_simple = {b: a for a, b in _SIMPLE.items()}
+    inv_block = {b: a for a, b in _BLOCK_SIMPLE.items()}
+    out = {}
+    for name, t in sd.items():
+        if name in inv_simple:
+            out[inv_simple[name]] = t
+            continue
+        i, rest = re.match(r"^encoder\.layer\.(\d+)\.(.+)$", name).groups()
+        if rest in inv_block:
+            out[f"blocks.{i}.{inv_block[rest]}"] = t
+        elif rest.startswith(q + "."):
+            kind = rest.rsplit(".", 1)[1]
+            parts = [sd[f"encoder.layer.{i}.{p}.{kind}"] for p in (q, k, v)]
+            out[f"blocks.{i}.attn.qkv.{kind}"] = torch.cat(parts, dim=0)
+        elif rest.startswith(o + "."):
+            out[f"blocks.{i}.attn.proj.{rest.rsplit('.', 1)[1]}"] = t
+    return out
+
+
+def _arch_from_official(sd: dict) -> dict:
+    """Architecture of an official ViT state dict from its shapes (DINOv2 heads are always 64 wide)."""
+    hidden = sd["cls_token"].shape[-1]
+    patch = sd["patch_embed.proj.weight"].shape[-1]
+    layers = 1 + max(int(_BLOCK.match(k).group(1)) for k in sd if _BLOCK.match(k))
+    grid = int(round((sd["pos_embed"].shape[1] - 1) ** 0.5))
+    mlp = sd[next(k for k in sd if k.endswith("0.mlp.fc1.weight"))].shape[0]
+    return dict(hidden_size=hidden, num_hidden_layers=layers, num_attention_heads=max(1, hidden // 64),
+                mlp_ratio=mlp // hidden, patch_size=patch, image_size=grid * patch, layerscale_value=1.0,
+                layer_norm_eps=1e-6)
+
+
+def _looks_like_path(s: str) -> bool:
+    """Hub ids look like ``org/name``; anything else with a path shape is taken as a (missing) path."""
+    return s.endswith((".pth", ".pt", ".bin", ".safetensors")) or s.startswith((".", "/", "~")) or s.count("/") > 1
+
+
+def load_dinov2(cfg: DinoV2Config):
+    """The HF Dinov2Model for ``cfg`` and its name; fails fast with how to provide missing weights."""
+    from transformers import Dinov2Config as HFConfig
+    from transformers import Dinov2Model
+
+    if not cfg.pretrained:
+        hf_cfg = HFConfig(**{**VITS14_ARCH, **cfg.arch})
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            model = Dinov2Model(hf_cfg)
+        return model, "dinov2-random-init"
+    w = os.path.expanduser(cfg.weights)
+    if w.endswith((".pth", ".pt")):
+        if not os.path.isfile(w):
+            raise FileNotFoundError(f"encoder.weights={cfg.weights!r}: file not found. {HOW_TO_PROVIDE}")
+        sd = torch.load(w, map_location="cpu", weights_only=True)
+        sd = sd.get("model", sd) if isinstance(sd, dict) else sd
+        model = Dinov2Model(HFConfig(**_arch_from_official(sd)))
+        model.load_state_dict(official_to_hf_state_dict(sd, model), strict=True)
+        return model, f"dinov2-official-{os.path.basename(w).rsplit('.', 1)[0]}"
+    if os.path.isdir(w):
+        try:
+            model = Dinov2Model.from_pretrained(w, local_files_only=True)
+        except (OSError, ValueError) as e:
+            raise FileNotFoundError(f"encoder.weights={cfg.weights!r} is not a loadable HF folder ({e}). "
+                                    f"{HOW_TO_PROVIDE}") from e
+        return model, f"dinov2-local-{os.path.basename(w.rstrip('/'))}"
+    if _looks_like_path(cfg.weights):
+        raise FileNotFoundError(f"encoder.weights={cfg.weights!r}: no such file or folder. {HOW_TO_PROVIDE}")
+    offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false", "False")
+    try:
+        model = Dinov2Model.from_pretrained(cfg.weights, local_files_only=not cfg.allow_download or offline)
+    except (OSError, ValueError) as e:
+        raise FileNotFoundError(f"encoder.weights={cfg.weights!r}: not in the local HF cache and the hub is not "
+                                f"reachable here (offline). {HOW_TO_PROVIDE}") from e
+    return model, cfg.weights.replace("/", "-")
+
+
+class DinoV2Encoder(ObservationEncoder):
+    """Frozen DINOv2 returning its final-LayerNorm patch tokens (B, N, hidden) without CLS."""
+
+    def __init__(self, cfg: DinoV2Config):
+        model, name = load_dinov2(cfg)
+        hc = model.config
+        super().__init__(cfg.image_size, hc.patch_size, hc.hidden_size, cfg.normalize, cfg.dtype)
+        self.cfg, self.name = cfg, name
+        self.model = model
+        self.freeze()
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.model(pixel_values=x).last_hidden_state  # (B, 1 + N, D), no register tokens in ViT-S/14
+        return h[:, 1:]
+
+
+@register_encoder("dinov2")
+def _build_dinov2(d: dict) -> DinoV2Encoder:
+    try:
+        cfg = DinoV2Config(**d)
+    except TypeError as e:
+        names = [f.name for f in dataclasses.fields(DinoV2Config)]
+        raise ValueError(f"bad dinov2 encoder config {d}: {e}; fields are {names}") from None
+    return DinoV2Encoder(cfg)

@@ -1,0 +1,251 @@
+"""A ViT patch encoder pretrained self-supervised on task frames: the observation model without the hub.
+
+DDP-WM (like DINO-WM) plans in the patch tokens of a frozen observation model ``g_phi`` (paper Sec. 3.1).
+Where DINOv2's weights cannot be fetched, this encoder is trained on the task's own frames and actions
+(``python train.py stage=encoder``, :mod:`ddpwm.training.encoder_module`), then frozen and used exactly where
+DINOv2 is: ``encoder=pretrained ckpt=path/to/encoder.pt``.
+
+Interface (docs/ARCHITECTURE.md, "Encoder"): ``forward(images)`` takes (B, 3, H, W) uint8 or float in [0, 1] at
+any size, resizes to ``image_size``, normalises with mean = std = 0.5 (DINO-WM's transform) and returns the
+patch tokens (B, N, D) after the final LayerNorm. Attributes ``embed_dim``, ``patch_size``, ``image_size``,
+``num_patches``, ``name``, ``cache_key()``.
+
+Checkpoint: a plain dict ``{"format", "version", "config", "state_dict", "meta"}`` written atomically by
+:func:`save_encoder_checkpoint` and read with ``torch.load(weights_only=True)`` by
+:func:`load_encoder_checkpoint`, which refuses a checkpoint trained at another image size or patch size (the
+patch grid and the position embedding would not match the rest of the pipeline).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+CHECKPOINT_FORMAT = "ddpwm-ssl-encoder"
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class SSLEncoderConfig:
+    """Shape of the ViT. The default is a CPU-scale ViT (64 px, 8 px patches -> 8 x 8 = 64 tokens of dim 128);
+    DINOv2-S's shape is ``image_size=224, patch_size=14, embed_dim=384, depth=12, num_heads=6``."""
+
+    image_size: int = 64
+    patch_size: int = 8
+    embed_dim: int = 128
+    depth: int = 4
+    num_heads: int = 4
+    mlp_ratio: float = 4.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.image_size % self.patch_size != 0:
+            raise ValueError(
+                f"SSLEncoderConfig: image_size {self.image_size} must be a multiple of patch_size {self.patch_size}"
+            )
+        if self.embed_dim % self.num_heads != 0:
+            raise ValueError(
+                f"SSLEncoderConfig: embed_dim {self.embed_dim} must be a multiple of num_heads {self.num_heads}"
+            )
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "config") -> "SSLEncoderConfig":
+        """Build from a dict, naming the unknown keys of ``source`` if there are any."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown encoder config keys {unknown}; expected a subset of {sorted(known)}")
+        return cls(**d)
+
+
+def preprocess(images: torch.Tensor, image_size: int) -> torch.Tensor:
+    """(B, 3, H, W) uint8 or float in [0, 1] -> (B, 3, S, S) float normalised to [-1, 1] at ``image_size``."""
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"encoder input must be (B, 3, H, W) images, got shape {tuple(images.shape)}")
+    x = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
+    if x.shape[-2:] != (image_size, image_size):
+        # antialias: downscaling 224 -> 64 px without it aliases the thin walls of the mazes
+        x = F.interpolate(x, size=(image_size, image_size), mode="bilinear", antialias=True, align_corners=False)
+    return (x - 0.5) / 0.5
+
+
+def changed_patches(prev: torch.Tensor, nxt: torch.Tensor, image_size: int, patch_size: int, threshold: float):
+    """Patches whose pixels changed between two frames: (B, 3, H, W) x 2 -> (B, N) bool.
+
+    A patch changed when any pixel of it (at the encoder's input size, values in [0, 1]) moved by more than
+    ``threshold`` in any channel."""
+    a = preprocess(prev, image_size) * 0.5 + 0.5  # (B, 3, S, S) in [0, 1]
+    b = preprocess(nxt, image_size) * 0.5 + 0.5
+    diff = (a - b).abs().amax(1, keepdim=True)  # (B, 1, S, S)
+    return F.max_pool2d(diff, patch_size).flatten(1) > threshold  # (B, N)
+
+
+class SSLViT(nn.Module):
+    """Pre-LN ViT over non-overlapping patches, no class token: images -> patch tokens (B, N, D).
+
+    Trainable as built; :meth:`freeze` turns it into the frozen observation model (eval, no grad)."""
+
+    def __init__(self, cfg: SSLEncoderConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or SSLEncoderConfig()
+        self.image_size = cfg.image_size
+        self.patch_size = cfg.patch_size
+        self.embed_dim = cfg.embed_dim
+        self.grid = cfg.image_size // cfg.patch_size
+        self.num_patches = self.grid * self.grid
+        self.name = f"ssl-vit-{cfg.image_size}px-p{cfg.patch_size}-d{cfg.embed_dim}x{cfg.depth}"
+        self._content_hash: str | None = None
+
+        gen = torch.Generator().manual_seed(cfg.seed)
+        self.patch_embed = nn.Conv2d(3, cfg.embed_dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.pos_embed = nn.Parameter(torch.zeros(1, self.num_patches, cfg.embed_dim))
+        # torch's pre-LN encoder layer is the standard ViT block (MHSA + GELU MLP, residuals)
+        layer = nn.TransformerEncoderLayer(
+            cfg.embed_dim,
+            cfg.num_heads,
+            dim_feedforward=int(cfg.embed_dim * cfg.mlp_ratio),
+            dropout=0.0,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.blocks = nn.TransformerEncoder(layer, cfg.depth, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(cfg.embed_dim)
+        self._init_weights(gen)
+
+    def _init_weights(self, gen: torch.Generator) -> None:
+        for name, p in self.named_parameters():
+            if p.ndim >= 2:
+                nn.init.trunc_normal_(p, std=0.02, a=-0.04, b=0.04, generator=gen)
+            elif "norm" in name and name.endswith("weight"):
+                nn.init.ones_(p)
+            else:
+                nn.init.zeros_(p)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = preprocess(images, self.image_size)  # (B, 3, S, S)
+        x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B, N, D)
+        x = self.blocks(x + self.pos_embed)  # (B, N, D)
+        return self.norm(x)  # (B, N, D)
+
+    def freeze(self) -> "SSLViT":
+        """Frozen observation model: eval mode, no gradients."""
+        self.eval()
+        for p in self.parameters():
+            p.requires_grad_(False)
+        return self
+
+    def train(self, mode: bool = True) -> "SSLViT":
+        # a frozen encoder stays in eval mode when a parent module calls .train()
+        frozen = not any(p.requires_grad for p in self.parameters())
+        return super().train(mode and not frozen)
+
+    def cache_key(self) -> str:
+        """Changes whenever the features would: architecture, image size, dtype and the weights' content hash
+        (the checkpoint file's sha256 when loaded from one, else a hash of the current weights)."""
+        digest = self._content_hash or _state_dict_hash(self.state_dict())
+        dtype = str(next(self.parameters()).dtype).removeprefix("torch.")
+        return f"{self.name}-{dtype}-{digest[:16]}"
+
+
+def _state_dict_hash(state_dict: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(state_dict):
+        h.update(k.encode())
+        h.update(state_dict[k].detach().cpu().contiguous().float().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _file_hash(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def save_encoder_checkpoint(model: SSLViT, path: str | os.PathLike, meta: dict[str, Any] | None = None) -> Path:
+    """Write ``model``'s config and weights to ``path`` atomically (temp file + rename); returns the path.
+
+    ``meta`` (plain types only: str, int, float, bool, lists/dicts of them) records provenance, e.g. the
+    objective, dataset and training steps."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "config": asdict(model.cfg),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "meta": dict(meta or {}),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_encoder_checkpoint(
+    path: str | os.PathLike, image_size: int | None = None, patch_size: int | None = None
+) -> tuple[SSLViT, dict[str, Any]]:
+    """Load a frozen :class:`SSLViT` and its ``meta`` from ``path`` (``torch.load(weights_only=True)``).
+
+    ``image_size`` / ``patch_size``, when given, must equal the checkpoint's: a checkpoint trained at another
+    size is refused with a ``ValueError`` naming both values (its position embedding and patch grid are fixed)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"encoder checkpoint {path} not found: train one with `python train.py stage=encoder` and pass "
+            "encoder=pretrained ckpt=<run dir>/encoder.pt"
+        )
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(
+            f"{path} is not a ddpwm self-supervised encoder checkpoint (format {got!r}, expected "
+            f"{CHECKPOINT_FORMAT!r}); the encoder stage writes one as encoder.pt next to its Lightning checkpoints"
+        )
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: encoder checkpoint version {payload.get('version')}, expected {CHECKPOINT_VERSION}")
+    cfg = SSLEncoderConfig.from_dict(payload["config"], source=str(path))
+    for key, want in (("image_size", image_size), ("patch_size", patch_size)):
+        have = getattr(cfg, key)
+        if want is not None and int(want) != have:
+            raise ValueError(
+                f"encoder checkpoint {path} was trained with {key}={have} (image_size={cfg.image_size}, "
+                f"patch_size={cfg.patch_size}) but the config asks for {key}={want}; set encoder.{key}={have} "
+                "or pretrain an encoder at that size"
+            )
+    model = SSLViT(cfg)
+    model.load_state_dict(payload["state_dict"])
+    model._content_hash = _file_hash(path)
+    return model.freeze(), dict(payload.get("meta", {}))
+
+
+def build_pretrained_encoder(cfg: Any) -> SSLViT:
+    """Builder registered as encoder kind ``pretrained``: ``cfg`` has ``ckpt`` and optional ``image_size``,
+    ``patch_size`` (refused when they differ from the checkpoint's) and ``dtype`` (float32 only on CPU)."""
+    get = cfg.get if hasattr(cfg, "get") else lambda k, d=None: getattr(cfg, k, d)
+    ckpt = get("ckpt")
+    if not ckpt:
+        raise ValueError(
+            "encoder=pretrained needs a checkpoint: pass ckpt=<path to encoder.pt> "
+            "(written by `python train.py stage=encoder`)"
+        )
+    model, _ = load_encoder_checkpoint(ckpt, image_size=get("image_size"), patch_size=get("patch_size"))
+    dtype = get("dtype", "float32") or "float32"
+    if dtype != "float32":
+        model = model.to(getattr(torch, dtype))
+    return model

@@ -1,0 +1,153 @@
+"""The one WorldModel interface of DDP-WM, naive sparse and the DINO-WM dense baseline (used by the planner).
+
+A latent state is a dict ``z = {"visual": (B, T, N, Dv), "proprio": (B, T, Dp)}`` with the proprio already
+embedded (Dp = 10). A model step builds the 404-d tokens ``[visual | proprio | action]`` of the last
+``num_hist`` frames, each frame with the action that leads from it to the next one, and predicts the next frame.
+
+The frozen observation encoder may be attached (``attach_encoder``); it is not part of the state dict, since
+checkpoints store its config (and ``cache_key``) and rebuild it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+
+from ddpwm.models.embeddings import StepEmbedding, tile_tokens
+
+
+@dataclass
+class WorldModelConfig:
+    """Fields shared by every world model. Sub-classes add theirs; ``Cfg(**cfg.to_dict())`` round-trips."""
+
+    num_patches: int = 196
+    visual_dim: int = 384
+    proprio_dim: int = 4  # raw env proprio dims
+    action_dim: int = 10  # model-step action = frameskip * env action dim
+    proprio_emb_dim: int = 10
+    action_emb_dim: int = 10
+    num_hist: int = 3
+
+    @property
+    def token_dim(self) -> int:
+        return self.visual_dim + self.proprio_emb_dim + self.action_emb_dim
+
+    @property
+    def grid(self) -> int:
+        g = int(round(self.num_patches**0.5))
+        if g * g != self.num_patches:
+            raise ValueError(f"num_patches {self.num_patches} is not a square grid")
+        return g
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def nested(cls, value):
+    """Build a sub-config dataclass from a plain dict (checkpoint / Hydra) or keep it as it is."""
+    return cls(**value) if isinstance(value, dict) else value
+
+
+class WorldModel(nn.Module):
+    kind: str = "abstract"
+
+    def __init__(self, cfg: WorldModelConfig, encoder: nn.Module | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.num_hist, self.action_dim, self.proprio_dim = cfg.num_hist, cfg.action_dim, cfg.proprio_dim
+        self.visual_dim, self.token_dim = cfg.visual_dim, cfg.token_dim
+        self.proprio_encoder = StepEmbedding(cfg.proprio_dim, cfg.proprio_emb_dim)
+        self.action_encoder = StepEmbedding(cfg.action_dim, cfg.action_emb_dim)
+        self.encoder = None
+        if encoder is not None:
+            self.attach_encoder(encoder)
+        self.register_state_dict_post_hook(_drop_encoder_keys)
+        self.register_load_state_dict_post_hook(_ignore_missing_encoder_keys)
+
+    # ---- observation -> latent -------------------------------------------------------------------------
+    def attach_encoder(self, encoder: nn.Module) -> None:
+        """Attach the frozen observation encoder used by ``encode`` (kept out of the state dict)."""
+        if getattr(encoder, "embed_dim", self.visual_dim) != self.visual_dim:
+            raise ValueError(f"encoder embed_dim {encoder.embed_dim} != model visual_dim {self.visual_dim}")
+        if getattr(encoder, "num_patches", self.cfg.num_patches) != self.cfg.num_patches:
+            raise ValueError(f"encoder num_patches {encoder.num_patches} != model num_patches {self.cfg.num_patches}")
+        self.encoder = encoder
+
+    def encode(self, visual: torch.Tensor, proprio: torch.Tensor) -> dict:
+        """visual (B, T, 3, H, W) uint8|float in [0, 1], proprio (B, T, P) -> z dict."""
+        if self.encoder is None:
+            raise RuntimeError("no observation encoder attached: call attach_encoder(build_encoder(cfg)) first")
+        B, T = visual.shape[:2]
+        with torch.no_grad():
+            tokens = self.encoder(visual.flatten(0, 1))  # (B*T, N, Dv)
+        return self.encode_tokens(tokens.view(B, T, *tokens.shape[1:]), proprio)
+
+    def encode_tokens(self, tokens: torch.Tensor, proprio: torch.Tensor) -> dict:
+        """tokens (B, T, N, Dv) (e.g. from the feature cache), proprio (B, T, P) -> z dict."""
+        return {"visual": tokens, "proprio": self.proprio_encoder(proprio)}
+
+    def tokens(self, z: dict, action: torch.Tensor) -> torch.Tensor:
+        """z dict (B, T, ...), action (B, T, Da) -> tokens (B, T, N, Dv + Dp + Da_emb)."""
+        return tile_tokens(z["visual"], z["proprio"], self.action_encoder(action))
+
+    def embed(self, visual: torch.Tensor, proprio: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """visual tokens (B, T, N, Dv), raw proprio (B, T, P), raw action (B, T, Da) -> tokens (B, T, N, D)."""
+        return self.tokens(self.encode_tokens(visual, proprio), action)
+
+    def split(self, tokens: torch.Tensor) -> dict:
+        """tokens (B, ..., N, D) -> {"visual": (B, ..., N, Dv), "proprio": mean over patches (B, ..., Dp)}."""
+        dv, dp = self.visual_dim, self.cfg.proprio_emb_dim
+        return {"visual": tokens[..., :dv], "proprio": tokens[..., dv : dv + dp].mean(dim=-2)}
+
+    # ---- dynamics ------------------------------------------------------------------------------------------
+    def predict_next(self, tokens: torch.Tensor) -> dict:
+        """tokens (B, h, N, D) of the history window -> next frame {"visual": (B, N, Dv), "proprio": (B, Dp)}."""
+        raise NotImplementedError
+
+    def predict(self, z: dict, action: torch.Tensor) -> dict:
+        """z (B, h, ...) history, action (B, h, Da) one per history frame -> next frame dict (B, 1, ...)."""
+        if action.shape[1] != z["visual"].shape[1]:
+            raise ValueError(f"predict needs one action per history frame: z has {z['visual'].shape[1]} frames, "
+                             f"action has {action.shape[1]}")
+        h = min(self.num_hist, action.shape[1])
+        window = {k: v[:, -h:] for k, v in z.items()}
+        nxt = self.predict_next(self.tokens(window, action[:, -h:]))
+        return {k: v.unsqueeze(1) for k, v in nxt.items()}
+
+    def rollout(self, z0: dict, actions: torch.Tensor, hist_actions: torch.Tensor | None = None) -> dict:
+        """Open-loop rollout feeding predictions back, with a history window of num_hist frames.
+
+        z0 (B, h, ...) observed frames; actions (B, H, Da) the actions from the last observed frame on;
+        hist_actions (B, h - 1, Da) the actions between the observed frames (needed when h > 1).
+        Returns the H predicted frames {"visual": (B, H, N, Dv), "proprio": (B, H, Dp)}.
+        """
+        h = z0["visual"].shape[1]
+        if h > 1:
+            if hist_actions is None or hist_actions.shape[1] != h - 1:
+                raise ValueError(f"rollout from {h} frames needs hist_actions (B, {h - 1}, Da), got "
+                                 f"{None if hist_actions is None else tuple(hist_actions.shape)}")
+            acts = torch.cat([hist_actions, actions], dim=1)  # (B, h - 1 + H, Da)
+        else:
+            acts = actions
+        vis, pro = list(z0["visual"].unbind(1)), list(z0["proprio"].unbind(1))
+        for t in range(actions.shape[1]):
+            n = len(vis)
+            w = min(n, self.num_hist)
+            window = {"visual": torch.stack(vis[n - w :], 1), "proprio": torch.stack(pro[n - w :], 1)}
+            nxt = self.predict_next(self.tokens(window, acts[:, n - w : n]))
+            vis.append(nxt["visual"])
+            pro.append(nxt["proprio"])
+        return {"visual": torch.stack(vis[h:], 1), "proprio": torch.stack(pro[h:], 1)}
+
+
+def _drop_encoder_keys(module, state_dict, prefix, local_metadata):
+    for key in [k for k in state_dict if k.startswith(prefix + "encoder.")]:
+        del state_dict[key]
+
+
+def _ignore_missing_encoder_keys(module, incompatible_keys):
+    missing = incompatible_keys.missing_keys
+    missing[:] = [k for k in missing if not k.startswith("encoder.") and ".encoder." not in k]
