@@ -94,14 +94,16 @@ def test_loaders_with_workers_and_mcap_images(tmp_path, meta):
     dm = TrajectoryDataModule(d, num_hist=1, num_pred=1, frameskip=3, batch_size=5, num_workers=2,
                               image_cache=False, image_size=4, progress=False)
     dm.setup()
-    batches = list(dm.train_dataloader())
+    loader = dm.train_dataloader()
+    batches = list(loader)
     assert len(batches) == len(dm.train_set) // 5
     assert batches[0]["visual"].shape == (5, 2, 3, 4, 4)
     ids = sorted(int(v) for b in batches for v in (b["state"][:, 0, 0] * 1000 + b["state"][:, 0, 1]))
     assert len(set(ids)) == len(ids)  # no window twice in an epoch
-    again = list(dm.train_dataloader())  # the seeded sampler continues: a new epoch, another order
+    again = list(loader)  # the seeded sampler continues: a new epoch, another order
     order = [b["state"][:, 0, :2].tolist() for b in batches]
     assert [b["state"][:, 0, :2].tolist() for b in again] != order
+    assert [b["state"].tolist() for b in dm.train_dataloader()] == [b["state"].tolist() for b in batches]
     val = list(dm.val_dataloader())
     assert sum(len(b["state"]) for b in val) == len(dm.val_set)
 
