@@ -4,7 +4,7 @@ id: ddpwm/Rope-v0
 kwargs: {img_size: 224}
 action_dim: 4          # pusher start xy, end xy (table units)
 proprio_dim: 2
-state_dim: null        # particle count * 2, set by the env
+state_dim: 800         # 400 particles x 2 (particles_across 4); set by the env from its particle count
 frameskip: 1
 num_hist: 1
 episode_length: 5
