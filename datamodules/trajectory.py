@@ -19,7 +19,7 @@ import os
 import uuid
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import lightning as L
 import numpy as np
@@ -137,14 +137,17 @@ class TrajectoryDataModule(L.LightningDataModule):
         batch_size: windows per batch.
         val_fraction, split_seed: the seeded episode split.
         num_workers: DataLoader workers (windows are gathered a batch at a time in each worker).
-        encoder: an encoder following the contract (``image_size``, ``num_patches``, ``embed_dim``, ``cache_key()``)
-            or None. Sets the image size, and with ``use_cache`` the tokens of the feature cache.
+        encoder: an encoder following the contract (``image_size``, ``num_patches``, ``embed_dim``, ``cache_key()``),
+            an encoder config for ``ddpwm.models.encoders.build_encoder`` (built only when ``use_cache`` needs it),
+            or None. Sets the default image size, and with ``use_cache`` fills the feature cache.
         use_cache: serve ``tokens`` (B, T, N, D) float32 from the feature cache (needs ``encoder``).
         return_visual: also serve ``visual`` (default: True without the cache, False with it).
         image_size: size S of ``visual`` (default: ``encoder.image_size``, else the dataset's).
         image_cache: serve images from a uint8 frame memmap under the cache root (built once); False decodes
             them from the MCAP files per batch (slower, no disk beyond the dataset).
-        cache_batch_size, cache_autocast: feature-cache build settings (bf16 autocast is part of the cache key).
+        cache_batch_size: frames per encoder call while filling the feature cache.
+        cache_autocast: None lets the encoder pick its compute dtype (its ``dtype``, in its ``cache_key()``);
+            True wraps it in bf16 autocast, False runs it as is (both also part of the cache key).
         strict: passed to :class:`~ddpwm.data.TrajectoryDataset`.
         window_stride: env steps between consecutive window starts.
         seed: seed of the training sampler's shuffling.
@@ -160,13 +163,13 @@ class TrajectoryDataModule(L.LightningDataModule):
         val_fraction: float = 0.1,
         split_seed: int = 42,
         num_workers: int = 0,
-        encoder: torch.nn.Module | None = None,
+        encoder: torch.nn.Module | Mapping[str, Any] | None = None,
         use_cache: bool = False,
         return_visual: bool | None = None,
         image_size: int | None = None,
         image_cache: bool = True,
         cache_batch_size: int = 64,
-        cache_autocast: bool = True,
+        cache_autocast: bool | None = None,
         strict: bool = True,
         window_stride: int = 1,
         seed: int = 0,
@@ -204,8 +207,10 @@ class TrajectoryDataModule(L.LightningDataModule):
     def image_size(self) -> int:
         if self._image_size is not None:
             return int(self._image_size)
-        if self.encoder is not None:
+        if isinstance(self.encoder, torch.nn.Module):
             return int(self.encoder.image_size)
+        if self.encoder is not None:
+            return int(self.encoder["image_size"])
         return int(self.meta["image_size"])
 
     @property
@@ -249,6 +254,10 @@ class TrajectoryDataModule(L.LightningDataModule):
         elif self.return_visual:
             source = (ds, offsets, self.image_size)
         if self.use_cache:
+            if not isinstance(self.encoder, torch.nn.Module):
+                from ddpwm.models.encoders import build_encoder
+
+                self.encoder = build_encoder(self.encoder)
             mm = feature_cache(ds, self.encoder, self.image_size, batch_size=self.cache_batch_size,
                                autocast=self.cache_autocast, progress=self.progress)
             tokens = (mm.filename, mm.shape, mm.dtype.str)

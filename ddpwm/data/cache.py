@@ -160,14 +160,15 @@ def feature_cache(
     encoder: torch.nn.Module,
     image_size: int,
     batch_size: int = 64,
-    autocast: bool = True,
+    autocast: bool | None = None,
     progress: bool = True,
 ) -> np.memmap:
     """All frames of ``ds`` encoded by ``encoder`` (``forward((B,3,S,S) uint8) -> (B,N,D)``) as an (F, N, D)
-    float16 memmap. ``autocast``: compute under bf16 autocast on the encoder's device (part of the key)."""
+    float16 memmap. ``autocast``: None runs the encoder as it is configured (its own dtype, which its
+    ``cache_key()`` names), True adds bf16 autocast on its device, False runs it as is; part of the key."""
     frames = image_cache(ds, image_size, progress=progress)
     device = next((p.device for p in encoder.parameters()), torch.device("cpu"))
-    compute = "bfloat16-autocast" if autocast else "float32"
+    compute = {None: "encoder", True: "bfloat16-autocast", False: "as-is"}[autocast]
     key = {
         "dataset": dataset_fingerprint(ds),
         "encoder": str(encoder.cache_key()),
@@ -180,7 +181,7 @@ def feature_cache(
     def fill(out):
         was_training = encoder.training
         encoder.eval()
-        ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast else contextlib.nullcontext()
+        ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast is True else contextlib.nullcontext()
         with torch.inference_mode(), ctx:
             for start in tqdm(range(0, len(frames), batch_size), desc=f"encoding frames ({encoder.cache_key()})",
                               disable=not progress):
