@@ -185,7 +185,7 @@ def feature_cache(
         with torch.inference_mode(), ctx:
             for start in tqdm(range(0, len(frames), batch_size), desc=f"encoding frames ({encoder.cache_key()})",
                               disable=not progress):
-                x = torch.from_numpy(np.asarray(frames[start:start + batch_size])).to(device)  # (b, 3, S, S)
+                x = torch.from_numpy(np.array(frames[start:start + batch_size])).to(device)  # (b, 3, S, S)
                 z = encoder(x)  # (b, N, D)
                 if tuple(z.shape[1:]) != shape[1:]:
                     raise ValueError(f"encoder {encoder.cache_key()} returned tokens of shape {tuple(z.shape)}, "
