@@ -2,6 +2,7 @@
 models behind one ``WorldModel`` interface, change labels and the pixel decoder. Plain torch."""
 
 from ddpwm.models.ddpwm import DDPWM, DDPWMConfig
+from ddpwm.models.decoder import Decoder, DecoderConfig, images_to_target, to_uint8
 from ddpwm.models.dense import DenseConfig, DenseWM
 from ddpwm.models.history_fusion import FusionConfig, HistoryFusion
 from ddpwm.models.labels import subpatch_change_labels, subpatch_change_magnitude
@@ -16,4 +17,5 @@ __all__ = [
     "LocalizerConfig", "LowRankCorrection", "LRMConfig", "PrimaryConfig", "PrimaryPredictor", "WorldModel",
     "WorldModelConfig", "assemble", "gather_tokens", "mask_from_logits", "scatter_tokens", "select_sparse",
     "subpatch_change_labels", "subpatch_change_magnitude", "PAPER_TASKS", "build_world_model", "paper_config",
+    "Decoder", "DecoderConfig", "images_to_target", "to_uint8",
 ]

@@ -1,0 +1,132 @@
+"""WorldModel interface (DDP-WM, naive sparse, dense): configs, rollout, dense causality, state dict."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from ddpwm.models import DDPWM, DDPWMConfig, DenseConfig, DenseWM, build_world_model, paper_config
+from ddpwm.models.dense import frame_causal_mask
+from models_tiny import tiny_ddpwm, tiny_dense
+
+KINDS = ["ddpwm", "naive_sparse", "dense"]
+
+
+def tiny(kind):
+    return tiny_dense() if kind == "dense" else tiny_ddpwm(use_lrm=kind == "ddpwm")
+
+
+def latent(wm, B, T, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    c = wm.cfg
+    return wm.encode_tokens(torch.randn(B, T, c.num_patches, c.visual_dim, generator=g),
+                            torch.randn(B, T, c.proprio_dim, generator=g))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_config_round_trip_through_plain_dict(kind):
+    cfg = tiny(kind)
+    d = cfg.to_dict()
+    assert all(isinstance(v, (int, float, bool, str, dict)) for v in d.values())
+    again = type(cfg)(**d)
+    assert again == cfg
+    wm = build_world_model(kind, d)
+    assert wm.kind == kind and wm.cfg == cfg
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_rollout_shapes_for_every_history_length(kind):
+    torch.manual_seed(0)
+    wm = build_world_model(kind, tiny(kind)).eval()
+    c, B, H = wm.cfg, 2, 5
+    actions = torch.randn(B, H, c.action_dim)
+    with torch.no_grad():
+        for h in range(1, c.num_hist + 1):
+            z0 = latent(wm, B, h)
+            hist = torch.randn(B, h - 1, c.action_dim) if h > 1 else None
+            out = wm.rollout(z0, actions, hist)
+            assert out["visual"].shape == (B, H, c.num_patches, c.visual_dim)
+            assert out["proprio"].shape == (B, H, c.proprio_emb_dim)
+            assert torch.isfinite(out["visual"]).all()
+            # the first rollout step is predict() on the observed frames
+            acts = actions[:, :1] if h == 1 else torch.cat([hist, actions[:, :1]], 1)
+            first = wm.predict(z0, acts)
+            torch.testing.assert_close(first["visual"][:, 0], out["visual"][:, 0])
+            torch.testing.assert_close(first["proprio"][:, 0], out["proprio"][:, 0])
+        with pytest.raises(ValueError, match="hist_actions"):
+            wm.rollout(latent(wm, B, 2), actions)
+
+
+def test_rollout_keeps_a_window_of_num_hist():
+    """Step t of a rollout sees only the last num_hist frames: changing an older frame changes nothing."""
+    wm = build_world_model("dense", tiny("dense")).eval()
+    c = wm.cfg
+    z = latent(wm, 1, 4)
+    acts = torch.randn(1, 4, c.action_dim)
+    with torch.no_grad():
+        a = wm.predict(z, acts)
+        z2 = {k: v.clone() for k, v in z.items()}
+        z2["visual"][:, 0] += 5.0
+        b = wm.predict(z2, acts)
+    assert torch.equal(a["visual"], b["visual"])
+
+
+def test_dense_mask_keeps_later_frames_from_earlier_predictions():
+    wm = DenseWM(tiny_dense()).eval()
+    c = wm.cfg
+    g = torch.Generator().manual_seed(0)
+    tokens = torch.randn(2, 3, c.num_patches, c.token_dim, generator=g)
+    with torch.no_grad():
+        out = wm(tokens)
+        later = tokens.clone()
+        later[:, 2] = torch.randn(later[:, 2].shape, generator=g)
+        out_later = wm(later)
+        earlier = tokens.clone()
+        earlier[:, 0] = torch.randn(earlier[:, 0].shape, generator=g)
+        out_earlier = wm(earlier)
+    assert torch.equal(out[:, :2], out_later[:, :2])  # frames 0, 1 never see frame 2
+    assert not torch.allclose(out[:, 2], out_later[:, 2])
+    assert not torch.allclose(out[:, 1], out_earlier[:, 1]) and not torch.allclose(out[:, 2], out_earlier[:, 2])
+    m = frame_causal_mask(3, 2)
+    assert m.tolist()[2] == [True] * 4 + [False] * 2  # token 2 is in frame 1
+
+
+def test_dense_teacher_forcing_matches_step_by_step():
+    """One teacher-forced pass gives every frame's prediction: output t equals predicting from frames 0..t."""
+    wm = DenseWM(tiny_dense()).eval()
+    c = wm.cfg
+    tokens = torch.randn(2, 3, c.num_patches, c.token_dim, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        out = wm(tokens)
+        for t in range(3):
+            torch.testing.assert_close(wm(tokens[:, : t + 1])[:, -1], out[:, t], atol=1e-5, rtol=1e-5)
+
+
+def test_encoder_is_kept_out_of_the_state_dict():
+    from ddpwm.models.encoders import build_encoder
+
+    enc = build_encoder(dict(pretrained=False, image_size=56, arch=dict(hidden_size=32, num_hidden_layers=1,
+                                                                       num_attention_heads=2, mlp_ratio=2)))
+    wm = DDPWM(tiny_ddpwm(), encoder=enc)
+    sd = wm.state_dict()
+    assert not any(k.startswith("encoder.") for k in sd) and "proprio_encoder.proj.weight" in sd
+    fresh = DDPWM(tiny_ddpwm(), encoder=enc)
+    assert not fresh.load_state_dict(sd, strict=True).missing_keys
+    imgs = torch.randint(0, 256, (2, 3, 3, 64, 64), dtype=torch.uint8)
+    z = wm.encode(imgs, torch.randn(2, 3, 3))
+    assert z["visual"].shape == (2, 3, 16, 32) and z["proprio"].shape == (2, 3, 5)
+    with pytest.raises(RuntimeError, match="attach_encoder"):
+        DDPWM(tiny_ddpwm()).encode(imgs, torch.randn(2, 3, 3))
+
+
+def test_paper_configs():
+    push = paper_config("ddpwm", "pusht")
+    assert (push.num_hist, push.num_patches, push.token_dim) == (3, 196, 404)
+    assert (push.localizer.proj_dim, push.localizer.depth, push.primary.depth, push.primary.k_min) == (192, 6, 6, 32)
+    wall = paper_config("dense", "wall")
+    assert isinstance(wall, DenseConfig) and wall.num_hist == 1
+    assert (wall.depth, wall.heads, wall.head_dim, wall.mlp_dim, wall.dropout) == (6, 16, 64, 2048, 0.1)
+    assert paper_config("naive_sparse", "pusht").use_lrm is False
+    assert dataclasses.asdict(DDPWMConfig(**push.to_dict())) == dataclasses.asdict(push)
+    with pytest.raises(ValueError, match="task"):
+        paper_config("ddpwm", "nope")
