@@ -1,0 +1,37 @@
+# @package _global_
+# Shrinks any run to seconds (what the tests use): Wall task, a tiny random-init DINOv2 at 56 px (4 x 4 patches),
+# a tiny model (conf/debug_model/smoke_<model>.yaml), a self-made dataset of a few short episodes, a few steps.
+#   python train.py stage=all debug=smoke
+defaults:
+  - override /env: wall
+  - override /logger: csv
+experiment_name: smoke
+encoder:
+  pretrained: false
+  image_size: 56
+  arch: {hidden_size: 32, num_hidden_layers: 1, num_attention_heads: 2, intermediate_size: 64}
+data:
+  num_hist: 2           # two frames of history, so the smoke run exercises HistoryFusion
+  data_dir: null        # made by ddpwm.training.smoke_data from smoke_data below
+  batch_size: 8
+  num_workers: 0
+  progress: false
+  val_fraction: 0.25
+smoke_data:
+  env: wall
+  env_kwargs: {img_size: 56}
+  episodes: 8
+  episode_length: 30
+  seed: 0
+  root: ${paths.output_root}/smoke_data
+trainer:
+  max_epochs: 2
+  limit_train_batches: 4
+  limit_val_batches: 2
+  log_every_n_steps: 1
+  accelerator: cpu
+  devices: 1
+  enable_model_summary: false
+callbacks:
+  progress_bar:
+    refresh_rate: 0

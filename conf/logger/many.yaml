@@ -1,0 +1,5 @@
+# CSV + TensorBoard + MLflow at once.
+defaults:
+  - csv
+  - tensorboard
+  - mlflow

@@ -1,0 +1,14 @@
+# @package _global_
+# Stage 1 of DDP-WM: HistoryFusion + DynamicLocalizer (+ the action/proprio embeddings), trained jointly with
+# BCE-with-logits (pos_weight 10) on the (B, N, 4) sub-patch change labels, over every history length 1..num_hist.
+stage:
+  name: localizer
+  monitor: val/loss
+module:
+  _target_: ddpwm.training.LocalizerModule
+  history: all            # all: h = 1..num_hist per window (reference); last: h = num_hist only
+  labels: {mode: pixel, threshold: null}   # pixel (0.1) from the frames, or feature (45) from the tokens
+  pos_weight: 10.0
+data:
+  num_pred: 1
+  return_visual: true     # pixel labels need the frames, also with the feature cache

@@ -1,0 +1,237 @@
+"""Self-describing stage checkpoints and the chaining of the three DDP-WM training stages.
+
+A stage checkpoint is a Lightning checkpoint whose ``hyper_parameters`` hold everything needed to rebuild the
+model without the config that trained it, as plain dicts/lists/scalars (so ``torch.load(weights_only=True)``
+reads it)::
+
+    stage       "localizer" | "primary" | "lrm" | "dense" | "decoder"
+    model       the model config (``conf/model/*.yaml``, resolved)
+    encoder     the observation-model config + ``cache_key`` and ``name`` of the encoder it was trained on
+    data        env_id, frameskip, num_hist, image_size, action_dim (model step), proprio_dim
+    stats       action/proprio normalisation of the training split (``TrajectoryDataModule.stats``)
+
+The frozen encoder's weights are not stored: ``encoder`` rebuilds it and its ``cache_key`` proves it is the same.
+
+Stage N+1 loads stage N from ``init_from=PATH`` or, by default, from the best checkpoint of stage N in the same
+experiment folder (``<experiment_dir>/<stage>/checkpoints``). A checkpoint of the wrong stage, or one trained
+with other settings, is refused with a message naming the setting.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+log = logging.getLogger(__name__)
+
+#: the stage each stage is built on
+PREVIOUS_STAGE = {"localizer": None, "primary": "localizer", "lrm": "primary", "dense": None, "decoder": None}
+STAGES = tuple(PREVIOUS_STAGE)
+#: stages whose checkpoint is a world model a planner can use, and the WorldModel kind it gives
+PLANNABLE = {"lrm": "ddpwm", "primary": "naive_sparse", "dense": "dense"}
+#: data settings that must agree between chained stages (and between a checkpoint and the data it plans on)
+DATA_SETTINGS = ("env_id", "frameskip", "num_hist", "image_size", "action_dim", "proprio_dim")
+#: name of a stage's checkpoint folder inside its run folder
+CHECKPOINT_DIR = "checkpoints"
+#: prefix of the frozen observation model's weights in a module's state dict; never stored
+ENCODER_PREFIX = "encoder_module."
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, not a ddpwm stage checkpoint, of the wrong stage, or incompatible."""
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load a checkpoint file on CPU with ``weights_only=True``; raises ``CheckpointError`` if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises several types for a bad file; all mean "not a checkpoint"
+        raise CheckpointError(f"{path} is not a readable torch checkpoint (weights_only=True): {e}") from e
+    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    if not isinstance(hp, dict) or hp.get("stage") not in STAGES:
+        raise CheckpointError(
+            f"{path} is not a ddpwm stage checkpoint: expected hyper_parameters.stage in {list(STAGES)}"
+        )
+    for key in ("model", "encoder", "data"):
+        if not isinstance(hp.get(key), dict):
+            raise CheckpointError(f"{path}: hyper_parameters.{key} is missing (not a self-describing checkpoint)")
+    return ckpt
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def differing_settings(found: Mapping[str, Any], expected: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """``"<prefix>key: checkpoint X, this run Y"`` for every (nested) key whose values differ."""
+    a, b = _flatten(found), _flatten(expected)
+    return [
+        f"{prefix}{k}: checkpoint {a.get(k, '<missing>')!r}, this run {b.get(k, '<missing>')!r}"
+        for k in sorted(set(a) | set(b))
+        if a.get(k) != b.get(k)
+    ]
+
+
+def check_compatible(
+    path: str | Path,
+    meta: Mapping[str, Any],
+    *,
+    stage: str | None = None,
+    data: Mapping[str, Any] | None = None,
+    encoder_key: str | None = None,
+    model: Mapping[str, Any] | None = None,
+) -> None:
+    """Refuse ``meta`` (a checkpoint's hyper_parameters) unless it matches what this run expects.
+
+    ``stage``: the required stage; ``data``: the data settings (only ``DATA_SETTINGS`` are compared);
+    ``encoder_key``: the encoder's ``cache_key``; ``model``: the model sub-configs that must be identical.
+    """
+    if stage is not None and meta["stage"] != stage:
+        raise CheckpointError(
+            f"{path} is a checkpoint of stage {meta['stage']!r}, but stage {stage!r} is needed here"
+        )
+    problems = []
+    if encoder_key is not None and meta["encoder"].get("cache_key") != encoder_key:
+        problems.append(
+            f"encoder: checkpoint {meta['encoder'].get('name')!r} (cache_key {meta['encoder'].get('cache_key')!r}),"
+            f" this run cache_key {encoder_key!r}"
+        )
+    if data is not None:
+        found = {k: meta["data"].get(k) for k in DATA_SETTINGS}
+        problems += differing_settings(found, {k: data.get(k) for k in DATA_SETTINGS})
+    if model is not None:
+        found = {k: meta["model"].get(k) for k in model}
+        problems += differing_settings(found, model, prefix="model.")
+    if problems:
+        raise CheckpointError(f"checkpoint {path} is incompatible with this run: " + "; ".join(problems))
+
+
+def stage_checkpoint_dir(experiment_dir: str | Path, stage: str) -> Path:
+    """``<experiment_dir>/<stage>/checkpoints``: where a stage's run writes its checkpoints."""
+    return Path(experiment_dir) / stage / CHECKPOINT_DIR
+
+
+def best_checkpoint(checkpoint_dir: str | Path) -> Path:
+    """The best checkpoint recorded by ``ModelCheckpoint`` in ``checkpoint_dir`` (via ``last.ckpt``).
+
+    Falls back to ``last.ckpt`` when no monitored best exists (e.g. ``save_top_k=0``).
+    """
+    checkpoint_dir = Path(checkpoint_dir)
+    last = checkpoint_dir / "last.ckpt"
+    if not last.is_file():
+        found = sorted(checkpoint_dir.glob("*.ckpt")) if checkpoint_dir.is_dir() else []
+        raise CheckpointError(
+            f"no last.ckpt in {checkpoint_dir}"
+            + (f" (found {[p.name for p in found]})" if found else " (the stage has not been trained here)")
+        )
+    ckpt = read_checkpoint(last)
+    for key, state in ckpt.get("callbacks", {}).items():
+        if str(key).startswith("ModelCheckpoint") and isinstance(state, dict) and state.get("best_model_path"):
+            # the path is stored absolute; look it up by name in this folder so a moved experiment still works
+            best = checkpoint_dir / Path(state["best_model_path"]).name
+            if best.is_file():
+                return best
+    return last
+
+
+def previous_stage_checkpoint(stage: str, init_from: str | Path | None, experiment_dir: str | Path) -> Path:
+    """The checkpoint stage ``stage`` starts from: ``init_from`` or the best of the previous stage."""
+    prev = PREVIOUS_STAGE[stage]
+    if prev is None:
+        raise CheckpointError(f"stage {stage!r} does not start from another stage")
+    if init_from:
+        return Path(init_from)
+    try:
+        return best_checkpoint(stage_checkpoint_dir(experiment_dir, prev))
+    except CheckpointError as e:
+        raise CheckpointError(
+            f"stage {stage!r} needs a trained {prev!r} stage: {e}. Train it first (train.py stage={prev} with the"
+            f" same experiment) or give init_from=PATH"
+        ) from e
+
+
+
+def _model_state(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The ``model.`` sub-state of a stage checkpoint, with the prefix removed."""
+    return {k[len("model.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+
+
+def _build_encoder(meta: Mapping[str, Any], path: Path):
+    from ddpwm.models.encoders import build_encoder
+
+    enc_cfg = {k: v for k, v in meta["encoder"].items() if k not in ("cache_key", "name")}
+    encoder = build_encoder(enc_cfg)
+    if encoder.cache_key() != meta["encoder"].get("cache_key"):
+        raise CheckpointError(
+            f"{path}: the encoder rebuilt from the checkpoint's config ({encoder.cache_key()}) is not the one it was"
+            f" trained on ({meta['encoder'].get('cache_key')}); the weights at encoder.weights="
+            f"{enc_cfg.get('weights')!r} differ"
+        )
+    return encoder
+
+
+def load_world_model(path: str | Path, attach_encoder: bool = True, map_location: str | torch.device = "cpu"):
+    """Rebuild a plannable world model from a stage checkpoint alone -> ``(WorldModel, meta)``.
+
+    Stage ``lrm`` gives DDP-WM, ``primary`` the naive sparse model (DDP-WM without LRM, background copied) and
+    ``dense`` the DINO-WM baseline. ``meta`` is the checkpoint's hyperparameters plus ``kind`` and ``path``.
+    With ``attach_encoder`` the frozen encoder is rebuilt from ``meta["encoder"]`` (and checked against its
+    ``cache_key``) so ``model.encode`` works; without it use ``encode_tokens`` on cached features.
+    The model is returned in eval mode with gradients off.
+    """
+    from ddpwm.models.presets import build_world_model
+
+    path = Path(path)
+    ckpt = read_checkpoint(path)
+    meta = dict(ckpt["hyper_parameters"])
+    stage = meta["stage"]
+    if stage not in PLANNABLE:
+        raise CheckpointError(
+            f"{path} is a {stage!r} checkpoint, which cannot plan: use the checkpoint of stage 'lrm' (DDP-WM),"
+            f" 'primary' (naive sparse) or 'dense' (DINO-WM)"
+        )
+    kind = PLANNABLE[stage]
+    cfg = {k: v for k, v in meta["model"].items() if k != "kind"}
+    if kind in ("ddpwm", "naive_sparse"):
+        cfg["use_lrm"] = kind == "ddpwm"
+    model = build_world_model(kind, cfg)
+    state = _model_state(ckpt)
+    if kind == "naive_sparse":  # the untrained LRM of the earlier stages is not part of this model
+        state = {k: v for k, v in state.items() if not k.startswith("lrm.")}
+    result = model.load_state_dict(state, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise CheckpointError(
+            f"{path}: weights do not fit the {kind} model of its config (missing {result.missing_keys[:5]},"
+            f" unexpected {result.unexpected_keys[:5]})"
+        )
+    if attach_encoder:
+        model.attach_encoder(_build_encoder(meta, path))
+    model.to(map_location).eval().requires_grad_(False)
+    meta.update(kind=kind, path=str(path))
+    return model, meta
+
+
+def load_decoder(path: str | Path, map_location: str | torch.device = "cpu"):
+    """The pixel decoder of a ``decoder`` stage checkpoint -> ``(Decoder, meta)`` (eval mode)."""
+    from ddpwm.models.decoder import Decoder, DecoderConfig
+
+    path = Path(path)
+    ckpt = read_checkpoint(path)
+    meta = dict(ckpt["hyper_parameters"])
+    check_compatible(path, meta, stage="decoder")
+    decoder = Decoder(DecoderConfig(**{k: v for k, v in meta["model"].items() if k != "kind"}))
+    decoder.load_state_dict(_model_state(ckpt))
+    return decoder.to(map_location).eval().requires_grad_(False), meta

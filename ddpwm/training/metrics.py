@@ -1,0 +1,31 @@
+"""Metrics of the DDP-WM stages (torchmetrics): the changed-patch mask against the ground-truth labels."""
+
+from __future__ import annotations
+
+import torch
+from torchmetrics import MetricCollection
+from torchmetrics.classification import BinaryF1Score, BinaryJaccardIndex, BinaryPrecision, BinaryRecall
+
+
+def mask_metrics(prefix: str) -> MetricCollection:
+    """IoU / precision / recall / F1 of predicted vs labelled changed patches, accumulated over an epoch."""
+    return MetricCollection(
+        {
+            "mask_iou": BinaryJaccardIndex(),
+            "mask_precision": BinaryPrecision(),
+            "mask_recall": BinaryRecall(),
+            "mask_f1": BinaryF1Score(),
+        },
+        prefix=prefix,
+    )
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
+    """Mean over the selected tokens and their channels: pred/target (B, L, C), where (B, L) bool.
+
+    Zero (still attached to the graph) when nothing is selected, so a batch without foreground trains nothing
+    rather than producing NaN.
+    """
+    w = where.unsqueeze(-1).to(pred.dtype)  # (B, L, 1)
+    sq = (pred - target).pow(2) * w
+    return sq.sum() / (w.sum() * pred.shape[-1]).clamp_min(1.0)

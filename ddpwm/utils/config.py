@@ -1,0 +1,40 @@
+"""OmegaConf helpers shared by the entry points: resolvers, plain-container conversion, config dumps."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+
+def register_resolvers() -> None:
+    """``${abspath:outputs}`` -> absolute path against the current directory (idempotent)."""
+    if not OmegaConf.has_resolver("abspath"):
+        OmegaConf.register_new_resolver("abspath", lambda p: str(Path(p).expanduser().resolve()))
+
+
+register_resolvers()
+
+
+def to_plain(cfg: Any) -> Any:
+    """A resolved OmegaConf node as plain dicts/lists/scalars (what ``torch.load(weights_only=True)`` reads)."""
+    if isinstance(cfg, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    if isinstance(cfg, dict):
+        return {str(k): to_plain(v) for k, v in cfg.items()}
+    if isinstance(cfg, (list, tuple)):
+        return [to_plain(v) for v in cfg]
+    return cfg
+
+
+def save_config(cfg: DictConfig, path: str | Path) -> None:
+    """Write the resolved config as YAML, atomically (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(OmegaConf.to_yaml(cfg, resolve=True))
+    os.replace(tmp, path)
