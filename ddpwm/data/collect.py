@@ -23,8 +23,7 @@ from typing import Any
 import numpy as np
 
 from ddpwm.data import format as fmt
-from ddpwm.data.reader import _read_shard_index
-from ddpwm.data.writer import ShardWriter, dataset_record
+from ddpwm.data.writer import ShardWriter, check_existing_shard, dataset_record
 
 log = logging.getLogger(__name__)
 
@@ -152,7 +151,7 @@ def collect(
     for k, indices in enumerate(plan):
         path = shard_path(out, k)
         if path.exists():
-            _check_existing(path, meta, indices)
+            check_existing_shard(path, meta, indices)
         else:
             todo.append((k, indices))
     done = sum(len(ix) for k, ix in enumerate(plan) if (k, ix) not in todo)
@@ -191,21 +190,6 @@ def _drain(ticks, bar) -> None:
             bar.update(ticks.get_nowait())
         except queue.Empty:
             return
-
-
-def _check_existing(path: Path, meta: dict[str, Any], indices: list[int]) -> None:
-    """A shard already in the output folder must be complete and come from the same settings."""
-    try:
-        found, eps = _read_shard_index(path)
-    except fmt.DatasetFormatError as e:
-        raise ValueError(f"{path}: an existing shard is unreadable ({e}); move it away to recollect it") from None
-    diff = sorted(k for k in set(meta) | set(found) if meta.get(k) != found.get(k))
-    if diff:
-        raise ValueError(f"{path}: made with other settings (fields {diff}: {[found.get(k) for k in diff]} vs "
-                         f"{[meta.get(k) for k in diff]}); use another output_dir")
-    if [e.index for e in eps] != indices:
-        raise ValueError(f"{path}: holds episodes {[e.index for e in eps]}, this run plans {indices} "
-                         "(episodes/shard_size changed?); use the same settings or another output_dir")
 
 
 def main() -> None:

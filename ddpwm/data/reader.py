@@ -35,7 +35,7 @@ class EpisodeRef:
     seed: int | None
 
 
-def _read_shard_index(path: Path) -> tuple[dict[str, Any], list[EpisodeRef]]:
+def read_shard_index(path: Path) -> tuple[dict[str, Any], list[EpisodeRef]]:
     """Dataset record and episode records of one shard, checked against its summary (no message is read)."""
     try:
         with open(path, "rb") as f:
@@ -104,7 +104,7 @@ class TrajectoryDataset:
         refs: list[EpisodeRef] = []
         for shard in shards:
             try:
-                meta, eps = _read_shard_index(shard)
+                meta, eps = read_shard_index(shard)
                 if self.meta is None:
                     self.meta = meta
                 elif meta != self.meta:

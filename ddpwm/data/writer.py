@@ -152,3 +152,21 @@ def write_shard(path: str | os.PathLike, meta: dict[str, Any], episodes) -> Path
         for ep in episodes:
             w.add_episode(ep)
     return Path(path)
+
+
+def check_existing_shard(path: Path, meta: dict[str, Any], indices: list[int]) -> None:
+    """Resuming a run: a shard already in the output folder must be complete and come from the same settings
+    (dataset record and planned episode indices); raises ``ValueError`` naming what differs."""
+    from ddpwm.data.reader import read_shard_index
+
+    try:
+        found, eps = read_shard_index(path)
+    except fmt.DatasetFormatError as e:
+        raise ValueError(f"{path}: an existing shard is unreadable ({e}); move it away to recollect it") from None
+    diff = sorted(k for k in set(meta) | set(found) if meta.get(k) != found.get(k))
+    if diff:
+        raise ValueError(f"{path}: made with other settings (fields {diff}: {[found.get(k) for k in diff]} vs "
+                         f"{[meta.get(k) for k in diff]}); use another output folder")
+    if [e.index for e in eps] != list(indices):
+        raise ValueError(f"{path}: holds episodes {[e.index for e in eps]}, this run plans {list(indices)} "
+                         "(episodes/shard_size changed?); use the same settings or another output folder")
