@@ -1,0 +1,109 @@
+"""What the benchmarks share: paper-scale models, synthetic inputs, and a fixed number of changed patches.
+
+The cost of a DDP-WM step depends on k = max(k_min, max changed count over the batch) (Appendix E), i.e. on
+what the localizer flags. ``changed_patches`` pins that count: a forward hook replaces the localizer's logits
+(after the localizer ran, so its cost is still paid) by logits that flag exactly ``n`` random patches of every
+sample. Everything downstream -- the mask rule, the adaptive sparse size, the primary predictor, the LRM --
+runs unchanged.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import platform
+import subprocess
+from typing import Iterator
+
+import torch
+
+from ddpwm.models import DDPWM, WorldModel, build_world_model, paper_config
+
+#: the model kinds compared by the benchmarks (naive sparse costs DDP-WM minus the LRM)
+BENCH_KINDS = ("ddpwm", "dense")
+
+
+def paper_models(task: str, kinds=BENCH_KINDS, seed: int = 0) -> dict[str, WorldModel]:
+    """Paper-scale, randomly initialised models of ``task`` in eval mode, gradients off."""
+    torch.manual_seed(seed)
+    return {kind: build_world_model(kind, paper_config(kind, task)).eval().requires_grad_(False) for kind in kinds}
+
+
+def step_inputs(wm: WorldModel, batch: int, generator: torch.Generator, dtype=torch.float32):
+    """Random inputs of one prediction step from a full history window: z (B, h, ...) and actions (B, h, Da)."""
+    cfg = wm.cfg
+    h = cfg.num_hist
+    visual = torch.randn(batch, h, cfg.num_patches, cfg.visual_dim, generator=generator, dtype=dtype)
+    proprio = torch.randn(batch, h, cfg.proprio_dim, generator=generator, dtype=dtype)
+    action = torch.randn(batch, h, cfg.action_dim, generator=generator, dtype=dtype)
+    with torch.no_grad():
+        z = wm.encode_tokens(visual, proprio)
+    return z, action
+
+
+@contextlib.contextmanager
+def changed_patches(wm: WorldModel, n: int | None, seed: int = 0) -> Iterator[None]:
+    """Within the block, DDP-WM's localizer flags exactly ``n`` random patches per sample (``None``: untouched).
+
+    A dense model is left alone (it has no localizer).
+    """
+    if n is None or not isinstance(wm, DDPWM):
+        yield
+        return
+    N = wm.cfg.num_patches
+    if not 0 <= n <= N:
+        raise ValueError(f"changed patch count must be in [0, {N}], got {n}")
+    gen = torch.Generator().manual_seed(seed)
+
+    def hook(module, args, logits):  # logits (B, N, 4)
+        B = logits.shape[0]
+        order = torch.rand(B, N, generator=gen).argsort(dim=1)[:, :n]  # (B, n) patches to flag
+        flagged = torch.zeros(B, N, dtype=torch.bool).scatter_(1, order, True).to(logits.device)
+        out = torch.full_like(logits, -20.0)
+        out[..., 0] = torch.where(flagged, torch.full_like(out[..., 0], 20.0), out[..., 0])
+        return out
+
+    handle = wm.localizer.register_forward_hook(hook)
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+def machine() -> dict[str, str | int]:
+    """The CPU model name (``lscpu``), core count and library versions, for the benchmark record."""
+    name = platform.processor() or "unknown"
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                name = line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    import os
+
+    return {
+        "cpu": name,
+        "cores": os.cpu_count() or 0,
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none",
+    }
+
+
+def atomic_write_text(path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (temp file in the same folder, then rename)."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
