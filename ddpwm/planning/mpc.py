@@ -6,8 +6,9 @@ batched rollout), a fixed step budget per episode, a few recorded episodes as vi
 metrics dict.
 
 One decision for a batch of active episodes:
-  1. encode the current observation (DINO-WM plans from the current frame: a history of 1) and, once per
-     episode, the goal;
+  1. encode the current observation and, once per episode, the goal. DINO-WM plans from the current frame
+     alone (``history=1``); ``history=h`` feeds the last h observed frames (model-step spacing) and the
+     actions executed between them;
   2. optionally build the sparse MPC cost mask from the current and goal images (Eq. 4);
   3. optimise the action sequence with the planner, every candidate scored by ``goal_cost`` on the last
      frame of ``WorldModel.rollout``;
@@ -124,6 +125,10 @@ class Normalizer:
     def proprio(self, p: np.ndarray) -> np.ndarray:
         return ((np.asarray(p, dtype=np.float64) - self.proprio_mean) / self.proprio_std).astype(np.float32)
 
+    def model_action(self, env_actions: np.ndarray) -> np.ndarray:
+        """Env actions (frameskip, A) -> one normalised model-step action (frameskip * A,)."""
+        return ((np.asarray(env_actions, dtype=np.float64) - self.action_mean) / self.action_std).reshape(-1).astype(np.float32)
+
     def env_actions(self, a: torch.Tensor | np.ndarray, frameskip: int) -> np.ndarray:
         """Normalised model-step actions (..., frameskip * A) -> env actions (..., frameskip, A), de-normalised."""
         a = np.asarray(a.detach().cpu() if isinstance(a, torch.Tensor) else a, dtype=np.float64)
@@ -145,6 +150,7 @@ class EpisodeRecord:
     env_steps: int
     decisions: int
     final: dict[str, float]  # eval_state of the final state (distances, chamfer, ...)
+    actions: list[list[float]] = field(default_factory=list)  # the env actions executed (clipped)
     video: str | None = None
 
 
@@ -155,6 +161,9 @@ class _Slot:
     obs: dict[str, np.ndarray]
     z_goal: dict[str, torch.Tensor]
     generator: torch.Generator
+    history: list[dict[str, np.ndarray]] = field(default_factory=list)  # observations at model-step boundaries
+    hist_actions: list[np.ndarray] = field(default_factory=list)  # executed normalised model-step actions
+    actions: list[list[float]] = field(default_factory=list)
     steps: int = 0
     decisions: int = 0
     success: bool = False
@@ -174,6 +183,7 @@ class MPCEvaluator:
         episodes, seed: ``episodes`` instances with DINO-WM's seeds (``seed * n + 1``).
         step_budget: env steps per episode (DINO-WM replans without a limit; every number here has one).
         n_exec: model steps executed per decision (DINO-WM: all 5 planned).
+        history: observed frames given to the model at each decision (DINO-WM: 1, the current frame).
         alpha: proprio weight of the cost; ``use_cost_mask``/``mask_threshold``/``mask_dilation``: Eq. 4.
         batch_episodes: episodes planned at once; ``max_rollout_batch`` splits a rollout into chunks.
         record_videos: the first this many episodes are recorded; ``decoder`` adds the imagined frames.
@@ -190,6 +200,7 @@ class MPCEvaluator:
         seed: int = 99,
         step_budget: int = 50,
         n_exec: int = 5,
+        history: int = 1,
         alpha: float = 1.0,
         use_cost_mask: bool = True,
         mask_threshold: float = 0.1,
@@ -207,7 +218,7 @@ class MPCEvaluator:
     ) -> None:
         if not 1 <= n_exec <= planner.horizon:
             raise ValueError(f"n_exec must be in [1, horizon={planner.horizon}], got {n_exec}")
-        for name, v in (("episodes", episodes), ("step_budget", step_budget), ("batch_episodes", batch_episodes), ("frameskip", frameskip)):
+        for name, v in (("episodes", episodes), ("history", history), ("step_budget", step_budget), ("batch_episodes", batch_episodes), ("frameskip", frameskip)):
             if v < 1:
                 raise ValueError(f"MPCEvaluator: {name} must be >= 1, got {v}")
         self.env_id = resolve_env_id(env_id)
@@ -219,6 +230,7 @@ class MPCEvaluator:
         self.seed = seed
         self.step_budget = step_budget
         self.n_exec = n_exec
+        self.history = history
         self.alpha = alpha
         self.use_cost_mask = use_cost_mask
         self.mask_threshold = mask_threshold
@@ -248,7 +260,7 @@ class MPCEvaluator:
             "step_budget_env_steps": self.step_budget,
             "frameskip": self.frameskip,
             "n_exec": self.n_exec,
-            "history": 1,
+            "history": self.history,
             "alpha": self.alpha,
             "cost_mask": {"enabled": self.use_cost_mask, "threshold": self.mask_threshold, "dilation": self.mask_dilation},
             "batch_episodes": self.batch_episodes,
@@ -265,6 +277,8 @@ class MPCEvaluator:
                 f"world model action_dim {model.action_dim} != frameskip {self.frameskip} x {env.name} action_dim "
                 f"{env.action_dim} = {expected}"
             )
+        if self.history > getattr(model, "num_hist", self.history):
+            raise ValueError(f"history {self.history} exceeds the world model's num_hist {model.num_hist}")
         if getattr(model, "proprio_dim", env.proprio_dim) != env.proprio_dim:
             raise ValueError(f"world model proprio_dim {model.proprio_dim} != {env.name} proprio_dim {env.proprio_dim}")
         if self.norm.action_mean.shape != (env.action_dim,) or self.norm.proprio_mean.shape != (env.proprio_dim,):
@@ -274,25 +288,34 @@ class MPCEvaluator:
             )
 
     def _encode(self, model: Any, visual: np.ndarray, proprio: np.ndarray) -> dict[str, torch.Tensor]:
-        """(B, S, S, 3) uint8 images + raw (B, P) proprio -> z with a history of 1: (B, 1, ...)."""
-        v = torch.as_tensor(np.ascontiguousarray(visual)).permute(0, 3, 1, 2)[:, None].to(self.device)  # (B, 1, 3, S, S)
-        p = torch.as_tensor(np.stack([self.norm.proprio(x) for x in proprio]))[:, None].to(self.device)  # (B, 1, P)
+        """(B, h, S, S, 3) uint8 images + raw (B, h, P) proprio -> z (B, h, ...)."""
+        v = torch.as_tensor(np.ascontiguousarray(visual)).permute(0, 1, 4, 2, 3).to(self.device)  # (B, h, 3, S, S)
+        p = torch.as_tensor(self.norm.proprio(proprio)).to(self.device)  # (B, h, P)
         return model.encode(v, p)
 
-    def _rollout(self, model: Any, z0: dict[str, torch.Tensor], actions: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _rollout(self, model: Any, z0: dict[str, torch.Tensor], actions: torch.Tensor, hist: torch.Tensor | None):
         """``model.rollout`` in chunks of ``max_rollout_batch`` rows (all rows at once by default)."""
         M = actions.shape[0]
         step = self.max_rollout_batch or M
-        outs = [model.rollout({k: v[i : i + step] for k, v in z0.items()}, actions[i : i + step]) for i in range(0, M, step)]
+
+        def one(i):
+            z = {k: v[i : i + step] for k, v in z0.items()}
+            if hist is None:
+                return model.rollout(z, actions[i : i + step])
+            return model.rollout(z, actions[i : i + step], hist_actions=hist[i : i + step])
+
+        outs = [one(i) for i in range(0, M, step)]
         return outs[0] if len(outs) == 1 else {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
 
-    def _rollout_cost(self, model, z0, z_goal, mask) -> Callable[[torch.Tensor], torch.Tensor]:
+    def _rollout_cost(self, model, z0, hist, z_goal, mask) -> Callable[[torch.Tensor], torch.Tensor]:
         """The planner's objective for a batch of B episodes: actions (B, S, H, Da) -> cost (B, S)."""
 
         def cost(actions: torch.Tensor) -> torch.Tensor:
             B, S, H, Da = actions.shape
             rep = lambda t: t.repeat_interleave(S, dim=0)  # (B, ...) -> (B * S, ...), episode-major
-            z = self._rollout(model, {k: rep(v) for k, v in z0.items()}, actions.reshape(B * S, H, Da))
+            z = self._rollout(
+                model, {k: rep(v) for k, v in z0.items()}, actions.reshape(B * S, H, Da), None if hist is None else rep(hist)
+            )
             last = {k: z[k][:, -1] for k in ("visual", "proprio")}  # (B * S, N, D), (B * S, Dp)
             goal = {k: rep(z_goal[k][:, -1]) for k in ("visual", "proprio")}
             return goal_cost(last, goal, None if mask is None else rep(mask), self.alpha).reshape(B, S)
@@ -302,8 +325,17 @@ class MPCEvaluator:
     # ---------------------------------------------------------------- loop
     def _decide(self, model: Any, slots: list[_Slot]) -> tuple[torch.Tensor, dict[str, torch.Tensor] | None]:
         """Plan for the active episodes; returns normalised actions (B, H, Da) and the imagined rollout."""
+        h = min(self.history, *(len(s.history) for s in slots))
+        frames = [s.history[-h:] for s in slots]
+        z0 = self._encode(
+            model,
+            np.stack([[f["visual"] for f in fr] for fr in frames]),  # (B, h, S, S, 3)
+            np.stack([[f["proprio"] for f in fr] for fr in frames]),  # (B, h, P)
+        )
+        hist = None
+        if h > 1:
+            hist = torch.as_tensor(np.stack([np.stack(s.hist_actions[-(h - 1):]) for s in slots])).to(self.device)
         visual = np.stack([s.obs["visual"] for s in slots])
-        z0 = self._encode(model, visual, np.stack([s.obs["proprio"] for s in slots]))
         z_goal = {k: torch.cat([s.z_goal[k] for s in slots]) for k in ("visual", "proprio")}
         mask = None
         if self.use_cost_mask:
@@ -313,7 +345,7 @@ class MPCEvaluator:
             goal_img = np.stack([s.inst.goal_visual for s in slots])
             mask = cost_mask(visual, goal_img, grid, self.mask_threshold, self.mask_dilation).to(self.device)
         result = self.planner.plan(
-            self._rollout_cost(model, z0, z_goal, mask),
+            self._rollout_cost(model, z0, hist, z_goal, mask),
             batch=len(slots),
             action_dim=model.action_dim,
             generator=[s.generator for s in slots],
@@ -322,7 +354,7 @@ class MPCEvaluator:
         imagined = None
         if self.decoder is not None and any(s.record for s in slots):
             with torch.no_grad():
-                imagined = model.rollout(z0, result.actions)
+                imagined = self._rollout(model, z0, result.actions, hist)
         return result.actions, imagined
 
     def _frame(self, slot: _Slot, imagined: np.ndarray | None) -> np.ndarray:
@@ -345,16 +377,21 @@ class MPCEvaluator:
         low, high = env.action_space.low, env.action_space.high
         env_actions = self.norm.env_actions(actions[: self.n_exec], self.frameskip)  # (n_exec, frameskip, A)
         for t in range(self.n_exec):
-            for a in env_actions[t]:
+            clipped = np.clip(env_actions[t], low, high)  # (frameskip, A)
+            for a in clipped:
                 if slot.steps >= self.step_budget:
                     return
-                slot.obs, _, terminated, _, _ = env.step(np.clip(a, low, high))
+                slot.obs, _, terminated, _, _ = env.step(a)
+                slot.actions.append(a.tolist())
                 slot.steps += 1
                 if slot.record:
                     slot.frames.append(self._frame(slot, None if imagined is None else imagined[t]))
                 if terminated:
                     slot.done = True
                     return
+            # a completed model step: its end frame and the action actually executed join the history
+            slot.history = (slot.history + [slot.obs])[-self.history :]
+            slot.hist_actions = (slot.hist_actions + [self.norm.model_action(clipped)])[-self.history :]
 
     def _envs_for(self, n: int) -> list[TaskEnv]:
         while len(self._envs) < n:
@@ -388,8 +425,9 @@ class MPCEvaluator:
                 for i, env in zip(idx, envs):
                     inst = sample_instance(env, i, self.seed, self.dataset, self.goal_steps)
                     obs, _ = env.reset(seed=inst.seed, options={"state": inst.start_state})
-                    z_goal = self._encode(model, inst.goal_visual[None], inst.goal_proprio[None])
-                    slot = _Slot(inst, env, obs, z_goal, torch.Generator().manual_seed(inst.seed), record=i < self.record_videos)
+                    z_goal = self._encode(model, inst.goal_visual[None, None], inst.goal_proprio[None, None])
+                    slot = _Slot(inst, env, obs, z_goal, torch.Generator().manual_seed(inst.seed), history=[obs],
+                                 record=i < self.record_videos)
                     if slot.record:
                         slot.frames.append(self._frame(slot, None if self.decoder is None else np.zeros_like(obs["visual"])))
                     slots.append(slot)
@@ -434,7 +472,7 @@ class MPCEvaluator:
 
     def _record(self, s: _Slot, ev: Mapping[str, Any], out_dir, videos: list[str], video_frames: dict) -> EpisodeRecord:
         final = {k: float(v) for k, v in ev.items() if k != "success" and np.isscalar(v)}
-        rec = EpisodeRecord(s.inst.index, s.inst.seed, s.success, s.steps, s.decisions, final)
+        rec = EpisodeRecord(s.inst.index, s.inst.seed, s.success, s.steps, s.decisions, final, s.actions)
         if s.record and s.frames:
             if out_dir is not None:
                 tag = "success" if s.success else "failure"

@@ -1,0 +1,56 @@
+"""The true simulator as a "world model": tests the MPC loop itself, independently of any learned model.
+
+``encode`` turns an observation into the simulator state (for Wall with its fixed layout and for PointMaze the
+proprio plus constants is the full state) and stores it as a single "visual token", so ``goal_cost`` becomes the
+state MSE; ``rollout`` places an env copy in each row's state and steps it with the de-normalised actions.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ddpwm.planning.mpc import Normalizer, make_env
+
+
+class OracleWorldModel:
+    kind = "oracle"
+
+    def __init__(self, env_id: str, stats: dict, frameskip: int, state_of: Callable[[np.ndarray], np.ndarray],
+                 env_kwargs: dict | None = None, num_hist: int = 1):
+        self.env = make_env(env_id, env_kwargs)
+        # the oracle never looks at images: skip rendering in its own env copy (dynamics are untouched)
+        self.env.observation = lambda: None
+        self.norm = Normalizer.from_stats(stats)
+        self.frameskip = frameskip
+        self.state_of = state_of
+        self.action_dim = frameskip * self.env.action_dim
+        self.proprio_dim = self.env.proprio_dim
+        self.num_hist = num_hist
+        self.rollout_calls = 0
+        self.rows = 0
+
+    def encode(self, visual: torch.Tensor, proprio: torch.Tensor) -> dict:
+        raw = proprio.double().numpy() * self.norm.proprio_std + self.norm.proprio_mean  # (B, T, P)
+        states = np.apply_along_axis(self.state_of, -1, raw)  # (B, T, state_dim)
+        return {"visual": torch.as_tensor(states, dtype=torch.float32)[..., None, :], "proprio": proprio.float()}
+
+    def rollout(self, z0: dict, actions: torch.Tensor, hist_actions: torch.Tensor | None = None) -> dict:
+        self.rollout_calls += 1
+        self.rows += actions.shape[0]
+        M, H, _ = actions.shape
+        env_actions = np.clip(self.norm.env_actions(actions, self.frameskip), self.env.action_space.low,
+                              self.env.action_space.high)  # (M, H, frameskip, A)
+        start = z0["visual"][:, -1, 0].double().numpy()  # (M, state_dim)
+        vis = np.empty((M, H, 1, start.shape[1]), np.float32)
+        pro = np.empty((M, H, self.proprio_dim), np.float32)
+        for m in range(M):
+            self.env.set_state(start[m])
+            for t in range(H):
+                for a in env_actions[m, t]:
+                    self.env.step(a)
+                vis[m, t, 0] = self.env.get_state()
+                pro[m, t] = self.norm.proprio(self.env.proprio())
+        return {"visual": torch.from_numpy(vis), "proprio": torch.from_numpy(pro)}

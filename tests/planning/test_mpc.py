@@ -1,0 +1,95 @@
+"""The MPC loop with the true simulator as the world model (an oracle): it must solve instances, be seeded,
+execute de-normalised clipped actions, respect the step budget and write videos."""
+
+import numpy as np
+import pytest
+import torch
+from oracle_model import OracleWorldModel
+
+from ddpwm.planning.cem import CEMPlanner
+from ddpwm.planning.mpc import MPCEvaluator, Normalizer, episode_seed, make_env, sample_instance
+
+WALL_STATS = {"action_mean": [0.0, 0.0], "action_std": [0.577, 0.577], "proprio_mean": [32.0, 32.0],
+              "proprio_std": [15.0, 15.0]}
+WALL_LAYOUT = (32, 30)  # the fixed-wall task: proprio + this layout is the full state
+
+
+def wall_oracle():
+    return OracleWorldModel("wall", WALL_STATS, frameskip=5, state_of=lambda p: np.array([p[0], p[1], *WALL_LAYOUT]),
+                            env_kwargs={"img_size": 16})
+
+
+def wall_evaluator(**kw):
+    args = dict(planner=CEMPlanner(horizon=5, num_samples=100, num_elites=10, iterations=5), stats=WALL_STATS,
+                frameskip=5, episodes=4, seed=1, step_budget=75, alpha=0.0, use_cost_mask=False, batch_episodes=4,
+                record_videos=0, env_kwargs={"img_size": 16}, progress=False)
+    args.update(kw)
+    return MPCEvaluator("wall", **args)
+
+
+def test_oracle_state_matches_env():
+    env = make_env("wall", {"img_size": 16})
+    obs, info = env.reset(seed=3)
+    assert np.allclose(np.array([*obs["proprio"], *WALL_LAYOUT]), info["state"], atol=1e-5)
+
+
+def test_mpc_with_true_simulator_solves_wall_and_is_seeded(tmp_path):
+    out = wall_evaluator(record_videos=1).run(wall_oracle(), out_dir=tmp_path)
+    eps = out["episodes"]
+    assert [e["index"] for e in eps] == [0, 1, 2, 3]
+    assert [e["seed"] for e in eps] == [episode_seed(1, n) for n in range(4)]
+    # the greedy last-frame cost (DINO-WM's) can stall against the wall when the door is far from the straight
+    # line; with the true simulator most instances are still solved, and a solved one is really at its goal
+    assert out["metrics"]["success_rate"] >= 0.5
+    for e in eps:
+        if e["success"]:  # episodes stop at success: the final state is the one that reached the goal
+            assert e["final"]["pos_dist"] < 4.5
+        assert e["env_steps"] <= 75 and len(e["actions"]) == e["env_steps"]
+        assert np.abs(np.array(e["actions"])).max() <= 1.0  # clipped to the env's bounds
+        if not e["success"]:
+            assert e["env_steps"] == 75  # a failure uses the whole budget
+    assert out["metrics"]["decision_time_s"] > 0 and len(out["decision_times"]) >= 2
+    # several episodes planned at once: the first decision plans all four in one batch
+    assert out["decision_times"][0]["episodes"] == 4
+    assert len(out["videos"]) == 1 and (tmp_path / "videos").is_dir()
+    import cv2
+
+    cap = cv2.VideoCapture(out["videos"][0])
+    ok, frame = cap.read()
+    assert ok and frame.shape == (16, 32, 3)  # real | goal side by side
+    # same seed -> same executed actions; another planner seed -> other actions
+    # (episodes 0 and 1 alone: each episode has its own generator, so the batch it is in does not matter)
+    again = wall_evaluator(episodes=2).run(wall_oracle())
+    assert [e["actions"] for e in again["episodes"]] == [e["actions"] for e in eps[:2]]
+    other = wall_evaluator(episodes=2, seed=2).run(wall_oracle())
+    assert [e["actions"] for e in other["episodes"]] != [e["actions"] for e in eps[:2]]
+
+
+def test_zero_plan_does_not_solve_wall():
+    """Without planning (one iteration of a zero-width search around mu = 0) the same instances fail: the
+    successes above come from the planner."""
+    ev = wall_evaluator(planner=CEMPlanner(horizon=5, num_samples=1, num_elites=1, iterations=1, init_std=1e-6))
+    assert ev.run(wall_oracle())["metrics"]["success_rate"] == 0.0
+
+
+def test_instances_and_normaliser():
+    env = make_env("wall", {"img_size": 16})
+    a, b = sample_instance(env, 3, 99), sample_instance(env, 3, 99)
+    assert np.array_equal(a.start_state, b.start_state) and np.array_equal(a.goal_visual, b.goal_visual)
+    assert a.seed == 99 * 3 + 1 and a.goal_visual.shape == (16, 16, 3)
+    norm = Normalizer.from_stats({"action_mean": [1.0, 2.0], "action_std": [2.0, 4.0], "proprio_mean": [0, 0],
+                                  "proprio_std": [1, 1]})
+    z = torch.tensor([[0.0, 0.0, 1.0, 1.0]])  # one model step of frameskip 2
+    assert np.allclose(norm.env_actions(z, 2), [[[1.0, 2.0], [3.0, 6.0]]])
+    assert np.allclose(norm.model_action(norm.env_actions(z, 2)[0]), z[0].numpy())
+    with pytest.raises(ValueError, match="action_std"):
+        Normalizer.from_stats({"action_mean": [0.0]})
+
+
+def test_mpc_bad_input():
+    oracle = wall_oracle()
+    oracle.action_dim = 4
+    with pytest.raises(ValueError, match="action_dim 4 != frameskip 5"):
+        wall_evaluator(episodes=1).run(oracle)
+    with pytest.raises(ValueError, match="n_exec"):
+        wall_evaluator(n_exec=6)
