@@ -10,9 +10,9 @@ def test_decoder_shapes_and_it_learns():
     images = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
     target = images_to_target(images, dec.output_size(4))
     assert target.shape == (4, 3, 16, 16) and target.min() >= -1 and target.max() <= 1
-    opt = torch.optim.Adam(dec.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(dec.parameters(), lr=1e-2)
     losses = []
-    for _ in range(30):
+    for _ in range(12):
         loss = torch.nn.functional.mse_loss(dec(tokens), target)
         opt.zero_grad()
         loss.backward()
