@@ -68,8 +68,10 @@ class WindowSet(Dataset):
 
     def __init__(self, frames: np.ndarray, actions: np.ndarray, arrays: dict[str, np.ndarray], frameskip: int,
                  visual: tuple | None = None, tokens: tuple | None = None,
-                 episode_source: tuple[TrajectoryDataset, np.ndarray, int] | None = None):
+                 episode_source: tuple[TrajectoryDataset, np.ndarray, int] | None = None,
+                 token_dtype: str = "float16"):
         self.frames, self.actions, self.arrays, self.frameskip = frames, actions, arrays, frameskip
+        self.token_dtype = np.dtype(token_dtype)
         self._specs = {"visual": visual, "tokens": tokens}
         self._maps: dict[str, np.memmap] = {}
         self._pid = os.getpid()
@@ -108,8 +110,10 @@ class WindowSet(Dataset):
         elif self.episode_source is not None:
             out["visual"] = self._visual_from_mcap(flat).reshape(B, T, *self._visual_shape())
         if self._specs["tokens"] is not None:
-            tok = self._map("tokens")[flat]  # (B*T, N, D) float16
-            out["tokens"] = tok.astype(np.float32).reshape(B, T, *tok.shape[1:])  # (B, T, N, D)
+            tok = self._map("tokens")[flat]  # (B*T, N, D) float16, as stored
+            if tok.dtype != self.token_dtype:
+                tok = tok.astype(self.token_dtype)
+            out["tokens"] = tok.reshape(B, T, *tok.shape[1:])  # (B, T, N, D)
         batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
         return {k: v[0] for k, v in batch.items()} if single else batch
 
@@ -140,7 +144,9 @@ class TrajectoryDataModule(L.LightningDataModule):
         encoder: an encoder following the contract (``image_size``, ``num_patches``, ``embed_dim``, ``cache_key()``),
             an encoder config for ``ddpwm.models.encoders.build_encoder`` (built only when ``use_cache`` needs it),
             or None. Sets the default image size, and with ``use_cache`` fills the feature cache.
-        use_cache: serve ``tokens`` (B, T, N, D) float32 from the feature cache (needs ``encoder``).
+        use_cache: serve ``tokens`` (B, T, N, D) from the feature cache (needs ``encoder``).
+        token_dtype: dtype of the served tokens: ``float16`` (as cached; the model casts on its device, which
+            halves the bytes per batch and skips a slow host-side conversion) or ``float32``.
         return_visual: also serve ``visual`` (default: True without the cache, False with it).
         image_size: size S of ``visual`` (default: ``encoder.image_size``, else the dataset's).
         image_cache: serve images from a uint8 frame memmap under the cache root (built once); False decodes
@@ -170,6 +176,7 @@ class TrajectoryDataModule(L.LightningDataModule):
         image_cache: bool = True,
         cache_batch_size: int = 64,
         cache_autocast: bool | None = None,
+        token_dtype: str = "float16",
         strict: bool = True,
         window_stride: int = 1,
         seed: int = 0,
@@ -191,6 +198,9 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.return_visual = (not use_cache) if return_visual is None else return_visual
         self._image_size = image_size
         self.image_cache, self.cache_batch_size, self.cache_autocast = image_cache, cache_batch_size, cache_autocast
+        if token_dtype not in ("float16", "float32"):
+            raise ValueError(f"token_dtype must be 'float16' or 'float32', got {token_dtype!r}")
+        self.token_dtype = token_dtype
         self.strict, self.window_stride, self.seed = strict, window_stride, seed
         self.pin_memory, self.drop_last, self.progress = pin_memory, drop_last, progress
         self.dataset: TrajectoryDataset | None = None
@@ -264,7 +274,7 @@ class TrajectoryDataModule(L.LightningDataModule):
 
         def make(eps):
             fr, ac = window_index(offsets, lengths, eps, self.num_frames, self.frameskip, self.window_stride)
-            return WindowSet(fr, ac, arrays, self.frameskip, visual, tokens, source)
+            return WindowSet(fr, ac, arrays, self.frameskip, visual, tokens, source, self.token_dtype)
 
         self.train_set, self.val_set = make(train_eps), make(val_eps)
         span = (self.num_frames - 1) * self.frameskip + 1

@@ -17,6 +17,7 @@ image_size: ${encoder.image_size}
 image_cache: true         # frames decoded + resized once into a uint8 memmap; false: decode from MCAP per batch
 cache_batch_size: 64
 cache_autocast: null      # null: the encoder's own dtype; true: bf16 autocast (part of the cache key)
+token_dtype: float16      # served tokens as cached; the model casts them on its device (float32: cast here)
 strict: true              # false: skip damaged episodes with a warning
 window_stride: 1
 seed: ${oc.select:seed,0}

@@ -22,17 +22,19 @@ def test_tokens_match_encoder_and_are_served(hand_dataset, tiny_encoder):
                               return_visual=True, val_fraction=0.2, cache_batch_size=7, progress=False)
     dm.setup()
     batch = next(iter(dm.train_dataloader()))
-    assert batch["tokens"].shape == (4, 3, 16, 8) and batch["tokens"].dtype == torch.float32
+    assert batch["tokens"].shape == (4, 3, 16, 8) and batch["tokens"].dtype == torch.float16
     # the cached tokens are the encoder's on the served images (float16 storage)
     with torch.no_grad():
         direct = enc(batch["visual"].flatten(0, 1)).reshape(4, 3, 16, 8)
-    torch.testing.assert_close(batch["tokens"], direct, atol=2e-3, rtol=1e-2)
+    torch.testing.assert_close(batch["tokens"].float(), direct, atol=2e-3, rtol=1e-2)
     assert (cache_root() / "features").exists()
     # a second datamodule reuses the cache: the encoder is not called again
     calls = enc.calls
-    dm2 = TrajectoryDataModule(d, num_hist=2, encoder=enc, use_cache=True, progress=False)
+    dm2 = TrajectoryDataModule(d, num_hist=2, encoder=enc, use_cache=True, token_dtype="float32", progress=False)
     dm2.setup()
-    assert enc.calls == calls and "visual" not in dm2.train_set[[0, 1]]
+    assert enc.calls == calls
+    b2 = dm2.train_set[[0, 1]]
+    assert "visual" not in b2 and b2["tokens"].dtype == torch.float32
 
 
 def test_invalidation(tmp_path, hand_dataset, tiny_encoder, episodes, meta):
