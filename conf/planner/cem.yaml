@@ -1,0 +1,8 @@
+# Cross-Entropy Method (paper Algorithm 1) with DINO-WM's settings; iterations per task from conf/env.
+_target_: ddpwm.planning.cem.CEMPlanner
+horizon: 5
+num_samples: 300
+num_elites: 30
+iterations: ${env.planner.iterations}
+init_std: 1.0
+seed: ${seed}

@@ -1,0 +1,201 @@
+"""Evaluate a world-model checkpoint by closed-loop MPC and write ``results.json`` (what plan.py runs).
+
+The checkpoint alone rebuilds the model (``ddpwm.training.checkpoints.load_world_model``); it is checked against
+the requested task before any episode runs, so a checkpoint of another task or action size fails with a message
+naming both.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from ddpwm.envs import env_id as resolve_env_id
+from ddpwm.planning.mpc import MPCEvaluator
+
+log = logging.getLogger(__name__)
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON via a temp file in the same folder + rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".json", prefix=f".{path.stem}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, default=_json_default)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer, np.floating, np.bool_)):
+        return o.item()
+    if isinstance(o, (np.ndarray, torch.Tensor)):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def check_checkpoint_env(ckpt: str | Path, data: Mapping[str, Any], env: Mapping[str, Any]) -> None:
+    """Refuse a checkpoint whose task, action size or proprio size differs from the requested env config."""
+    want_id = resolve_env_id(env["id"])
+    have_id = resolve_env_id(str(data.get("env_id")))
+    if have_id != want_id:
+        raise ValueError(
+            f"checkpoint {ckpt} was trained on {have_id}, but env={env['name']} ({want_id}) was requested: "
+            f"plan with env={Path(have_id).name.split('-')[0].lower()} or give a checkpoint of that task"
+        )
+    fs = int(data["frameskip"])
+    expected = fs * int(env["action_dim"])
+    if int(data["action_dim"]) != expected:
+        raise ValueError(
+            f"checkpoint {ckpt} has model-step action_dim {data['action_dim']}, but {env['name']} with its frameskip "
+            f"{fs} needs {fs} x {env['action_dim']} = {expected}"
+        )
+    if int(data["proprio_dim"]) != int(env["proprio_dim"]):
+        raise ValueError(f"checkpoint {ckpt} has proprio_dim {data['proprio_dim']}, {env['name']} has {env['proprio_dim']}")
+
+
+def decoder_fn(decoder: torch.nn.Module):
+    """A pixel ``Decoder`` as the evaluator's decoder: z (B, T, ...) -> uint8 images (B, T, 3, H, W)."""
+    from ddpwm.models.decoder import to_uint8
+
+    def decode(z: dict[str, torch.Tensor]) -> torch.Tensor:
+        v = z["visual"]  # (B, T, N, Dv)
+        return to_uint8(decoder(v.flatten(0, 1))).unflatten(0, v.shape[:2])
+
+    return decode
+
+
+def evaluate_checkpoint(
+    ckpt: str | Path,
+    env: Mapping[str, Any],
+    planner: Any,
+    out_dir: str | Path,
+    *,
+    episodes: int | None = None,
+    seed: int = 99,
+    step_budget: int | None = None,
+    n_exec: int = 5,
+    history: int = 1,
+    alpha: float | None = None,
+    cost_mask: Mapping[str, Any] | None = None,
+    batch_episodes: int = 10,
+    max_rollout_batch: int | None = None,
+    record_videos: int = 3,
+    dataset: str | Path | None = None,
+    decoder_ckpt: str | Path | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Plan ``episodes`` seeded episodes of ``env`` (a ``conf/env`` mapping) with the checkpoint's model.
+
+    Unset ``episodes``, ``step_budget`` and ``alpha`` come from the env config (``eval_episodes``,
+    ``planner.step_budget``, ``planner.alpha``). Writes ``out_dir/results.json`` and ``out_dir/videos/*.mp4``;
+    returns the results dict.
+    """
+    from ddpwm.training.checkpoints import load_decoder, load_world_model
+
+    model, meta = load_world_model(ckpt, map_location=device)
+    data = meta["data"]
+    check_checkpoint_env(ckpt, data, env)
+    if not meta.get("stats"):
+        raise ValueError(f"checkpoint {ckpt} has no normalisation stats (hyper_parameters.stats); it cannot plan")
+    mask_cfg = {"enabled": True, "threshold": 0.1, "dilation": 1, **dict(cost_mask or {})}
+    decoder = None
+    if decoder_ckpt:
+        dec, dec_meta = load_decoder(decoder_ckpt, map_location=device)
+        if dec_meta["encoder"].get("cache_key") != meta["encoder"].get("cache_key"):
+            raise ValueError(
+                f"decoder {decoder_ckpt} was trained on encoder {dec_meta['encoder'].get('name')!r}, the world model on "
+                f"{meta['encoder'].get('name')!r}: their features differ"
+            )
+        decoder = decoder_fn(dec)
+    ds = None
+    goal_steps = None
+    if env.get("goal_horizon"):
+        goal_steps = int(data["frameskip"]) * int(env["goal_horizon"])
+        if dataset:
+            from ddpwm.data import TrajectoryDataset
+
+            ds = TrajectoryDataset(dataset)
+            ds_env = resolve_env_id(str(ds.meta.get("env_id")))
+            if ds_env != resolve_env_id(env["id"]):
+                raise ValueError(f"goal dataset {dataset} holds {ds_env} episodes, but env={env['name']} was requested")
+        else:
+            log.warning("%s goals come from held-out trajectories (dataset=PATH); none given: using "
+                        "env.sample_start_goal instead", env["name"])
+    evaluator = MPCEvaluator(
+        env["id"],
+        planner,
+        meta["stats"],
+        frameskip=int(data["frameskip"]),
+        episodes=int(episodes or env.get("eval_episodes") or 50),
+        seed=seed,
+        step_budget=int(step_budget or env["planner"]["step_budget"]),
+        n_exec=n_exec,
+        history=history,
+        alpha=float(env["planner"]["alpha"] if alpha is None else alpha),
+        use_cost_mask=bool(mask_cfg["enabled"]),
+        mask_threshold=float(mask_cfg["threshold"]),
+        mask_dilation=int(mask_cfg["dilation"]),
+        batch_episodes=batch_episodes,
+        max_rollout_batch=max_rollout_batch,
+        record_videos=record_videos,
+        env_kwargs=dict(env.get("kwargs") or {}),
+        dataset=ds,
+        goal_steps=goal_steps if ds is not None else None,
+        decoder=decoder,
+        device=device,
+        progress=progress,
+    )
+    out = evaluator.run(model, out_dir=out_dir)
+    metrics = out["metrics"]
+    results = {
+        "primary_metric": "chamfer" if "chamfer_mean" in metrics else "success_rate",
+        **metrics,
+        "checkpoint": str(Path(ckpt).resolve()),
+        "model_kind": meta["kind"],
+        "stage": meta["stage"],
+        "encoder": meta["encoder"].get("name"),
+        "encoder_cache_key": meta["encoder"].get("cache_key"),
+        "data": data,
+        "decoder_checkpoint": str(decoder_ckpt) if decoder_ckpt else None,
+        "goal_dataset": str(dataset) if ds is not None else None,
+        "settings": out["settings"],
+        "device": device,
+        "torch_threads": torch.get_num_threads(),
+        "decision_times": out["decision_times"],
+        "episodes_detail": out["episodes"],
+        "videos": out["videos"],
+    }
+    write_json_atomic(Path(out_dir) / "results.json", results)
+    return results
+
+
+def summary(results: Mapping[str, Any]) -> str:
+    """One line: the primary metric with its spread, the budget, and the decision time."""
+    n = int(results["episodes"])
+    budget = results["settings"]["step_budget_env_steps"]
+    if results["primary_metric"] == "chamfer":
+        head = f"Chamfer distance {results['chamfer_mean']:.4f} +- {results['chamfer_std']:.4f} over {n} episodes"
+    else:
+        sr = results["success_rate"]
+        se = (sr * (1 - sr) / max(n, 1)) ** 0.5
+        head = f"success rate {sr:.1%} +- {se:.1%} (binomial s.e.) over {n} episodes"
+    return (f"{head}, step budget {budget} env steps, {results['decision_time_s']:.2f} s per batched decision "
+            f"({results['decision_time_per_episode_s']:.2f} s per episode)")
