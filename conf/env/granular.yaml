@@ -4,7 +4,7 @@ id: ddpwm/Granular-v0
 kwargs: {img_size: 224}
 action_dim: 4
 proprio_dim: 2
-state_dim: null
+state_dim: 2048        # 1024 particles x 2 (particles_per_side 32); set by the env from its particle count
 frameskip: 1
 num_hist: 1
 episode_length: 5

@@ -18,6 +18,7 @@ Taichi facts this module encodes (found by probing this project's machines):
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import io
 import os
@@ -102,6 +103,7 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
             enable_fallback=arch == "auto",
             **kwargs,
         )
+    atexit.register(_finish, os.getpid())
     from taichi.lang import impl
 
     running = str(impl.current_cfg().arch).split(".")[-1]
@@ -114,6 +116,13 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
         pid=os.getpid(),
     )
     return _SETTINGS
+
+
+def _finish(pid: int) -> None:
+    """At exit of the initialising process, shut Taichi down so it writes its kernel cache to disk (without
+    this, processes that keep simulators alive until exit, e.g. pytest, never write it)."""
+    if os.getpid() == pid:
+        ti.reset()
 
 
 def settings() -> TaichiSettings | None:

@@ -1,0 +1,93 @@
+"""Granular env (Taichi MPM sand): gymnasium checks, a push moves and spreads the pile, conservation, goals."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import ddpwm.envs  # noqa: F401  (registers the ids)
+from ddpwm.envs.granular import GranularEnv
+from ddpwm.envs.mpm import ti_init
+from ddpwm.envs.mpm.env import BACKGROUND_RGB, world_to_pixel
+
+IMG = 64
+
+
+@pytest.fixture(scope="module")
+def env(request):
+    """One deterministic Granular env for the module (its kernels compile once); cache in pytest's cache folder."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DDPWM_CACHE_DIR", str(request.config.cache.mkdir("ddpwm")))
+        ti_init("cpu", deterministic=True)
+        yield gym.make("ddpwm/Granular-v0", img_size=IMG, deterministic=True).unwrapped
+
+
+def test_registered_and_passes_check_env(env):
+    assert isinstance(env, GranularEnv) and env.state_dim == 2048 and env.n_particles == 1024
+    check_env(env, skip_render_check=False)
+    obs, info = env.reset(seed=0)
+    assert obs["visual"].shape == (IMG, IMG, 3) and obs["proprio"].dtype == np.float32
+    assert info["state"].shape == (2048,)
+
+
+def test_a_board_push_clears_its_path_and_spreads_the_pile(env):
+    p0 = env._lattice  # the 2.2 x 2.2 patch centred at the origin, unjittered
+    env.reset(seed=0, options={"state": p0.reshape(-1)})
+    _, _, _, _, info = env.step(np.array([0.0, -1.7, 0.0, 0.2]))  # board 1.3 wide, up through the middle
+    p = info["state"].reshape(-1, 2)
+    swept = (np.abs(p[:, 0]) < 0.5) & (p[:, 1] > -1.1) & (p[:, 1] < 0.0)
+    assert ((np.abs(p0[:, 0]) < 0.5) & (p0[:, 1] > -1.1) & (p0[:, 1] < 0.0)).sum() > 150
+    assert swept.sum() < 10  # the board's path is (almost) empty now
+    assert p[:, 1].max() > p0[:, 1].max() + 0.3  # sand was driven ahead of the board
+    assert np.ptp(p[:, 0]) > np.ptp(p0[:, 0]) + 0.2  # and spilled sideways round its ends: the pile spread
+    _, _, _, _, info2 = env.step(np.array([2.5, 2.5, 2.5, 2.0]))  # a push that misses: the sand stays put
+    np.testing.assert_allclose(info2["state"], info["state"], atol=1e-6)
+
+
+def test_push_sequence_conserves_mass_stays_finite_and_on_the_table(env):
+    obs, info = env.reset(seed=2)
+    policy = env.data_policy(np.random.default_rng(2))
+    changed = 0
+    for _ in range(4):
+        before = info["state"]
+        obs, _, _, _, info = env.step(policy(obs))
+        assert np.isfinite(info["state"]).all() and np.abs(info["state"]).max() < 3.5
+        np.testing.assert_allclose(env.sim.grid_mass(), env.sim.total_mass, rtol=1e-5)
+        changed += np.abs(info["state"] - before).max() > 0.05
+    assert changed >= 3  # the data policy's pushes pass through the material
+
+
+def test_deterministic_mode_replays_bit_identically(env):
+    runs = []
+    for _ in range(2):
+        obs, info = env.reset(seed=5)
+        policy = env.data_policy(np.random.default_rng(6))
+        obs, _, _, _, info = env.step(policy(obs))
+        runs.append(info["state"])
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_goals_are_the_start_shrunk_and_shifted(env):
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        start, goal = (x.reshape(-1, 2).astype(np.float64) for x in env.sample_start_goal(rng))
+        a, b = start - start.mean(0), goal - goal.mean(0)
+        scale = (a * b).sum() / (a * a).sum()
+        assert 0.6 - 1e-4 <= scale <= 0.9 + 1e-4
+        np.testing.assert_allclose(scale * a, b, atol=1e-4)
+        assert np.abs(goal.mean(0) - start.mean(0)).max() <= 1.0 + 1e-4
+        assert np.abs(goal).max() <= 3.0
+    res = env.eval_state(goal.reshape(-1), goal.reshape(-1))
+    assert res == {"success": True, "chamfer": 0.0}
+
+
+def test_render_shows_the_sand_where_the_state_says(env):
+    obs, info = env.reset(seed=1)
+    img = obs["visual"].astype(int)
+    px = world_to_pixel(info["state"].reshape(-1, 2), IMG)
+    diff = np.abs(img - np.array(BACKGROUND_RGB)).sum(-1)
+    assert (diff[px[:, 1].astype(int), px[:, 0].astype(int)] > 60).all()
+    drawn = np.argwhere(diff > 60)
+    np.testing.assert_allclose(drawn.mean(0) + 0.5, [px[:, 1].mean(), px[:, 0].mean()], atol=1.0)
+    corner = img[:8, :8]  # the pile starts within 2.3 of the centre: the image corners show the table
+    assert (corner == BACKGROUND_RGB).all()
