@@ -95,9 +95,9 @@ class PointMazeEnv(TaskEnv):
     driven by a force ``100 * a`` per axis with joint damping 1 (integrated implicitly, as MuJoCo's Euler
     integrator does), time step 0.01 and 5 sub-steps per env step; before each step its velocity is clipped
     to +-5 per axis. Walls are frictionless and inelastic, no gravity; contacts are resolved 4 times per time
-    step, so the ball overlaps a wall by at most ~0.013 (MuJoCo's soft contacts: ~0.02). State coordinates are D4RL's joint
-    coordinates: x runs along the maze rows (top to bottom), y along the columns; the free region is
-    x, y in [0.3, 3.3].
+    step, so the ball overlaps a wall by at most ~0.013 (MuJoCo's soft contacts: ~0.02). State coordinates
+    are D4RL's joint coordinates: x runs along the maze rows (top to bottom), y along the columns; the free
+    region is x, y in [0.3, 3.3].
 
     ## Action space
     ``Box(-1, 1, (2,), float32)``, the actuator controls; values outside are clipped (MuJoCo ``ctrlrange``).
