@@ -500,3 +500,34 @@ class MPCEvaluator:
             m["chamfer_mean"] = float(ch.mean())
             m["chamfer_std"] = float(ch.std())
         return m
+
+
+class EncodedModel:
+    """A ``WorldModel`` planned with an observation encoder kept outside it (the training modules hold the
+    frozen encoder beside the model): ``encode`` runs ``encoder`` then ``model.encode_tokens``."""
+
+    def __init__(self, model: Any, encoder: torch.nn.Module):
+        self.model, self.encoder = model, encoder
+        self.action_dim, self.proprio_dim, self.num_hist = model.action_dim, model.proprio_dim, model.num_hist
+        self.kind = getattr(model, "kind", None)
+
+    @property
+    def training(self) -> bool:
+        return self.model.training
+
+    def eval(self) -> "EncodedModel":
+        self.model.eval()
+        return self
+
+    def train(self, mode: bool = True) -> "EncodedModel":
+        self.model.train(mode)
+        return self
+
+    @torch.no_grad()
+    def encode(self, visual: torch.Tensor, proprio: torch.Tensor) -> dict[str, torch.Tensor]:
+        B, T = visual.shape[:2]
+        tokens = self.encoder(visual.flatten(0, 1))  # (B * T, N, Dv)
+        return self.model.encode_tokens(tokens.unflatten(0, (B, T)), proprio)
+
+    def rollout(self, z0: dict, actions: torch.Tensor, hist_actions: torch.Tensor | None = None) -> dict:
+        return self.model.rollout(z0, actions, hist_actions=hist_actions)

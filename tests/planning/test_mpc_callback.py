@@ -1,0 +1,36 @@
+"""The scheduled MPC evaluation callback in a short fit: it logs a success rate and a video."""
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from callbacks.mpc_eval import MPCEvalCallback, _frame_grid
+
+
+def test_callback_logs_success_rate_and_video(smoke_dense_run):
+    cfg, metrics = smoke_dense_run
+    out = Path(cfg.paths.output_dir)
+    rows = []
+    for f in out.rglob("metrics.csv"):
+        with f.open() as fh:
+            rows += list(csv.DictReader(fh))
+    logged = [float(r["mpc/success_rate"]) for r in rows if r.get("mpc/success_rate")]
+    assert len(logged) == 1 and 0.0 <= logged[0] <= 1.0
+    assert any(float(r["mpc/episodes"]) == 2.0 for r in rows if r.get("mpc/episodes"))
+    assert list(out.rglob("mpc_videos/*.mp4"))
+
+
+def test_callback_disabled_or_bad_settings():
+    cb = MPCEvalCallback(enabled=False)
+    cb.setup(trainer=None, pl_module=None, stage="fit")  # returns before touching either
+    assert not cb.active
+    with pytest.raises(ValueError, match="worker"):
+        MPCEvalCallback(worker="thread")
+
+
+def test_frame_grid():
+    frames = np.arange(10)[:, None, None, None] * np.ones((10, 4, 4, 3), np.uint8)
+    grid = _frame_grid(frames, columns=4)
+    assert grid.shape == (4, 16, 3) and grid[0, 0, 0] == 0 and grid[0, -1, 0] == 9
