@@ -19,7 +19,7 @@ import hydra
 import lightning as L
 from omegaconf import DictConfig, open_dict
 
-from ddpwm.utils.config import save_config
+from ddpwm.utils.config import save_config, torch_threads
 from ddpwm.utils.hparams import log_hyperparameters
 from ddpwm.utils.instantiators import instantiate_callbacks, instantiate_loggers
 
@@ -29,6 +29,11 @@ CONF_DIR = Path(__file__).resolve().parent / "conf"
 
 def train(cfg: DictConfig) -> dict[str, float]:
     """Train the stage of ``cfg``; returns the final logged metrics (floats)."""
+    with torch_threads(cfg.get("torch_threads")):
+        return _train(cfg)
+
+
+def _train(cfg: DictConfig) -> dict[str, float]:
     output_dir = Path(cfg.paths.output_dir)
     resume = cfg.get("ckpt_path") == "last"
     if resume and not (output_dir / "checkpoints" / "last.ckpt").is_file():

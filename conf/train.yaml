@@ -24,6 +24,7 @@ defaults:
 experiment_name: ${env.name}
 tags: [dev]
 seed: 42
+torch_threads: null     # torch.set_num_threads for this run (null: torch's default)
 train: true
 # "last" resumes this stage from <output_dir>/checkpoints/last.ckpt, in the same folder and logger run
 ckpt_path: null

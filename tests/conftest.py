@@ -17,3 +17,54 @@ torch.set_num_threads(min(2, os.cpu_count() or 1))
 def _cache_dir(tmp_path_factory, monkeypatch):
     """Every test gets its own feature-cache root, so no test reads another's cache."""
     monkeypatch.setenv("DDPWM_CACHE_DIR", str(tmp_path_factory.mktemp("ddpwm_cache")))
+
+
+# ---- training configs (lightning-hydra-template style: hydra.compose + open_dict) -----------------------------
+import importlib.util  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CONF_DIR = REPO_ROOT / "conf"
+
+
+def compose_train(overrides=()):
+    """The composed ``conf/train.yaml`` under ``overrides`` (Hydra's global state is cleared before and after)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    import ddpwm.utils.config  # noqa: F401  (registers ${abspath:...})
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="train", overrides=list(overrides))
+
+
+def smoke_overrides(output_root, smoke_data_root, *extra):
+    """Overrides of a ``debug=smoke`` training run writing under ``output_root``, sharing one smoke dataset."""
+    return ["debug=smoke", f"paths.output_root={output_root}", f"smoke_data.root={smoke_data_root}", *extra]
+
+
+@pytest.fixture(scope="session")
+def train_script():
+    """``train.py`` of the repository, imported as a module (it is a script, not part of the package)."""
+    spec = importlib.util.spec_from_file_location("ddpwm_train_script", REPO_ROOT / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def smoke_data_root(tmp_path_factory):
+    """One folder for the tiny self-made datasets of smoke runs, shared by the session's tests."""
+    return tmp_path_factory.mktemp("smoke_data")
+
+
+@pytest.fixture
+def cfg_train(tmp_path, smoke_data_root):
+    """A factory: ``cfg_train(*overrides) -> (cfg, overrides)`` of a smoke run under this test's tmp_path."""
+
+    def make(*extra, output_root=None):
+        overrides = smoke_overrides(output_root or tmp_path, smoke_data_root, *extra)
+        return compose_train(overrides), overrides
+
+    return make

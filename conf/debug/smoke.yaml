@@ -6,6 +6,7 @@ defaults:
   - override /env: wall
   - override /logger: csv
 experiment_name: smoke
+torch_threads: 1        # tiny ops: one thread beats several on a busy machine
 encoder:
   pretrained: false
   image_size: 56
@@ -24,8 +25,10 @@ smoke_data:
   episode_length: 30
   seed: 0
   root: ${paths.output_root}/smoke_data
+optimizer:
+  lr: 1.0e-2            # a tiny model and a dozen steps: a larger step so a smoke run visibly learns
 trainer:
-  max_epochs: 2
+  max_epochs: 3
   limit_train_batches: 4
   limit_val_batches: 2
   log_every_n_steps: 1

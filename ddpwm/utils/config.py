@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
@@ -38,3 +39,21 @@ def save_config(cfg: DictConfig, path: str | Path) -> None:
     with os.fdopen(fd, "w") as f:
         f.write(OmegaConf.to_yaml(cfg, resolve=True))
     os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run the block with ``torch.set_num_threads(n)`` (None: unchanged), restoring the previous count after.
+
+    Tiny models (smoke runs, tests) are much faster on one thread on a busy machine: with more threads than free
+    cores, every small op pays for thread synchronisation.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
