@@ -233,6 +233,23 @@ class TrajectoryDataModule(L.LightningDataModule):
         return int(self.meta["proprio_dim"])
 
     # -- setup ---------------------------------------------------------------------------------------------
+    def prepare_data(self) -> None:
+        """Fill the frame/feature caches once (Lightning runs this on one process per node before ``setup``, so
+        DDP ranks do not build the same cache side by side)."""
+        ds = TrajectoryDataset(self.data_dir, strict=self.strict)
+        if self.return_visual and self.image_cache:
+            image_cache(ds, self.image_size, progress=self.progress)
+        if self.use_cache:
+            feature_cache(ds, self._built_encoder(), self.image_size, batch_size=self.cache_batch_size,
+                          autocast=self.cache_autocast, progress=self.progress)
+
+    def _built_encoder(self) -> torch.nn.Module:
+        if not isinstance(self.encoder, torch.nn.Module):
+            from ddpwm.models.encoders import build_encoder
+
+            self.encoder = build_encoder(self.encoder)
+        return self.encoder
+
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:
             return
@@ -264,11 +281,7 @@ class TrajectoryDataModule(L.LightningDataModule):
         elif self.return_visual:
             source = (ds, offsets, self.image_size)
         if self.use_cache:
-            if not isinstance(self.encoder, torch.nn.Module):
-                from ddpwm.models.encoders import build_encoder
-
-                self.encoder = build_encoder(self.encoder)
-            mm = feature_cache(ds, self.encoder, self.image_size, batch_size=self.cache_batch_size,
+            mm = feature_cache(ds, self._built_encoder(), self.image_size, batch_size=self.cache_batch_size,
                                autocast=self.cache_autocast, progress=self.progress)
             tokens = (mm.filename, mm.shape, mm.dtype.str)
 

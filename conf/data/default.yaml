@@ -9,7 +9,7 @@ frameskip: ${env.frameskip}
 batch_size: 32
 val_fraction: 0.1
 split_seed: 42            # DINO-WM splits its episodes 90/10 with seed 42
-num_workers: 2
+num_workers: 0            # batches are gathered whole from memmaps: workers only add a copy (see bench)
 encoder: ${encoder}       # encoder config: built only to fill the feature cache
 use_cache: false          # true: batches carry `tokens` (B, T, N, D) from the feature cache under $DDPWM_CACHE_DIR
 return_visual: null       # null: images without the cache, none with it

@@ -2,9 +2,9 @@
 
 Prints (and writes as JSON with ``--out``) what it measured:
 
-- windows/s delivered by ``TrajectoryDataModule`` at batch 64 (DINO-WM's Push-T window: 3 history + 1 predicted
-  frame, frameskip 5) from the feature cache (tokens (B, 4, 196, 384) float32), from the uint8 frame cache
-  (images (B, 4, 3, 196, 196)) and decoded from the MCAP files, each with 0 and ``--workers`` loader workers;
+- windows/s delivered by ``TrajectoryDataModule`` at batch 64, frameskip 5, from the feature cache (tokens
+  (B, T, 196, 384) float16 for DINO-WM's Push-T window T = 3 + 1 and its Wall window T = 1 + 1), from the uint8
+  frame cache (images (B, 4, 3, 196, 196)) and decoded from the MCAP files, with 0 and ``--workers`` workers;
 - collection episodes/s per task (the envs that import here), in this process and through ``collect`` with
   spawn workers.
 
@@ -67,19 +67,32 @@ def windows_per_second(dm, seconds: float) -> tuple[float, int]:
     return n / (time.perf_counter() - t0), batches
 
 
+def copy_ceiling(batch: int, num_frames: int, tokens: tuple[int, int], seconds: float) -> float:
+    """Windows/s if serving a batch cost nothing but copying its float16 token rows once (memory bandwidth)."""
+    src = np.ones((batch * num_frames * 4, *tokens), np.float16)  # a few batches' worth, out of cache lines
+    dst = np.empty((batch * num_frames, *tokens), np.float16)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        k = n % 4
+        np.copyto(dst, src[k * len(dst):(k + 1) * len(dst)])
+        n += 1
+    return n * batch / (time.perf_counter() - t0)
+
+
 def bench_loader(data_dir: Path, encoder, workers: int, seconds: float, batch: int) -> list[dict]:
     from datamodules import TrajectoryDataModule
 
     rows = []
-    common = dict(num_hist=3, num_pred=1, frameskip=5, batch_size=batch, progress=False, val_fraction=0.1)
-    modes = {
-        "feature cache (tokens)": dict(encoder=encoder, use_cache=True),
-        "frame cache (images)": dict(encoder=encoder, image_size=encoder.image_size),
-        "mcap decode (images)": dict(encoder=encoder, image_size=encoder.image_size, image_cache=False),
+    common = dict(num_pred=1, frameskip=5, batch_size=batch, progress=False, val_fraction=0.1)
+    modes = {  # name -> (DataModule arguments, num_hist)
+        "feature cache (tokens) T=4": (dict(encoder=encoder, use_cache=True), 3),
+        "feature cache (tokens) T=2": (dict(encoder=encoder, use_cache=True), 1),
+        "frame cache (images) T=4": (dict(encoder=encoder, image_size=encoder.image_size), 3),
+        "mcap decode (images) T=4": (dict(encoder=encoder, image_size=encoder.image_size, image_cache=False), 3),
     }
-    for name, kw in modes.items():
+    for name, (kw, num_hist) in modes.items():
         for nw in sorted({0, workers}):
-            dm = TrajectoryDataModule(data_dir, num_workers=nw, **common, **kw)
+            dm = TrajectoryDataModule(data_dir, num_workers=nw, num_hist=num_hist, **common, **kw)
             t0 = time.perf_counter()
             dm.setup()
             setup_s = time.perf_counter() - t0
@@ -87,8 +100,14 @@ def bench_loader(data_dir: Path, encoder, workers: int, seconds: float, batch: i
             shapes = {k: list(v.shape) for k, v in dm.train_set[list(range(2))].items()}
             rows.append({"source": name, "num_workers": nw, "batch_size": batch, "windows_per_s": round(wps, 1),
                          "batches": batches, "setup_s": round(setup_s, 2), "shapes_b2": shapes})
-            print(f"{name:24s} workers={nw}  {wps:10.1f} windows/s  ({batches} batches of {batch}; "
+            print(f"{name:28s} workers={nw}  {wps:10.1f} windows/s  ({batches} batches of {batch}; "
                   f"setup {setup_s:.1f} s)", flush=True)
+    for T in (4, 2):
+        ceiling = copy_ceiling(batch, T, (encoder.num_patches, encoder.embed_dim), seconds / 2)
+        rows.append({"source": f"memcpy ceiling T={T}", "num_workers": 0, "batch_size": batch,
+                     "windows_per_s": round(ceiling, 1)})
+        print(f"{'memcpy ceiling T=' + str(T):28s}            {ceiling:10.1f} windows/s  (one copy of the float16 "
+              f"token rows, the floor of any loader)", flush=True)
     return rows
 
 
@@ -118,17 +137,20 @@ def bench_collection(tasks, episodes: int, workers: int, img_size: int, tmp: Pat
             rollout(env, i, 0, length)
         inproc = episodes / (time.perf_counter() - t0)
         env.close()
-        t0 = time.perf_counter()
-        collect(task, episodes, tmp / f"collect_{task}", episode_length=length, env_kwargs=kwargs,
-                shard_size=max(1, episodes // max(workers, 1)), workers=workers, seed=0,
-                frameskip=int(cfg.frameskip), progress=False)
-        total = time.perf_counter() - t0
+        rates = {}
+        for nw in (0, workers):
+            t0 = time.perf_counter()
+            collect(task, episodes, tmp / f"collect_{task}_w{nw}", episode_length=length, env_kwargs=kwargs,
+                    shard_size=max(1, episodes // max(nw, 1)), workers=nw, seed=0,
+                    frameskip=int(cfg.frameskip), progress=False)
+            rates[nw] = episodes / (time.perf_counter() - t0)
         rows.append({"task": task, "episode_length": length, "img_size": img_size, "episodes": episodes,
                      "env_make_s": round(make_s, 2), "rollout_eps_per_s": round(inproc, 3),
-                     "collect_workers": workers, "collect_eps_per_s": round(episodes / total, 3),
-                     "collect_wall_s": round(total, 2)})
-        print(f"{task:10s} {length:4d} steps @ {img_size}px: rollout {inproc:8.3f} eps/s in-process; collect "
-              f"({workers} spawn workers, incl. start-up + writing) {episodes / total:8.3f} eps/s", flush=True)
+                     "collect_eps_per_s_in_process": round(rates[0], 3),
+                     f"collect_eps_per_s_{workers}_spawn_workers": round(rates[workers], 3)})
+        print(f"{task:10s} {length:4d} steps @ {img_size}px: rollout {inproc:8.3f} eps/s; collect (env + PNG + "
+              f"MCAP, incl. env start-up) in-process {rates[0]:8.3f} eps/s, {workers} spawn workers "
+              f"{rates[workers]:8.3f} eps/s", flush=True)
     return rows
 
 
@@ -152,7 +174,8 @@ def main(argv=None) -> None:
         from ddpwm.data.collect import collect
 
         data = tmp / "wall"
-        print(f"cpu cores visible: {os.cpu_count()}, torch threads: {torch.get_num_threads()}", flush=True)
+        print(f"cpu cores visible: {os.cpu_count()}, torch threads: {torch.get_num_threads()}, load average "
+          f"{os.getloadavg()[0]:.1f} (other processes share these cores)", flush=True)
         t0 = time.perf_counter()
         collect("wall", a.episodes, data, episode_length=50, env_kwargs={"img_size": 224}, shard_size=20,
                 workers=a.workers, seed=0, progress=False)
@@ -167,6 +190,7 @@ def main(argv=None) -> None:
         loader_rows = bench_loader(data, encoder, a.workers, a.seconds, a.batch_size)
         collect_rows = bench_collection(a.tasks, a.collect_episodes, a.workers, a.collect_img_size, tmp)
     result = {"loader": loader_rows, "collection": collect_rows, "cpu_count": os.cpu_count(),
+              "load_average_end": os.getloadavg()[0],
               "torch_threads": a.threads, "encoder": encoder.cache_key()}
     if a.out:
         a.out.write_text(json.dumps(result, indent=1))

@@ -35,6 +35,14 @@ def test_tokens_match_encoder_and_are_served(hand_dataset, tiny_encoder):
     assert enc.calls == calls
     b2 = dm2.train_set[[0, 1]]
     assert "visual" not in b2 and b2["tokens"].dtype == torch.float32
+    # loader workers open the memmaps themselves and serve the same batches
+    dm3 = TrajectoryDataModule(d, num_hist=2, encoder=enc, use_cache=True, num_workers=2, batch_size=4,
+                               val_fraction=0.2, progress=False)
+    dm3.prepare_data()
+    dm3.setup()
+    assert enc.calls == calls
+    for b, b_ref in zip(dm3.train_dataloader(), dm.train_dataloader()):
+        assert torch.equal(b["tokens"], b_ref["tokens"]) and torch.equal(b["action"], b_ref["action"])
 
 
 def test_invalidation(tmp_path, hand_dataset, tiny_encoder, episodes, meta):
