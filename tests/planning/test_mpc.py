@@ -93,3 +93,28 @@ def test_mpc_bad_input():
         wall_evaluator(episodes=1).run(oracle)
     with pytest.raises(ValueError, match="n_exec"):
         wall_evaluator(n_exec=6)
+
+
+POINTMAZE_STATS = {"action_mean": [0.0, 0.0], "action_std": [0.577, 0.577], "proprio_mean": [1.5, 1.5, 0.0, 0.0],
+                   "proprio_std": [1.0, 1.0, 3.0, 3.0]}
+
+
+def pointmaze_evaluator(planner):
+    return MPCEvaluator("pointmaze", planner, POINTMAZE_STATS, frameskip=5, episodes=3, seed=99, step_budget=50,
+                        alpha=0.0, use_cost_mask=False, batch_episodes=3, record_videos=0,
+                        env_kwargs={"img_size": 16}, progress=False)
+
+
+def test_mpc_with_true_simulator_solves_pointmaze():
+    """The force-driven ball (momentum, walls): PointMaze's proprio is its full state, the cost is the position MSE."""
+    env = make_env("pointmaze", {"img_size": 16})
+    obs, info = env.reset(seed=0)
+    assert np.allclose(obs["proprio"], info["state"], atol=1e-4)
+    oracle = OracleWorldModel("pointmaze", POINTMAZE_STATS, frameskip=5, state_of=lambda p: p,
+                              env_kwargs={"img_size": 16}, token_dims=(0, 1))
+    out = pointmaze_evaluator(CEMPlanner(horizon=5, num_samples=60, num_elites=6, iterations=3)).run(oracle)
+    assert out["metrics"]["success_rate"] == 1.0
+    assert all(e["final"]["pos_dist"] < 0.5 for e in out["episodes"])
+    # the same instances without planning stay unsolved
+    zero = pointmaze_evaluator(CEMPlanner(horizon=5, num_samples=1, num_elites=1, iterations=1, init_std=1e-6))
+    assert zero.run(oracle)["metrics"]["success_rate"] == 0.0
