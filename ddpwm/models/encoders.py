@@ -312,3 +312,4 @@ def _build_dinov2(d: dict) -> DinoV2Encoder:
         names = [f.name for f in dataclasses.fields(DinoV2Config)]
         raise ValueError(f"bad dinov2 encoder config {d}: {e}; fields are {names}") from None
     return DinoV2Encoder(cfg)
+from ddpwm.models import ssl_encoder as _ssl_encoder  # noqa: E402,F401  (registers kind "pretrained")

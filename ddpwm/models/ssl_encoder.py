@@ -29,6 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ddpwm.models.encoders import register_encoder
+
 CHECKPOINT_FORMAT = "ddpwm-ssl-encoder"
 CHECKPOINT_VERSION = 1
 
@@ -234,6 +236,7 @@ def load_encoder_checkpoint(
     return model.freeze(), dict(payload.get("meta", {}))
 
 
+@register_encoder("pretrained")
 def build_pretrained_encoder(cfg: Any) -> SSLViT:
     """Builder registered as encoder kind ``pretrained``: ``cfg`` has ``ckpt`` and optional ``image_size``,
     ``patch_size`` (refused when they differ from the checkpoint's) and ``dtype`` (float32 only on CPU)."""

@@ -1,0 +1,36 @@
+# @package _global_
+# Self-supervised pretraining of the observation model (issue 8): a ViT patch encoder trained on the dataset's
+# frames and actions only (no simulator state), for planning where DINOv2's weights are absent.
+#   python train.py stage=encoder env=wall data.data_dir=DATASET
+# writes ${paths.output_dir}/encoder.pt after every epoch; use it as encoder=pretrained encoder.ckpt=THAT_FILE.
+# Objective: ddpwm/training/encoder_module.py (temporal-distance InfoNCE on the token-MSE cost, see its docstring
+# for the measured comparison).
+defaults:
+  - override /encoder: pretrained   # image_size / patch_size of the ViT trained here
+stage:
+  name: encoder
+  monitor: val/loss
+module:
+  _target_: ddpwm.training.encoder_module.EncoderPretrainModule
+  vit: {embed_dim: 96, depth: 3, num_heads: 4, mlp_ratio: 4.0, seed: 0}
+  tc_weight: 1.0
+  idm_weight: 0.0
+  sparse_weight: 0.0
+  init_tau: 0.1
+  change_threshold: 0.02
+  warmup_steps: 50
+  export_path: null        # null: ${paths.output_dir}/encoder.pt
+  model: null              # no world model in this stage
+  init_from: null
+data:
+  num_hist: 1
+  num_pred: 5              # windows of 6 frames, frameskip env steps apart: offsets 1..5 model steps
+  batch_size: 16
+  use_cache: false
+  return_visual: true
+optimizer:
+  lr: 2.0e-3
+  weight_decay: 0.05
+trainer:
+  max_epochs: 100
+  max_steps: 600

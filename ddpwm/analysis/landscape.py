@@ -1,0 +1,298 @@
+"""Cost landscape of an observation model on a task: does MSE in its patch tokens tell a planner how far it is?
+
+    python -m ddpwm.analysis.landscape env=wall encoder=pretrained ckpt=outputs/wall/encoder/encoder.pt
+    python -m ddpwm.analysis.landscape env=pointmaze encoder=random baselines=[pixels]
+
+For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, the random DINOv2 stand-in
+``random`` and ``dinov2`` when its weights are present) it measures, on states placed with ``set_state``:
+
+* ``spearman``: over random (state, goal) pairs drawn from the task's own start/goal sampler, the Spearman rank
+  correlation between the planning cost MSE(z(state), z(goal)) and the true distance of the states' position
+  dimensions (``scipy.stats.spearmanr``).
+* ``flat_share``: among the pairs farther apart than ``far``, the share whose cost does not fall -- by more
+  than ``eps`` relative -- when the state moves ``probe_step`` straight towards the goal: there the planner
+  gets no signal (pixels, for instance, once the agent no longer overlaps its goal).
+* ``change_share`` (the paper's Fig. 1b premise): over data-policy transitions of one model step (frameskip
+  env steps), the share of the token-change energy sum_i ||z'_i - z_i||^2 that falls in the patches whose
+  pixels changed, next to ``changed_patch_frac``, the share of patches that changed at all (what the energy
+  share would be if the change were spread evenly).
+
+Writes ``output`` (JSON, atomically) and prints a table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from scipy.stats import spearmanr
+from torch import nn
+
+from ddpwm.models.ssl_encoder import changed_patches, preprocess
+
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+
+class PixelPatches(nn.Module):
+    """The pixel baseline in the encoder interface: each token is its patch's raw pixels in [0, 1]."""
+
+    def __init__(self, image_size: int = 64, patch_size: int = 8) -> None:
+        super().__init__()
+        if image_size % patch_size:
+            raise ValueError(f"pixels: image_size {image_size} must be a multiple of patch_size {patch_size}")
+        self.image_size, self.patch_size = image_size, patch_size
+        self.num_patches = (image_size // patch_size) ** 2
+        self.embed_dim = 3 * patch_size * patch_size
+        self.name = f"pixels-{image_size}px-p{patch_size}"
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = preprocess(images, self.image_size) * 0.5 + 0.5  # (B, 3, S, S) in [0, 1]
+        p = self.patch_size
+        patches = nn.functional.unfold(x, kernel_size=p, stride=p)  # (B, 3*p*p, N)
+        return patches.transpose(1, 2)  # (B, N, 3*p*p)
+
+    def cache_key(self) -> str:
+        return self.name
+
+
+def build_landscape_encoder(cfg: Any) -> nn.Module:
+    """``kind: pixels`` here; every other kind through the model registry (``ddpwm.models.encoders``)."""
+    if cfg.get("kind") == "pixels":
+        return PixelPatches(int(cfg.get("image_size", 64)), int(cfg.get("patch_size", 8)))
+    from ddpwm.models.encoders import build_encoder
+
+    return build_encoder(cfg)
+
+
+# ---- the measurements (plain functions: the tests call them on hand-made cases) ------------------------------
+def pair_costs(z_state: torch.Tensor, z_goal: torch.Tensor) -> np.ndarray:
+    """Planning cost of each pair: MSE over all patch tokens, (P, N, D) x 2 -> (P,)."""
+    return (z_state.float() - z_goal.float()).pow(2).mean(dim=(1, 2)).cpu().numpy()
+
+
+def rank_correlation(cost: np.ndarray, distance: np.ndarray) -> float:
+    """Spearman correlation of cost and distance (NaN when either is constant)."""
+    if np.ptp(cost) == 0 or np.ptp(distance) == 0:
+        return float("nan")
+    return float(spearmanr(cost, distance).statistic)
+
+
+def flat_share(cost: np.ndarray, cost_closer: np.ndarray, distance: np.ndarray, far: float, eps: float) -> float:
+    """Share of far pairs (distance > ``far``) whose cost drops by less than ``eps`` (relative) when the state
+    moves towards the goal; NaN without far pairs."""
+    far_mask = distance > far
+    if not far_mask.any():
+        return float("nan")
+    drop = (cost[far_mask] - cost_closer[far_mask]) / np.maximum(cost[far_mask], 1e-12)
+    return float((drop < eps).mean())
+
+
+def change_energy_share(z_prev: torch.Tensor, z_next: torch.Tensor, moved: torch.Tensor) -> tuple[float, float]:
+    """(energy share in the moved patches, share of patches that moved), averaged over transitions.
+
+    z_prev, z_next: (M, N, D) tokens; moved: (M, N) bool. Transitions without any token change are skipped."""
+    energy = (z_next.float() - z_prev.float()).pow(2).sum(-1)  # (M, N)
+    total = energy.sum(1)  # (M,)
+    keep = total > 0
+    share = ((energy * moved).sum(1)[keep] / total[keep]).mean().item() if keep.any() else float("nan")
+    return share, moved.float().mean().item()
+
+
+# ---- sampling states from the task ----------------------------------------------------------------------------
+class TaskProbe:
+    """Places a task's env in given states and renders them; draws the pairs and transitions measured."""
+
+    def __init__(self, env_cfg: Any, img_size: int, seed: int) -> None:
+        from ddpwm.envs import env_id
+
+        kwargs = dict(OmegaConf.to_container(env_cfg.kwargs, resolve=True)) if env_cfg.get("kwargs") else {}
+        kwargs["img_size"] = img_size
+        self.gym_env = gym.make(env_id(env_cfg.id), render_mode="rgb_array", **kwargs)
+        self.gym_env.reset(seed=seed)
+        self.env = self.gym_env.unwrapped
+        self.frameskip = int(env_cfg.frameskip)
+
+    def render_states(self, states: np.ndarray) -> torch.Tensor:
+        """(M, state_dim) -> (M, 3, S, S) uint8 frames."""
+        frames = []
+        for s in states:
+            self.env.set_state(s)
+            frames.append(np.asarray(self.env.render()))
+        return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).contiguous()
+
+    def sample_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` states from the task's evaluation sampler (starts and goals pooled)."""
+        states: list[np.ndarray] = []
+        while len(states) < n:
+            start, goal = self.env.sample_start_goal(rng)
+            states += [np.asarray(start, np.float64), np.asarray(goal, np.float64)]
+        return np.stack(states[:n])
+
+    def transitions(self, rng: np.random.Generator, starts: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """One model step (``frameskip`` env steps of the data policy) from each start: two (M, 3, S, S) batches."""
+        before, after = [], []
+        for s in starts:
+            self.env.set_state(s)
+            obs = self.env.observation()
+            before.append(obs["visual"])
+            policy = self.env.data_policy(rng)
+            for _ in range(self.frameskip):
+                obs, *_ = self.env.step(policy(obs))
+            after.append(obs["visual"])
+        to_t = lambda xs: torch.from_numpy(np.stack(xs)).permute(0, 3, 1, 2).contiguous()  # noqa: E731
+        return to_t(before), to_t(after)
+
+
+@torch.no_grad()
+def encode(encoder: nn.Module, frames: torch.Tensor, batch_size: int) -> torch.Tensor:
+    """(M, 3, S, S) uint8 -> (M, N, D) tokens, in chunks."""
+    return torch.cat([encoder(frames[i : i + batch_size]).float() for i in range(0, len(frames), batch_size)])
+
+
+def measure(
+    encoder: nn.Module, frames: dict[str, torch.Tensor], pairs: dict[str, np.ndarray], cfg: Any
+) -> dict[str, Any]:
+    """All metrics of one encoder on the rendered probe set (see the module docstring)."""
+    t0 = time.perf_counter()
+    bs = int(cfg.batch_size)
+    z_pool = encode(encoder, frames["pool"], bs)  # (M, N, D)
+    z_goal = z_pool[pairs["goal"]]  # (P, N, D)
+    cost = pair_costs(z_pool[pairs["state"]], z_goal)
+    z_closer = encode(encoder, frames["closer"], bs)  # (Q, N, D), Q probes = the first Q pairs
+    q = len(z_closer)
+    cost_closer = pair_costs(z_closer, z_goal[:q])
+    moved = changed_patches(frames["before"], frames["after"], encoder.image_size, encoder.patch_size,
+                            float(cfg.change_threshold))
+    share, moved_frac = change_energy_share(
+        encode(encoder, frames["before"], bs), encode(encoder, frames["after"], bs), moved
+    )
+    dist = pairs["distance"]
+    return {
+        "encoder": encoder.name,
+        "cache_key": encoder.cache_key(),
+        "num_patches": int(encoder.num_patches),
+        "spearman": rank_correlation(cost, dist),
+        "flat_share": flat_share(cost[:q], cost_closer, dist[:q], float(cfg.task.far), float(cfg.eps)),
+        "change_share": share,
+        "changed_patch_frac": moved_frac,
+        # the first pool state rendered a second time: placing the same state again must cost exactly 0
+        "cost_identical": float(pair_costs(encode(encoder, frames["again"], bs), z_pool[:1])[0]),
+        "cost_median": float(np.median(cost)),
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+
+
+def probe_set(cfg: Any) -> tuple[dict[str, torch.Tensor], dict[str, np.ndarray]]:
+    """Render the pool of states, the pairs' 'one step closer' states and the transitions of the task."""
+    rng = np.random.default_rng(int(cfg.seed))
+    probe = TaskProbe(cfg.env, int(cfg.img_size), int(cfg.seed))
+    dims = list(cfg.task.position_dims)
+    pool = probe.sample_states(rng, int(cfg.num_states))
+    state = rng.integers(0, len(pool), int(cfg.num_pairs))
+    goal = (state + rng.integers(1, len(pool), len(state))) % len(pool)  # never the state itself
+    delta = pool[goal][:, dims] - pool[state][:, dims]  # (P, d)
+    distance = np.linalg.norm(delta, axis=1)
+    q = min(int(cfg.num_probes), len(state))
+    closer = pool[state[:q]].copy()
+    unit = delta[:q] / np.maximum(distance[:q, None], 1e-12)
+    closer[:, dims] += float(cfg.task.probe_step) * unit
+    starts = pool[rng.choice(len(pool), int(cfg.num_transitions), replace=len(pool) < int(cfg.num_transitions))]
+    before, after = probe.transitions(rng, starts)
+    frames = {"pool": probe.render_states(pool), "closer": probe.render_states(closer), "before": before,
+              "after": after, "again": probe.render_states(pool[:1])}
+    probe.gym_env.close()
+    return frames, {"state": state, "goal": goal, "distance": distance}
+
+
+def run(cfg: DictConfig, encoder_cfgs: dict[str, Any]) -> dict[str, Any]:
+    """Measure every encoder of ``encoder_cfgs`` (name -> encoder config) on the task of ``cfg``."""
+    torch.manual_seed(int(cfg.seed))
+    frames, pairs = probe_set(cfg)
+    rows: dict[str, Any] = {}
+    for label, enc_cfg in encoder_cfgs.items():
+        try:
+            encoder = build_landscape_encoder(enc_cfg)
+        except (FileNotFoundError, OSError) as err:
+            if label == "dinov2":  # the real DINOv2 only "when its weights are present"
+                rows[label] = {"absent": str(err).splitlines()[0]}
+                continue
+            raise
+        rows[label] = measure(encoder.eval(), frames, pairs, cfg)
+    return {
+        "env": cfg.env.name,
+        "settings": {k: OmegaConf.to_container(cfg, resolve=True)[k] for k in
+                     ("seed", "img_size", "num_states", "num_pairs", "num_probes", "num_transitions", "eps",
+                      "change_threshold", "task")},
+        "distance": {"min": float(pairs["distance"].min()), "median": float(np.median(pairs["distance"])),
+                     "max": float(pairs["distance"].max())},
+        "encoders": rows,
+    }
+
+
+def format_table(result: dict[str, Any]) -> str:
+    head = f"{'encoder':<28}{'spearman':>9}{'flat':>7}{'chg_share':>10}{'chg_frac':>9}{'cost(s,s)':>10}{'sec':>7}"
+    lines = [f"cost landscape on {result['env']}", head, "-" * len(head)]
+    for label, r in result["encoders"].items():
+        if "absent" in r:
+            lines.append(f"{label:<28}  weights absent: {r['absent'][:80]}")
+            continue
+        lines.append(f"{label + ' ' + r['encoder'][:27 - len(label)]:<28}{r['spearman']:>9.3f}{r['flat_share']:>7.2f}"
+                     f"{r['change_share']:>10.3f}{r['changed_patch_frac']:>9.3f}{r['cost_identical']:>10.2g}"
+                     f"{r['seconds']:>7.1f}")
+    return "\n".join(lines)
+
+
+def write_json(result: dict[str, Any], path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(result, f, indent=2, allow_nan=True)
+    os.replace(tmp, path)
+    return path
+
+
+def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:
+    """The landscape config under ``overrides`` and the encoder configs to measure (selected + baselines)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    from ddpwm.utils.config import register_resolvers
+
+    register_resolvers()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = hydra_compose(config_name="landscape", overrides=overrides)
+        encoders: dict[str, Any] = {}
+        for name in cfg.baselines:
+            if name == "pixels":
+                encoders[name] = cfg.pixels
+            else:  # a group option of conf/encoder, composed like the selected one
+                base = [o for o in overrides if not o.lstrip("+~").startswith(("encoder=", "encoder."))]
+                encoders[name] = hydra_compose(config_name="landscape", overrides=base + [f"encoder={name}"]).encoder
+        if cfg.get("encoder") is not None:
+            encoders[cfg.encoder.get("kind", "encoder")] = cfg.encoder
+    return cfg, encoders
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    cfg, encoders = compose(list(sys.argv[1:] if argv is None else argv))
+    torch.set_num_threads(int(cfg.num_threads) if cfg.get("num_threads") else torch.get_num_threads())
+    result = run(cfg, encoders)
+    path = write_json(result, cfg.output)
+    print(format_table(result))
+    print(f"wrote {path}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,92 @@
+"""The cost-landscape measurement (issue 8): hand-made cases for each metric and the command end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from scipy.stats import spearmanr
+
+from ddpwm.analysis import landscape as ls
+from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
+
+
+def test_rank_correlation_matches_scipy_on_known_numbers():
+    cost = np.array([0.1, 0.2, 0.3, 0.5, 0.4])
+    dist = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    # ranks (1, 2, 3, 5, 4) vs (1, 2, 3, 4, 5): 1 - 6 * sum d^2 / (n (n^2 - 1)) = 1 - 6 * 2 / 120 = 0.9
+    assert ls.rank_correlation(cost, dist) == pytest.approx(0.9)
+    rng = np.random.default_rng(0)
+    c, d = rng.normal(size=50), rng.normal(size=50)
+    assert ls.rank_correlation(c, d) == pytest.approx(spearmanr(c, d).statistic)
+    assert np.isnan(ls.rank_correlation(np.ones(5), dist))  # a flat cost carries no ranking
+
+
+def test_pair_costs_zero_for_identical_tokens_and_mse_otherwise():
+    z = torch.randn(3, 4, 5)
+    assert np.all(ls.pair_costs(z, z.clone()) == 0)
+    other = z + 2.0
+    np.testing.assert_allclose(ls.pair_costs(z, other), np.full(3, 4.0), rtol=1e-6)
+
+
+def test_flat_share_counts_far_pairs_without_a_cost_drop():
+    dist = np.array([1.0, 20.0, 30.0, 40.0])
+    cost = np.array([1.0, 1.0, 2.0, 3.0])
+    closer = np.array([0.5, 1.0, 1.0, 2.999])  # far pairs: drop 0, 50 %, 0.03 %
+    assert ls.flat_share(cost, closer, dist, far=10.0, eps=0.01) == pytest.approx(2 / 3)
+    assert np.isnan(ls.flat_share(cost, closer, dist, far=100.0, eps=0.01))
+
+
+def test_change_energy_share():
+    z0 = torch.zeros(2, 4, 3)
+    z1 = z0.clone()
+    z1[0, 1] = 1.0  # all of transition 0's change in patch 1
+    z1[1] = 1.0  # transition 1: the same change everywhere
+    moved = torch.tensor([[False, True, False, False], [True, False, False, False]])
+    share, frac = ls.change_energy_share(z0, z1, moved)
+    assert share == pytest.approx((1.0 + 0.25) / 2) and frac == pytest.approx(2 / 8)
+
+
+def test_pixel_baseline_tokens_are_patch_pixels():
+    enc = ls.PixelPatches(image_size=8, patch_size=4)
+    img = torch.zeros(1, 3, 8, 8)
+    img[0, :, 4:, :4] = 1.0  # bottom-left patch (index 2)
+    z = enc(img)
+    assert z.shape == (1, 4, 48) and enc.num_patches == 4 and enc.embed_dim == 48
+    assert z[0].sum(-1).tolist() == [0.0, 0.0, 48.0, 0.0]
+
+
+def test_same_state_rendered_twice_costs_zero():
+    cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "conf" / "env" / "wall.yaml")
+    probe = ls.TaskProbe(cfg, img_size=32, seed=0)
+    states = probe.sample_states(np.random.default_rng(0), 3)
+    frames = probe.render_states(np.concatenate([states, states[:1]]))
+    enc = SSLViT(SSLEncoderConfig(image_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2)).freeze()
+    z = ls.encode(enc, frames, batch_size=2)
+    assert ls.pair_costs(z[3:], z[:1])[0] == 0.0
+    assert ls.pair_costs(z[1:2], z[:1])[0] > 0.0
+
+
+def test_landscape_command_end_to_end(tmp_path, capsys):
+    ckpt = save_encoder_checkpoint(
+        SSLViT(SSLEncoderConfig(image_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2)), tmp_path / "e.pt"
+    )
+    out = tmp_path / "landscape.json"
+    result = ls.main([
+        "env=wall", "encoder=pretrained", f"ckpt={ckpt}", "encoder.image_size=32", "baselines=[pixels]",
+        "pixels.image_size=32", "img_size=32", "num_states=16", "num_pairs=40", "num_probes=8",
+        "num_transitions=4", f"output={out}",
+    ])
+    saved = json.loads(out.read_text())
+    assert saved["env"] == "wall" and set(saved["encoders"]) == {"pixels", "pretrained"}
+    for row in result["encoders"].values():
+        assert row["cost_identical"] == 0.0
+        assert -1.0 <= row["spearman"] <= 1.0 and 0.0 <= row["flat_share"] <= 1.0
+        assert 0.0 < row["changed_patch_frac"] < 1.0
+    # raw pixels change only where the pixels changed (up to changes below the threshold)
+    assert result["encoders"]["pixels"]["change_share"] > 0.95
+    assert "spearman" in capsys.readouterr().out

@@ -1,0 +1,159 @@
+"""The self-supervised patch encoder (issue 8): interface, checkpoints, refusal of other sizes, the objective."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ddpwm.envs import env_id
+from ddpwm.models.encoders import build_encoder
+from ddpwm.models.ssl_encoder import (
+    SSLEncoderConfig,
+    SSLViT,
+    changed_patches,
+    load_encoder_checkpoint,
+    save_encoder_checkpoint,
+)
+from ddpwm.training.encoder_module import EncoderPretrainModule, token_mse_matrix
+
+TINY = dict(image_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2)
+OPTIMIZER = {"_target_": "torch.optim.AdamW", "_partial_": True, "lr": 3e-3, "weight_decay": 0.0}
+
+
+def _images(n: int, size: int = 48, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (n, 3, size, size), generator=g, dtype=torch.uint8)
+
+
+def test_interface_shapes_and_input_types():
+    enc = SSLViT(SSLEncoderConfig(**TINY)).freeze()
+    assert (enc.embed_dim, enc.patch_size, enc.image_size, enc.num_patches) == (32, 8, 32, 16)
+    imgs = _images(3)  # 48 px: resized to 32
+    with torch.no_grad():
+        z = enc(imgs)
+        z_float = enc(imgs.float() / 255.0)
+    assert z.shape == (3, 16, 32)
+    torch.testing.assert_close(z, z_float)
+    with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
+        enc(torch.zeros(2, 32, 32, 3))
+
+
+def test_frozen_features_are_deterministic(tmp_path):
+    path = save_encoder_checkpoint(SSLViT(SSLEncoderConfig(**TINY)), tmp_path / "enc.pt")
+    a, _ = load_encoder_checkpoint(path)
+    b, _ = load_encoder_checkpoint(path)
+    a.train()  # a frozen encoder stays in eval mode
+    assert not a.training and not any(p.requires_grad for p in a.parameters())
+    imgs = _images(4)
+    with torch.no_grad():
+        z1, z2, z3 = a(imgs), a(imgs), b(imgs)
+        z_single = a(imgs[2:3])
+    assert torch.equal(z1, z2) and torch.equal(z1, z3)
+    torch.testing.assert_close(z_single, z1[2:3])  # a frame's tokens do not depend on the rest of the batch
+
+
+def test_checkpoint_round_trip_and_cache_key(tmp_path):
+    model = SSLViT(SSLEncoderConfig(**TINY, seed=3))
+    path = save_encoder_checkpoint(model, tmp_path / "sub" / "enc.pt", meta={"objective": {"tc": 1.0}})
+    loaded, meta = load_encoder_checkpoint(path, image_size=32, patch_size=8)
+    assert meta == {"objective": {"tc": 1.0}}
+    assert loaded.cfg == model.cfg
+    imgs = _images(2)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(imgs), model.eval()(imgs))
+    # built through the registry as encoder kind "pretrained"
+    built = build_encoder({"kind": "pretrained", "ckpt": str(path), "image_size": 32, "patch_size": 8})
+    assert built.cache_key() == loaded.cache_key()
+    assert not list(tmp_path.glob("sub/*.tmp"))  # the atomic write left no temp file
+    # other weights -> other checkpoint content -> other cache key
+    other = save_encoder_checkpoint(SSLViT(SSLEncoderConfig(**TINY, seed=4)), tmp_path / "other.pt")
+    assert load_encoder_checkpoint(other)[0].cache_key() != loaded.cache_key()
+
+
+@pytest.mark.parametrize("key,value", [("image_size", 64), ("patch_size", 4)])
+def test_refuses_checkpoint_of_another_size(tmp_path, key, value):
+    path = save_encoder_checkpoint(SSLViT(SSLEncoderConfig(**TINY)), tmp_path / "enc.pt")
+    with pytest.raises(ValueError, match=rf"trained with {key}={TINY[key]}.*asks for {key}={value}"):
+        load_encoder_checkpoint(path, **{key: value})
+    with pytest.raises(ValueError, match=key):
+        build_encoder({"kind": "pretrained", "ckpt": str(path), "image_size": 32, "patch_size": 8, key: value})
+
+
+def test_refuses_foreign_or_missing_checkpoint(tmp_path):
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {}}, foreign)
+    with pytest.raises(ValueError, match="not a ddpwm self-supervised encoder checkpoint"):
+        load_encoder_checkpoint(foreign)
+    with pytest.raises(FileNotFoundError, match="stage=encoder"):
+        load_encoder_checkpoint(tmp_path / "missing.pt")
+    with pytest.raises(ValueError, match="needs a checkpoint"):
+        build_encoder({"kind": "pretrained", "ckpt": None})
+
+
+def test_changed_patches_marks_only_the_moved_patch():
+    prev = torch.zeros(1, 3, 32, 32, dtype=torch.uint8)
+    nxt = prev.clone()
+    nxt[0, :, 9:12, 17:20] = 255  # inside patch (row 1, col 2) of the 4 x 4 grid
+    moved = changed_patches(prev, nxt, image_size=32, patch_size=8, threshold=0.02)
+    assert moved.shape == (1, 16) and moved[0].nonzero().flatten().tolist() == [1 * 4 + 2]
+
+
+def test_token_mse_matrix_matches_direct_computation():
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(5, 4, 3, generator=g), torch.randn(6, 4, 3, generator=g)
+    direct = (a[:, None] - b[None]).pow(2).mean(dim=(2, 3))
+    torch.testing.assert_close(token_mse_matrix(a, b), direct, rtol=1e-4, atol=1e-5)
+
+
+def _wall_windows(episodes: int, length: int, size: int, seed: int = 0):
+    """Frames of random-policy Wall episodes: (E, L, 3, S, S) uint8 and (E, L-1, 2) actions."""
+    env = gym.make(env_id("wall"), render_mode="rgb_array", img_size=size)
+    rng = np.random.default_rng(seed)
+    frames, actions = [], []
+    for e in range(episodes):
+        obs, _ = env.reset(seed=seed + e)
+        policy = env.unwrapped.data_policy(rng)
+        f, acts = [obs["visual"]], []
+        for _ in range(length - 1):
+            a = policy(obs)
+            obs, *_ = env.step(a)
+            f.append(obs["visual"])
+            acts.append(a)
+        frames.append(np.stack(f))
+        actions.append(np.stack(acts))
+    env.close()
+    return torch.from_numpy(np.stack(frames)).permute(0, 1, 4, 2, 3), torch.from_numpy(np.stack(actions))
+
+
+@pytest.mark.parametrize("weights", [dict(tc_weight=1.0, sparse_weight=0.5), dict(tc_weight=0.0, idm_weight=1.0)])
+def test_objective_loss_falls_on_a_tiny_dataset(tmp_path, weights):
+    torch.manual_seed(0)
+    frames, actions = _wall_windows(episodes=6, length=16, size=32)
+    fs, T = 3, 4
+    module = EncoderPretrainModule(
+        encoder={"image_size": 32, "patch_size": 8}, vit=dict(embed_dim=32, depth=1, num_heads=2),
+        settings={"frameskip": fs, "action_dim": 2}, optimizer=OPTIMIZER, warmup_steps=1, **weights,
+    )
+    # fixed batch of windows: T frames fs steps apart, the fs actions between two frames concatenated
+    starts = torch.tensor([0, 3, 6])
+    idx = starts[:, None] + torch.arange(T)[None] * fs  # (3, T)
+    visual = frames[:, idx].flatten(0, 1)  # (6*3, T, 3, S, S)
+    act = torch.stack([actions[:, s : s + (T - 1) * fs] for s in starts.tolist()], 1).flatten(0, 1)
+    act = ((act - act.mean()) / act.std()).reshape(len(visual), T - 1, fs * 2)
+    batch = {"visual": visual, "action": act}
+    opt = module.configure_optimizers()["optimizer"]
+    losses = []
+    for _ in range(40):
+        out = module.losses(batch)
+        opt.zero_grad()
+        out["loss"].backward()
+        opt.step()
+        losses.append(out["loss"].item())
+    assert np.mean(losses[-5:]) < 0.9 * np.mean(losses[:5]), losses
+    path = module.export_encoder(tmp_path / "encoder.pt")
+    enc, meta = load_encoder_checkpoint(path, image_size=32, patch_size=8)
+    assert meta["objective"]["tc"] == weights.get("tc_weight", 0.0)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(visual[:2, 0]), module.encoder.eval()(visual[:2, 0]))
