@@ -163,21 +163,24 @@ class PointMazeEnv(TaskEnv):
             }
         )
 
-        self._space = pymunk.Space()
-        self._space.gravity = (0.0, 0.0)
-        self._space.collision_slop = 1e-4  # world units are maze cells: the default 0.1 would be the ball's radius
-        for a, b in wall_edges(self.layout):
-            seg = pymunk.Segment(self._space.static_body, a, b, 0.0)
-            seg.friction, seg.elasticity = 0.0, 0.0
-            self._space.add(seg)
-        self._ball = pymunk.Body(BALL_MASS, float("inf"))  # slide joints: the ball never rotates
-        ball = pymunk.Circle(self._ball, BALL_RADIUS)
-        ball.friction, ball.elasticity = 0.0, 0.0
-        self._space.add(self._ball, ball)
-        self._ball.position = (1.0, 1.0)
-
+        self._build_space()
         self._px_per_unit = self.img_size / (hi - lo)
         self._background = self._draw_background()
+
+    def _build_space(self) -> None:
+        space = pymunk.Space()
+        space.gravity = (0.0, 0.0)
+        space.collision_slop = 1e-4  # world units are maze cells: the default 0.1 would be the ball's radius
+        for a, b in wall_edges(self.layout):
+            seg = pymunk.Segment(space.static_body, a, b, 0.0)
+            seg.friction, seg.elasticity = 0.0, 0.0
+            space.add(seg)
+        ball = pymunk.Body(BALL_MASS, float("inf"))  # slide joints: the ball never rotates
+        shape = pymunk.Circle(ball, BALL_RADIUS)
+        shape.friction, shape.elasticity = 0.0, 0.0
+        ball.position = (1.0, 1.0)
+        space.add(ball, shape)
+        self._space, self._ball = space, ball
 
     # ---------------------------------------------------------------- rendering
     def to_pixels(self, x: float, y: float) -> tuple[float, float]:
@@ -251,6 +254,9 @@ class PointMazeEnv(TaskEnv):
         lo, hi = self._extent
         if not (lo <= s[0] <= hi and lo <= s[1] <= hi):
             raise ValueError(f"pointmaze: ball position ({s[0]}, {s[1]}) is outside the maze [{lo}, {hi}]^2")
+        # a fresh pymunk space, so cached contacts of the old one cannot carry over: the state alone fixes
+        # what follows
+        self._build_space()
         self._ball.position = (float(s[0]), float(s[1]))
         self._ball.velocity = (float(s[2]), float(s[3]))
         self._space.reindex_shapes_for_body(self._ball)

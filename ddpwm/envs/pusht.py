@@ -121,7 +121,9 @@ class PushTEnv(TaskEnv):
     origin (the middle of the bar's top edge), the angle is taken modulo 2 pi. ``set_state`` sets the angle
     before the position, as the reference does (pymunk rotates about the centre of gravity), so a state
     from DINO-WM's released data reproduces its scene; unlike the reference it runs no physics step, so
-    ``get_state()`` returns exactly the state that was set.
+    ``get_state()`` returns exactly the state that was set. It rebuilds the pymunk space, so the state alone
+    fixes what follows (with the same actions, bit-identical to the reference's physics while targets stay
+    inside the world).
 
     ## Rewards and termination
     Reward ``clip(coverage / 0.95, 0, 1)`` of the fixed goal T (the original task's); ``info["coverage"]``.
@@ -276,14 +278,17 @@ class PushTEnv(TaskEnv):
 
     def set_state(self, state) -> None:
         s = self.check_state(state)
-        self._agent.velocity = (float(s[5]), float(s[6]))
-        self._agent.position = (float(s[0]), float(s[1]))
+        # a fresh pymunk space: cached contacts (warm-start impulses) and the spatial index of the old one
+        # would make what follows depend on the history, not only on the state (about 0.5 ms)
+        self._build_space()
+        agent, block = self._agent, self._block
+        agent.velocity = (float(s[5]), float(s[6]))
+        agent.position = (float(s[0]), float(s[1]))
         # angle first: pymunk rotates about the centre of gravity, so the position set afterwards is exact
-        self._block.angle = float(s[4])
-        self._block.position = (float(s[2]), float(s[3]))
-        self._block.velocity, self._block.angular_velocity = (0.0, 0.0), 0.0
-        self._space.reindex_shapes_for_body(self._agent)
-        self._space.reindex_shapes_for_body(self._block)
+        block.angle = float(s[4])
+        block.position = (float(s[2]), float(s[3]))
+        self._space.reindex_shapes_for_body(agent)
+        self._space.reindex_shapes_for_body(block)
 
     def eval_state(self, goal_state, state) -> dict[str, Any]:
         goal = np.asarray(goal_state, dtype=np.float64).reshape(-1)

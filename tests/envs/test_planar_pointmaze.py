@@ -146,3 +146,20 @@ def test_bad_input_raises_or_clips():
     env.set_state([2.8, 1.0, 0.0, 0.0])
     env.step(np.array([0.0, 1.0]))
     np.testing.assert_array_equal(env.get_state(), clipped)
+
+
+def test_a_reused_env_behaves_like_a_fresh_one():
+    """Resetting into a state must not carry pymunk's cached contacts over from the previous episode."""
+    used = make()
+    used.reset(seed=0, options={"state": [0.8, 0.8, 0.0, 0.0]})
+    for _ in range(30):  # rest against the middle wall
+        used.step(np.array([1.0, 0.3]))
+    runs = []
+    for env in (used, make()):
+        _, info = env.reset(seed=0, options={"state": [1.1, 1.0, 4.0, 0.0]})  # towards the same wall
+        states = [info["state"]]
+        for _ in range(10):
+            _, _, _, _, info = env.step(np.array([1.0, -0.2]))
+            states.append(info["state"])
+        runs.append(np.stack(states))
+    np.testing.assert_array_equal(runs[0], runs[1])

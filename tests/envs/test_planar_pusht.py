@@ -198,3 +198,22 @@ def test_bad_input_raises_or_clips():
     for _ in range(20):  # targets beyond the world are clipped to it
         _, _, _, _, info = env.step(np.array([1.0, -1.0]))
     assert info["state"][0] <= pt.WORLD + 1.0 and info["state"][1] >= -1.0
+
+
+def test_a_reused_env_behaves_like_a_fresh_one():
+    """Resetting into a state must not carry pymunk's cached contacts over from the previous episode."""
+    used = make()
+    obs, _ = used.reset(seed=8)
+    policy = used.data_policy(np.random.default_rng(8))
+    for _ in range(200):  # an episode with plenty of agent-block contacts
+        obs, *_ = used.step(policy(obs))
+    runs = []
+    for env in (used, make()):
+        obs, info = env.reset(seed=9)
+        policy = env.data_policy(np.random.default_rng(9))
+        states = [info["state"]]
+        for _ in range(30):
+            obs, _, _, _, info = env.step(policy(obs))
+            states.append(info["state"])
+        runs.append(np.stack(states))
+    np.testing.assert_array_equal(runs[0], runs[1])
