@@ -57,6 +57,7 @@ class DDPWM(WorldModel):
         for m in (self.proprio_encoder, self.action_encoder, self.fusion, self.localizer, self.primary, self.lrm):
             if m is not None:
                 init_weights(m)
+        self.localizer.init_head_prior()
 
     def stage_modules(self, stage: str) -> list[nn.Module]:
         """Modules trained in a stage: localizer = embeddings + fusion + localizer; primary; lrm."""
@@ -105,13 +106,14 @@ class DDPWM(WorldModel):
             return assemble(tokens[:, -1], fg, idx, is_fg)
         return self.correct_background(fused, fg, idx, is_fg)
 
-    def foreground_proprio(self, fg: torch.Tensor, is_fg: torch.Tensor) -> torch.Tensor:
-        """Next proprio embedding (B, Dp): mean of the primary's proprio outputs over the changed slots
-        (over all k slots for a sample with no changed patch)."""
+    def foreground_proprio(self, fg: torch.Tensor, is_fg: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+        """Next proprio embedding (B, Dp): mean of the primary's proprio outputs over the changed slots; a sample
+        with no changed patch keeps its current proprio (nothing moves), like the copied background."""
         dv, dp = self.visual_dim, self.cfg.proprio_emb_dim
-        w = is_fg.float()
-        w = torch.where(w.sum(1, keepdim=True) > 0, w, torch.ones_like(w))  # (B, k)
-        return (fg[..., dv : dv + dp] * w.unsqueeze(-1)).sum(1) / w.sum(1, keepdim=True)
+        w = is_fg.float().unsqueeze(-1)  # (B, k, 1)
+        n = w.sum(1)  # (B, 1)
+        mean = (fg[..., dv : dv + dp] * w).sum(1) / n.clamp(min=1)
+        return torch.where(n > 0, mean, current[:, 0, dv : dv + dp])
 
     def step(self, tokens: torch.Tensor, generator: torch.Generator | None = None) -> dict:
         """One full model step with every intermediate: tokens (B, h, N, D) -> dict of
@@ -125,4 +127,5 @@ class DDPWM(WorldModel):
 
     def predict_next(self, tokens: torch.Tensor) -> dict:
         out = self.step(tokens)
-        return {"visual": out["next"][..., : self.visual_dim], "proprio": self.foreground_proprio(out["fg"], out["is_fg"])}
+        proprio = self.foreground_proprio(out["fg"], out["is_fg"], tokens[:, -1])
+        return {"visual": out["next"][..., : self.visual_dim], "proprio": proprio}

@@ -8,6 +8,7 @@ sub-patch (layout: see ``ddpwm.models.labels``). Mask: m_i = 1 iff max_j sigmoid
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -25,6 +26,7 @@ class LocalizerConfig:
     mlp_ratio: float = 4.0  # MLP hidden = mlp_ratio * proj_dim
     dropout: float = 0.1
     tau: float = 0.5
+    prior: float = 0.01  # initial change probability of the head (its bias), as RetinaNet's prior init
 
 
 def mask_from_logits(logits: torch.Tensor, tau: float) -> torch.Tensor:
@@ -47,6 +49,11 @@ class DynamicLocalizer(nn.Module):
             nn.Linear(cfg.proj_dim, cfg.proj_dim), nn.GELU(),
             nn.Linear(cfg.proj_dim, 4),
         )
+
+    def init_head_prior(self) -> None:
+        """Start from sparse masks (p = prior): training begins near "nothing moves" instead of at p = 0.5,
+        where nearly every patch of a random-init model is flagged and k jumps to N."""
+        nn.init.constant_(self.head[-1].bias, -math.log((1 - self.cfg.prior) / self.cfg.prior))
 
     def forward(self, fused: torch.Tensor) -> torch.Tensor:
         """fused (B, N, Dv + extra) -> sub-patch change logits (B, N, 4)."""

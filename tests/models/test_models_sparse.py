@@ -5,7 +5,7 @@ import torch
 
 from ddpwm.models import DDPWM, gather_tokens, scatter_tokens, select_sparse
 
-from models_tiny import tiny_ddpwm
+from models_tiny import spread_localizer, tiny_ddpwm
 
 
 def masks_with_counts(counts, N=16, seed=0):
@@ -109,7 +109,10 @@ def test_batch_independence_of_predictions():
             torch.testing.assert_close(pa, pb, atol=1e-5, rtol=1e-5)
             next_a = wm.correct_background(fused[b : b + 1], fg_a, idx_a, is_a)
             torch.testing.assert_close(next_a[0], next_b[b], atol=1e-5, rtol=1e-5)
-        # the whole model step, masks from the localizer
+        # the whole model step, masks from the localizer (p(change) ~ 0.2 per sub-patch: k varies)
+        spread_localizer(wm)
+        masks = wm.step(tokens)["mask"]
+        assert len(set(masks.sum(1).tolist())) > 1
         full = wm.predict_next(tokens)
         for b in range(3):
             one = wm.predict_next(tokens[b : b + 1])
@@ -138,6 +141,7 @@ def test_fusion_history_lengths():
 def test_training_mode_gradients_reach_each_stage():
     cfg = tiny_ddpwm()
     wm = DDPWM(cfg).train()
+    spread_localizer(wm)
     g = torch.Generator().manual_seed(0)
     N, h = cfg.num_patches, cfg.num_hist
     tokens = wm.embed(torch.randn(2, h, N, cfg.visual_dim, generator=g), torch.randn(2, h, cfg.proprio_dim, generator=g),

@@ -7,7 +7,7 @@ import torch
 
 from ddpwm.models import DDPWM, DDPWMConfig, DenseConfig, DenseWM, build_world_model, paper_config
 from ddpwm.models.dense import frame_causal_mask
-from models_tiny import tiny_ddpwm, tiny_dense
+from models_tiny import spread_localizer, tiny_ddpwm, tiny_dense
 
 KINDS = ["ddpwm", "naive_sparse", "dense"]
 
@@ -38,6 +38,8 @@ def test_config_round_trip_through_plain_dict(kind):
 def test_rollout_shapes_for_every_history_length(kind):
     torch.manual_seed(0)
     wm = build_world_model(kind, tiny(kind)).eval()
+    if kind != "dense":
+        spread_localizer(wm)  # some patches changed: the sparse path is exercised
     c, B, H = wm.cfg, 2, 5
     actions = torch.randn(B, H, c.action_dim)
     with torch.no_grad():
