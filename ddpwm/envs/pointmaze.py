@@ -26,9 +26,13 @@ DT = 0.01
 FRAME_SKIP = 5
 #: pymunk finds a contact only once shapes overlap, so each 0.01 s step is split in 4 collision sub-steps: at
 #: the top speed the ball then overlaps a wall by at most ~0.0125 before it is pushed out (one 0.01 s step
-#: would allow 0.05). A full-force push then rests ~0.01 inside, like MuJoCo's soft contacts: random walks
-#: span x, y in [0.387, 3.213] here, DINO-WM's data [0.393, 3.220]
+#: would allow 0.05)
 COLLISION_SUBSTEPS = 4
+#: fraction of an overlap left after 1 s (pymunk's default 0.0018). With 1e-12 a full-force push rests 0.002
+#: inside a wall and random walks span x, y in [0.390, 3.213]; MuJoCo 4.0 on D4RL's point model (checked by
+#: hand) rests 0.003 outside (contact margin 0.002) and spans [0.389, 3.210]; its free motion matches ours
+#: to the last bit
+COLLISION_BIAS = 1e-12
 MAX_SPEED = 5.0  # qvel is clipped to +-5 per axis before each step (D4RL's clip_velocity)
 DRAW_RADIUS = 0.2  # the ball is drawn as its 0.2-radius site
 SAMPLE_MARGIN = 0.2  # random states keep this L-inf distance from walls (DINO-WM's sampler)
@@ -95,7 +99,7 @@ class PointMazeEnv(TaskEnv):
     driven by a force ``100 * a`` per axis with joint damping 1 (integrated implicitly, as MuJoCo's Euler
     integrator does), time step 0.01 and 5 sub-steps per env step; before each step its velocity is clipped
     to +-5 per axis. Walls are frictionless and inelastic, no gravity; contacts are resolved 4 times per time
-    step, so the ball overlaps a wall by at most ~0.013 (MuJoCo's soft contacts: ~0.02). State coordinates
+    step, so the ball overlaps a wall by at most ~0.013 (MuJoCo's soft contacts: ~0.011). State coordinates
     are D4RL's joint coordinates: x runs along the maze rows (top to bottom), y along the columns; the free
     region is x, y in [0.3, 3.3].
 
@@ -171,6 +175,7 @@ class PointMazeEnv(TaskEnv):
         space = pymunk.Space()
         space.gravity = (0.0, 0.0)
         space.collision_slop = 1e-4  # world units are maze cells: the default 0.1 would be the ball's radius
+        space.collision_bias = COLLISION_BIAS
         for a, b in wall_edges(self.layout):
             seg = pymunk.Segment(space.static_body, a, b, 0.0)
             seg.friction, seg.elasticity = 0.0, 0.0
