@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 
-def chamfer_distance(a: torch.Tensor | np.ndarray, b: torch.Tensor | np.ndarray, chunk: int = 16) -> torch.Tensor:
+def chamfer_distance(a: torch.Tensor | np.ndarray, b: torch.Tensor | np.ndarray, chunk: int = 8) -> torch.Tensor:
     """Chamfer distance of point sets ``a`` (B, N, D) or (N, D) and ``b`` (B, M, D) or (M, D).
 
     Returns (B,) float64 (a 0-d tensor for unbatched input). ``chunk`` bounds memory: the (chunk, N, M)

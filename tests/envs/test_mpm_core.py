@@ -29,13 +29,16 @@ def block_positions() -> np.ndarray:
 
 def test_ti_init_is_idempotent_and_refuses_a_different_backend(taichi_runtime):
     assert ti_init("cpu", deterministic=True) is taichi_runtime
-    assert ti_init("cpu") is taichi_runtime  # a later non-deterministic request keeps the first settings
-    assert taichi_runtime.is_cpu and taichi_runtime.num_threads == 1
+    assert ti_init("cpu") is taichi_runtime  # a later request keeps the first call's settings
+    assert taichi_runtime.is_cpu
     assert os.path.basename(taichi_runtime.cache_dir) == "taichi" and os.path.isdir(taichi_runtime.cache_dir)
     with pytest.raises(RuntimeError, match="cannot switch"):
         ti_init("cuda")
     with pytest.raises(ValueError, match="arch must be one of"):
         ti_init("tpu")
+    if taichi_runtime.num_threads != 1:  # some earlier test module initialised taichi multi-threaded
+        with pytest.raises(ValueError, match="one-thread"):
+            MPMSimulator(block_config(fuse_substeps=False))
 
 
 def test_a_forked_child_is_told_to_use_spawn():
@@ -66,8 +69,8 @@ def test_bad_config_raises(kw, match):
 
 def test_fused_substeps_match_one_launch_per_substep():
     runs = []
-    for fused in (True, False):
-        sim = MPMSimulator(block_config(fuse_substeps=fused))
+    for fused in (True, False):  # the per-substep launches are the GPU path, run here on the CPU
+        sim = MPMSimulator(dataclasses.replace(block_config(fuse_substeps=fused), deterministic=False))
         assert sim.fused is fused
         sim.set_positions(block_positions())
         sim.push(np.array([-0.8, 0.0]), np.array([0.1, 0.05]))

@@ -13,7 +13,9 @@ Taichi facts this module encodes (found by probing this project's machines):
   several workers must therefore start them with ``multiprocessing.get_context("spawn")``;
   :func:`check_process` turns the hang into a ``RuntimeError``.
 - With several CPU threads, float atomics in the particle-to-grid scatter run in a different order each
-  time, so runs are not bit-identical. ``deterministic=True`` uses one CPU thread (tests use it).
+  time, so runs of parallel kernels are not bit-identical. ``deterministic=True`` uses one CPU thread (tests
+  use it). The simulator's default CPU path (all substeps in one serial kernel) is bit-identical anyway;
+  the per-substep parallel path (GPUs, ``fuse_substeps=False``) is not.
 """
 
 from __future__ import annotations
@@ -64,9 +66,10 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
 
     ``arch``: ``cpu``, ``cuda``, ``vulkan`` or ``auto`` (a GPU when there is one, else the CPU).
     ``deterministic``: one CPU thread, so runs are bit-identical. ``num_threads``: CPU threads otherwise.
-    A later call returns the first call's settings; it raises ``RuntimeError`` when it asks for a different
-    backend or determinism than the process already runs, since Taichi cannot be re-initialised under
-    live fields.
+    A later call returns the first call's settings (Taichi cannot be re-initialised under live fields); it
+    raises ``RuntimeError`` when it asks for another backend, or for determinism on a GPU. A deterministic
+    request after a multi-threaded CPU init is accepted: the simulator then keeps to its serial (fused)
+    kernels, which are bit-identical whatever the thread count (see ``MPMSimulator``).
     """
     global _SETTINGS
     if arch not in ARCHS:
@@ -78,11 +81,8 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
                 f"taichi already runs on {_SETTINGS.arch} (requested {_SETTINGS.requested!r}) in this process; "
                 f"cannot switch to {arch!r}"
             )
-        if deterministic and not _SETTINGS.deterministic:
-            raise RuntimeError(
-                "taichi was initialised without deterministic=True in this process; a deterministic simulator "
-                "must be the first one created (or call ti_init(deterministic=True) first)"
-            )
+        if deterministic and not _SETTINGS.is_cpu:
+            raise RuntimeError(f"deterministic=True needs the CPU backend; taichi runs on {_SETTINGS.arch} in this process")
         return _SETTINGS
     if deterministic and arch not in ("cpu", "auto"):
         raise ValueError(f"deterministic=True needs the CPU backend, got arch={arch!r}")

@@ -91,7 +91,7 @@ class MPMConfig:
     cfl: float = 0.45  # dt = cfl * dx / max(wave speed, pusher speed); 0.5 ran stable in our push tests
     contact_pad: float = 0.5  # grid nodes within this many cells outside the pusher also touch it
     arch: str = "cpu"  # cpu | cuda | vulkan | auto
-    deterministic: bool = False
+    deterministic: bool = False  # bit-identical runs: CPU only; one thread when it is the first ti_init
     fuse_substeps: bool | None = None  # None: fuse on the CPU, one launch per substep on a GPU
 
     def __post_init__(self) -> None:
@@ -122,6 +122,11 @@ class MPMSimulator:
         self.cfg = cfg
         self.ti_settings = ti_init(cfg.arch, deterministic=cfg.deterministic)
         self.fused = self.ti_settings.is_cpu if cfg.fuse_substeps is None else bool(cfg.fuse_substeps)
+        if cfg.deterministic and not self.fused and self.ti_settings.num_threads != 1:
+            raise ValueError(
+                "deterministic=True with fuse_substeps=False needs a one-thread taichi runtime, but this process "
+                f"runs {self.ti_settings.num_threads or 'all'} threads (keep fuse_substeps=None/True instead)"
+            )
         self.n = cfg.n_particles
         self.n_grid = cfg.n_grid
         self.h = cfg.half_extent
