@@ -221,10 +221,11 @@ def localizer_counts(ckpt: str, data: str, samples: int, seed: int) -> np.ndarra
 
     wm, meta = load_ddpwm_checkpoint(ckpt, need="localizer")
     counts = []
-    for win in validation_windows(data, meta, num_frames=meta["data"]["num_hist"], samples=samples, seed=seed):
+    h = int(meta["data"]["num_hist"])
+    for win in validation_windows(data, meta, num_frames=h + 1, samples=samples, seed=seed):
         with torch.no_grad():
-            z = wm.encode(win["visual"], win["proprio"])
-            tokens = wm.tokens(z, win["action"])  # (B, h, N, D) each frame with its action
+            z = wm.encode(win["visual"][:, :h], win["proprio"][:, :h])
+            tokens = wm.tokens(z, win["action"])  # (B, h, N, D), each frame with the action leading from it
             counts.append(wm.mask(wm.localize(wm.fuse(tokens))).sum(1).numpy())
     return np.concatenate(counts)
 

@@ -1,0 +1,101 @@
+"""PCA of background updates: ground truth vs the LRM's predictions (paper Appendix A, Figure 6).
+
+    python -m ddpwm.analysis.bg_pca --ckpt outputs/pusht/lrm/checkpoints/last.ckpt --data data/pusht --out runs/pca
+
+For seeded validation windows, one DDP-WM step from the observed history: at every background patch (not
+flagged by the localizer) the ground-truth update is ``z_{t+1} - z_t`` of the visual token, the LRM's is its
+predicted next token minus ``z_t``. Each set of update vectors (one row per background patch of every window)
+is centred and decomposed (SVD); the plot shows the cumulative explained variance of the first
+``--components`` principal components of both, and the JSON/MD give how many components reach 90/95/99 %.
+Writes ``bg_pca.png``, ``bg_pca.json`` and ``bg_pca.md`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from ddpwm.analysis.common import (load_ddpwm_checkpoint, markdown_table, run_dir, save_figure, validation_windows,
+                                   write_json)
+from ddpwm.bench.common import atomic_write_text
+
+LEVELS = (0.9, 0.95, 0.99)
+
+
+def explained_variance(x: torch.Tensor) -> np.ndarray:
+    """Cumulative explained-variance ratio of the principal components of the rows of x (M, D)."""
+    x = x.double() - x.double().mean(0, keepdim=True)
+    s = torch.linalg.svdvals(x)
+    var = s.pow(2)
+    return (var.cumsum(0) / var.sum().clamp_min(1e-30)).numpy()
+
+
+def components_for(cum: np.ndarray, level: float) -> int:
+    return int(np.searchsorted(cum, level) + 1)
+
+
+def updates(ckpt: str, data: str, samples: int = 200, seed: int = 0, batch_size: int = 16):
+    """Ground-truth and LRM-predicted background update vectors: two (M, Dv) tensors."""
+    wm, meta = load_ddpwm_checkpoint(ckpt, need="lrm")
+    h = int(meta["data"]["num_hist"])
+    gt, pred = [], []
+    for win in validation_windows(data, meta, h + 1, samples, seed, batch_size):
+        with torch.no_grad():
+            z = wm.encode(win["visual"], win["proprio"])  # (B, h+1, N, Dv)
+            out = wm.step(wm.tokens({k: v[:, :h] for k, v in z.items()}, win["action"]))
+        bg = ~out["mask"]  # (B, N)
+        cur, nxt = z["visual"][:, h - 1], z["visual"][:, h]
+        gt.append((nxt - cur)[bg])
+        pred.append((out["next"][..., : wm.visual_dim] - cur)[bg])
+    return torch.cat(gt), torch.cat(pred), meta
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", required=True, help="a DDP-WM checkpoint of stage lrm")
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--samples", type=int, default=200)
+    ap.add_argument("--components", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batch-size", type=int, default=16)
+    args = ap.parse_args(argv)
+    gt, pred, meta = updates(args.ckpt, args.data, args.samples, args.seed, args.batch_size)
+    if len(gt) < 2:
+        raise ValueError(f"only {len(gt)} background update vectors: the localizer flags (almost) every patch")
+    curves = {"LRM-predicted updates": explained_variance(pred), "ground-truth updates": explained_variance(gt)}
+    res = {"vectors": int(len(gt)), "dim": int(gt.shape[1]), "samples": args.samples, "seed": args.seed,
+           "checkpoint": args.ckpt,
+           "curves": {k: v[: args.components].tolist() for k, v in curves.items()},
+           "components_for": {k: {str(l): components_for(v, l) for l in LEVELS} for k, v in curves.items()}}
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, cum in curves.items():
+        n = min(args.components, len(cum))
+        ax.plot(np.arange(1, n + 1), cum[:n], marker=".", label=name)
+    ax.set_xlabel("principal components")
+    ax.set_ylabel("cumulative explained variance")
+    ax.set_ylim(0, 1.01)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title(f"Background updates ({len(gt)} vectors of {gt.shape[1]} dims)")
+    out = run_dir(args.out)
+    save_figure(fig, out / "bg_pca.png")
+    plt.close(fig)
+    write_json(out / "bg_pca.json", res)
+    rows = [[k, *(v[str(l)] for l in LEVELS)] for k, v in res["components_for"].items()]
+    table = markdown_table(["updates", *(f"components for {int(l * 100)} %" for l in LEVELS)], rows)
+    atomic_write_text(out / "bg_pca.md", f"# PCA of background updates (Appendix A)\n\n{table}\n\n"
+                      f"{res['vectors']} background-patch update vectors from {args.samples} validation windows\n")
+    print(table)
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,110 @@
+"""5-step open-loop pixel error with one frozen decoder (paper Tables 4-5, Appendix F protocol).
+
+    python -m ddpwm.analysis.openloop --ckpt dense=outputs/wall/dense/checkpoints/last.ckpt \
+        --ckpt naive_sparse=outputs/wall/primary/checkpoints/last.ckpt --ckpt ddpwm=outputs/wall/lrm/checkpoints/last.ckpt \
+        --decoder outputs/wall/decoder/checkpoints/last.ckpt --data data/wall --out runs/openloop
+
+Appendix F: a fixed-seed sample of ``--samples`` validation windows (400 in the paper); each model rolls out
+``--steps`` (5) model steps open loop from the observed frames with the dataset's actions; the features of the
+last predicted frame go through the same frozen pixel decoder; the decoded image is compared with the
+ground-truth frame resized to the decoder's output size, and a pixel counts as an error when its absolute
+difference, max over RGB in [0, 1] units, exceeds ``--threshold`` (task-agnostic, 0.1 by default). The score is
+the mean error-pixel count per window. Every model gets the same windows; a model with a shorter history uses
+the last ``num_hist`` observed frames. ``decoder_floor`` is the same count for the decoded *true* features of
+that frame: what the decoder alone contributes. Writes ``openloop.json`` and ``openloop.md`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from ddpwm.analysis.common import markdown_table, run_dir, validation_windows, write_json
+from ddpwm.bench.common import atomic_write_text
+from ddpwm.models import images_to_target
+from ddpwm.training.checkpoints import load_decoder, load_world_model
+
+
+def error_pixels(decoded: torch.Tensor, target: torch.Tensor, threshold: float) -> torch.Tensor:
+    """decoded / target (B, 3, S, S) in [-1, 1] -> count of pixels whose max-over-RGB |error| in [0, 1] units
+    exceeds ``threshold``: (B,)."""
+    err = (decoded.clamp(-1, 1) - target).abs().amax(dim=1) / 2.0  # (B, S, S)
+    return (err > threshold).flatten(1).sum(1)
+
+
+def evaluate(ckpts: dict[str, str], decoder_path: str, data: str, samples: int = 400, steps: int = 5,
+             threshold: float = 0.1, seed: int = 0, batch_size: int = 16) -> dict:
+    """Mean error-pixel count of each named world-model checkpoint (and of the decoder alone)."""
+    models = {name: load_world_model(path) for name, path in ckpts.items()}
+    decoder, dec_meta = load_decoder(decoder_path)
+    metas = [m for _, m in models.values()]
+    ref = metas[0]
+    for name, (_, m) in models.items():
+        if m["data"]["env_id"] != ref["data"]["env_id"] or m["data"]["frameskip"] != ref["data"]["frameskip"]:
+            raise ValueError(f"checkpoint {name} ({m['path']}) is of {m['data']['env_id']} / frameskip "
+                             f"{m['data']['frameskip']}, the first of {ref['data']['env_id']} / {ref['data']['frameskip']}")
+    h = max(int(m["data"]["num_hist"]) for m in metas)
+    counts = {name: [] for name in models}
+    floor = []
+    for win in validation_windows(data, ref, h + steps, samples, seed, batch_size):
+        vis, pro, act = win["visual"], win["proprio"], win["action"]  # (B, h+steps, ...), act (B, h+steps-1, Da)
+        any_wm = next(iter(models.values()))[0]
+        with torch.no_grad():
+            true_last = any_wm.encoder(vis[:, -1])  # (B, N, Dv)
+            size = decoder(true_last[:1]).shape[-1]
+            target = images_to_target(vis[:, -1], size)  # (B, 3, S, S)
+            floor.append(error_pixels(decoder(true_last), target, threshold))
+            for name, (wm, meta) in models.items():
+                hw = int(meta["data"]["num_hist"])
+                z0 = wm.encode(vis[:, h - hw : h], pro[:, h - hw : h])
+                hist = act[:, h - hw : h - 1] if hw > 1 else None
+                pred = wm.rollout(z0, act[:, h - 1 : h - 1 + steps], hist_actions=hist)
+                counts[name].append(error_pixels(decoder(pred["visual"][:, -1]), target, threshold))
+    res = {name: {"error_pixels_mean": float(torch.cat(c).float().mean()),
+                  "error_pixels_std": float(torch.cat(c).float().std()),
+                  "kind": models[name][1]["kind"], "checkpoint": models[name][1]["path"]} for name, c in counts.items()}
+    return {
+        "results": res,
+        "decoder_floor": float(torch.cat(floor).float().mean()),
+        "decoder": str(decoder_path),
+        "decoder_output_px": int(size),
+        "samples": samples, "steps": steps, "threshold": threshold, "seed": seed,
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", action="append", required=True, metavar="NAME=PATH",
+                    help="a world-model checkpoint (stage dense, primary = naive sparse, or lrm = DDP-WM); repeat")
+    ap.add_argument("--decoder", required=True, help="the frozen pixel decoder's checkpoint (stage decoder)")
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--samples", type=int, default=400)
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--threshold", type=float, default=0.1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batch-size", type=int, default=16)
+    args = ap.parse_args(argv)
+    ckpts = {}
+    for item in args.ckpt:
+        if "=" not in item:
+            ap.error(f"--ckpt expects NAME=PATH, got {item!r}")
+        name, path = item.split("=", 1)
+        ckpts[name] = path
+    res = evaluate(ckpts, args.decoder, args.data, args.samples, args.steps, args.threshold, args.seed,
+                   args.batch_size)
+    rows = [[n, r["kind"], r["error_pixels_mean"], r["error_pixels_std"]] for n, r in res["results"].items()]
+    rows.append(["decoder floor (true features)", "-", res["decoder_floor"], ""])
+    table = markdown_table(["model", "kind", f"error pixels (step {args.steps}), mean", "std"], rows)
+    out = run_dir(args.out)
+    write_json(out / "openloop.json", res)
+    atomic_write_text(out / "openloop.md", f"# {args.steps}-step open-loop pixel error\n\n{table}\n\n"
+                      f"{args.samples} validation windows, seed {args.seed}, |error| > {args.threshold} (max over RGB, "
+                      f"[0, 1] units) on {res['decoder_output_px']} px decoded frames\n")
+    print(table)
+    return res
+
+
+if __name__ == "__main__":
+    main()
