@@ -1,6 +1,6 @@
 # metrics.csv in the stage folder; resuming appends to it.
 csv:
-  _target_: lightning.pytorch.loggers.CSVLogger
+  _target_: ddpwm.utils.loggers.ResumableCSVLogger   # Lightning CSVLogger that appends on resume
   save_dir: ${paths.output_dir}
   name: csv
   version: ""
