@@ -71,10 +71,13 @@ def t_parts(pose) -> tuple[np.ndarray, np.ndarray]:
 
 def _coverage_area(parts: np.ndarray, goal_parts: np.ndarray) -> float:
     """Intersection area of two T's given as (8, 2) float32 vertex tables (bar then stem)."""
+    lo = np.minimum.reduceat(parts, [0, 4]), np.minimum.reduceat(goal_parts, [0, 4])  # (2, 2) part boxes
+    hi = np.maximum.reduceat(parts, [0, 4]), np.maximum.reduceat(goal_parts, [0, 4])
     area = 0.0
-    for i in (0, 4):
-        for j in (0, 4):
-            area += cv2.intersectConvexConvex(parts[i : i + 4], goal_parts[j : j + 4])[0]
+    for i in (0, 1):
+        for j in (0, 1):
+            if np.all(lo[0][i] < hi[1][j]) and np.all(lo[1][j] < hi[0][i]):  # bounding boxes overlap
+                area += cv2.intersectConvexConvex(parts[4 * i : 4 * i + 4], goal_parts[4 * j : 4 * j + 4])[0]
     return area
 
 
@@ -168,6 +171,7 @@ class PushTEnv(TaskEnv):
             }
         )
         self.goal_pose = np.array(GOAL_POSE)
+        self._verts, self._verts_pose = np.empty((len(_LOCAL), 2)), None
         self._goal_parts = np.concatenate(t_parts(self.goal_pose)).astype(np.float32)
         self._build_space()
         self._scale = self.img_size / WORLD
@@ -214,9 +218,12 @@ class PushTEnv(TaskEnv):
         return img
 
     def _block_vertices(self) -> np.ndarray:
-        """(24, 2) world vertices of ``_LOCAL`` for the block's current pose."""
+        """(24, 2) world vertices of ``_LOCAL`` for the block's current pose (cached per pose)."""
         (bx, by), angle = self._block.position, self._block.angle
-        return _LOCAL @ _rot(angle) + (bx, by)
+        if self._verts_pose != (bx, by, angle):
+            self._verts = _LOCAL @ _rot(angle) + (bx, by)
+            self._verts_pose = (bx, by, angle)
+        return self._verts
 
     def render(self) -> np.ndarray:
         """(S, S, 3) uint8 RGB picture of the world."""
@@ -257,7 +264,10 @@ class PushTEnv(TaskEnv):
             vy += (K_P * (ty - py) - K_V * vy) * dt
             agent.velocity = (vx, vy)
             space.step(dt)
-            px, py = agent.position
+            # nothing pushes a kinematic body: pymunk moves it by exactly v dt, so track it here (bit-identical
+            # to reading agent.position, which costs more than the physics step itself)
+            px += vx * dt
+            py += vy * dt
         info = self._info()
         reward = min(max(info["coverage"] / COVERAGE_SUCCESS, 0.0), 1.0)
         return self.observation(), reward, False, False, info
