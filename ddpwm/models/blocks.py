@@ -25,39 +25,63 @@ class MLP(nn.Module):
         return self.drop(self.fc2(self.drop(F.gelu(self.fc1(x)))))
 
 
+def _head_dim(dim: int, heads: int, head_dim: int | None) -> int:
+    if head_dim is None:
+        if dim % heads:
+            raise ValueError(f"attention dim {dim} is not divisible by heads {heads}; give head_dim")
+        return dim // heads
+    return head_dim
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with one fused qkv projection.
+
+    ``attn_mask``: bool, True = may attend; broadcastable to (B, heads, L, L).
+    """
+
+    def __init__(self, dim: int, heads: int, head_dim: int | None = None, dropout: float = 0.0):
+        super().__init__()
+        self.heads, self.head_dim = heads, _head_dim(dim, heads, head_dim)
+        inner = heads * self.head_dim
+        self.qkv = nn.Linear(dim, 3 * inner)
+        self.proj = nn.Linear(inner, dim)
+        self.dropout = dropout
+        self.proj_drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        B, L, _ = x.shape
+        q, k, v = self.qkv(x).view(B, L, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, L, hd)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )  # (B, h, L, hd)
+        return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, L, self.heads * self.head_dim)))
+
+
 class Attention(nn.Module):
-    """Multi-head attention of queries ``x`` over keys/values ``context`` (self-attention when it is None).
+    """Multi-head attention of queries ``x`` (B, Lq, dim) over keys/values ``context`` (B, Lk, dim).
 
     ``attn_mask``: bool, True = may attend; broadcastable to (B, heads, Lq, Lk).
     """
 
     def __init__(self, dim: int, heads: int, head_dim: int | None = None, dropout: float = 0.0):
         super().__init__()
-        if head_dim is None:
-            if dim % heads:
-                raise ValueError(f"attention dim {dim} is not divisible by heads {heads}; give head_dim")
-            head_dim = dim // heads
-        self.heads, self.head_dim = heads, head_dim
-        inner = heads * head_dim
+        self.heads, self.head_dim = heads, _head_dim(dim, heads, head_dim)
+        inner = heads * self.head_dim
         self.q = nn.Linear(dim, inner)
         self.kv = nn.Linear(dim, 2 * inner)
         self.proj = nn.Linear(inner, dim)
         self.dropout = dropout
         self.proj_drop = nn.Dropout(dropout)
 
-    def forward(
-        self, x: torch.Tensor, context: torch.Tensor | None = None, attn_mask: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, context: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         B, Lq, _ = x.shape
-        context = x if context is None else context
         Lk = context.shape[1]
         q = self.q(x).view(B, Lq, self.heads, self.head_dim).transpose(1, 2)  # (B, h, Lq, hd)
         k, v = self.kv(context).view(B, Lk, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, Lk, hd)
         y = F.scaled_dot_product_attention(
             q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
         )  # (B, h, Lq, hd)
-        y = y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)
-        return self.proj_drop(self.proj(y))
+        return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)))
 
 
 class Block(nn.Module):
@@ -66,7 +90,7 @@ class Block(nn.Module):
     def __init__(self, dim: int, heads: int, head_dim: int, mlp_dim: int, dropout: float = 0.0):
         super().__init__()
         self.ln1 = nn.LayerNorm(dim)
-        self.attn = Attention(dim, heads, head_dim, dropout)
+        self.attn = SelfAttention(dim, heads, head_dim, dropout)
         self.ln2 = nn.LayerNorm(dim)
         self.mlp = MLP(dim, mlp_dim, dropout)
 
@@ -96,13 +120,11 @@ class CrossAttention(nn.Module):
     position-augmented query), so a zero attention output leaves the tokens exactly unchanged.
     """
 
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0, head_dim: int | None = None):
         super().__init__()
-        if dim % heads:
-            raise ValueError(f"cross-attention dim {dim} is not divisible by heads {heads}")
         self.ln_q = nn.LayerNorm(dim)
         self.ln_kv = nn.LayerNorm(dim)
-        self.attn = Attention(dim, heads, dim // heads, dropout)
+        self.attn = Attention(dim, heads, head_dim, dropout)  # head_dim None: dim // heads (404 / 4 = 101)
 
     def forward(
         self,

@@ -24,6 +24,7 @@ class FusionConfig:
     heads: int = 4
     dropout: float = 0.1
     include_current: bool = False
+    head_dim: int | None = None  # None: token dim / heads (404 / 4 = 101, the reference); 64 suits fused kernels
 
 
 class HistoryFusion(nn.Module):
@@ -35,7 +36,7 @@ class HistoryFusion(nn.Module):
         self.temporal_pos = nn.Parameter(torch.zeros(num_hist, dim))  # e_temporal
         for p in (self.query_pos, self.spatial_pos, self.temporal_pos):
             nn.init.trunc_normal_(p, std=0.02)
-        self.ca = CrossAttention(dim, cfg.heads, cfg.dropout)
+        self.ca = CrossAttention(dim, cfg.heads, cfg.dropout, cfg.head_dim)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens (B, h, N, D) with 1 <= h <= num_hist, current frame last -> fused current frame (B, N, D)."""

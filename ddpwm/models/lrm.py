@@ -24,6 +24,7 @@ from ddpwm.models.primary import gather_tokens, scatter_tokens
 class LRMConfig:
     heads: int = 4
     dropout: float = 0.0
+    head_dim: int | None = None  # None: token dim / heads (404 / 4 = 101, the reference); 64 suits fused kernels
 
 
 def assemble(background: torch.Tensor, fg: torch.Tensor, idx: torch.Tensor, is_fg: torch.Tensor) -> torch.Tensor:
@@ -38,7 +39,7 @@ class LowRankCorrection(nn.Module):
         self.cfg = cfg
         self.pos = nn.Parameter(torch.zeros(num_patches, dim))
         nn.init.trunc_normal_(self.pos, std=0.02)
-        self.ca = CrossAttention(dim, cfg.heads, cfg.dropout)
+        self.ca = CrossAttention(dim, cfg.heads, cfg.dropout, cfg.head_dim)
 
     def forward(self, fused: torch.Tensor, fg: torch.Tensor, is_fg: torch.Tensor) -> torch.Tensor:
         """fused (B, N, D), fg (B, k, D), is_fg (B, k) -> corrected tokens (B, N, D) (use at background only)."""
