@@ -2,6 +2,8 @@
 
 import dataclasses
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -39,6 +41,16 @@ def test_ti_init_is_idempotent_and_refuses_a_different_backend(taichi_runtime):
     if taichi_runtime.num_threads != 1:  # some earlier test module initialised taichi multi-threaded
         with pytest.raises(ValueError, match="one-thread"):
             MPMSimulator(block_config(fuse_substeps=False))
+
+
+def test_auto_backend_starts_quietly_in_a_fresh_process(tmp_path):
+    """'auto' picks CUDA, Vulkan or the CPU without crashing (probing OpenGL segfaults without a GPU driver)."""
+    code = "from ddpwm.envs.mpm import ti_init; s = ti_init('auto'); print('ARCH', s.arch)"
+    env = {**os.environ, "DDPWM_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("ARCH ") and out.stdout.split()[1] in ("x64", "arm64", "cuda", "vulkan")
+    assert "[Taichi]" not in out.stdout + out.stderr  # no banner, no version-check chatter
 
 
 def test_a_forked_child_is_told_to_use_spawn():

@@ -86,23 +86,26 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
         return _SETTINGS
     if deterministic and arch not in ("cpu", "auto"):
         raise ValueError(f"deterministic=True needs the CPU backend, got arch={arch!r}")
-    ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan, "auto": ti.cpu if deterministic else ti.gpu}[arch]
+    ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}.get(arch) or (ti.cpu if deterministic else _best_gpu())
     threads = 1 if deterministic else num_threads
     kwargs = {"cpu_max_num_threads": threads} if threads else {}
     folder = cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
     banner = io.StringIO()
-    with contextlib.redirect_stdout(banner):  # ti.init prints "[Taichi] Starting on arch=..." unconditionally
-        ti.init(
-            arch=ti_arch,
-            default_fp=ti.f32,
-            offline_cache=True,
-            offline_cache_file_path=str(folder),
-            log_level=ti.WARN,
-            random_seed=0,
-            enable_fallback=arch == "auto",
-            **kwargs,
-        )
+    try:
+        with contextlib.redirect_stdout(banner):  # ti.init prints "[Taichi] Starting on arch=..." unconditionally
+            ti.init(
+                arch=ti_arch,
+                default_fp=ti.f32,
+                offline_cache=True,
+                offline_cache_file_path=str(folder),
+                log_level=ti.WARN,
+                random_seed=0,
+                enable_fallback=False,
+                **kwargs,
+            )
+    except RuntimeError as err:
+        raise RuntimeError(f"taichi backend {arch!r} is not available here ({err}); use arch='cpu' or 'auto'") from err
     atexit.register(_finish, os.getpid())
     from taichi.lang import impl
 
@@ -116,6 +119,19 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
         pid=os.getpid(),
     )
     return _SETTINGS
+
+
+def _best_gpu():
+    """CUDA, else Vulkan, else the CPU. Probes only these two: probing OpenGL (part of ``ti.gpu``) crashes the
+    process on machines without a GPU driver; the probe's missing-library warnings are silenced."""
+    from taichi._logging import set_logging_level
+    from taichi.lang.misc import is_arch_supported
+
+    set_logging_level("error")
+    try:
+        return next((a for a in (ti.cuda, ti.vulkan) if is_arch_supported(a)), ti.cpu)
+    finally:
+        set_logging_level("warn")
 
 
 def _finish(pid: int) -> None:
