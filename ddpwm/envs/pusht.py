@@ -69,14 +69,19 @@ def t_parts(pose) -> tuple[np.ndarray, np.ndarray]:
     return world[:4], world[4:]
 
 
-def _coverage_area(parts: np.ndarray, goal_parts: np.ndarray) -> float:
+def _part_boxes(parts: np.ndarray) -> list[list[float]]:
+    """Bounding boxes ``[x_lo, y_lo, x_hi, y_hi]`` of the two parts of an (8, 2) vertex table."""
+    p = parts.reshape(2, 4, 2)
+    return np.concatenate([p.min(axis=1), p.max(axis=1)], axis=1).tolist()
+
+
+def _coverage_area(parts: np.ndarray, goal_parts: np.ndarray, goal_boxes: list | None = None) -> float:
     """Intersection area of two T's given as (8, 2) float32 vertex tables (bar then stem)."""
-    lo = np.minimum.reduceat(parts, [0, 4]), np.minimum.reduceat(goal_parts, [0, 4])  # (2, 2) part boxes
-    hi = np.maximum.reduceat(parts, [0, 4]), np.maximum.reduceat(goal_parts, [0, 4])
+    goal_boxes = _part_boxes(goal_parts) if goal_boxes is None else goal_boxes
     area = 0.0
-    for i in (0, 1):
-        for j in (0, 1):
-            if np.all(lo[0][i] < hi[1][j]) and np.all(lo[1][j] < hi[0][i]):  # bounding boxes overlap
+    for i, (ax0, ay0, ax1, ay1) in enumerate(_part_boxes(parts)):
+        for j, (bx0, by0, bx1, by1) in enumerate(goal_boxes):
+            if ax0 < bx1 and bx0 < ax1 and ay0 < by1 and by0 < ay1:  # only parts whose boxes overlap
                 area += cv2.intersectConvexConvex(parts[4 * i : 4 * i + 4], goal_parts[4 * j : 4 * j + 4])[0]
     return area
 
@@ -173,6 +178,7 @@ class PushTEnv(TaskEnv):
         self.goal_pose = np.array(GOAL_POSE)
         self._verts, self._verts_pose = np.empty((len(_LOCAL), 2)), None
         self._goal_parts = np.concatenate(t_parts(self.goal_pose)).astype(np.float32)
+        self._goal_boxes = _part_boxes(self._goal_parts)
         self._build_space()
         self._scale = self.img_size / WORLD
         self._background = self._draw_background()
@@ -274,7 +280,7 @@ class PushTEnv(TaskEnv):
 
     def _info(self) -> dict[str, Any]:
         parts = self._block_vertices()[:8].astype(np.float32)
-        return {"state": self.get_state(), "coverage": _coverage_area(parts, self._goal_parts) / T_AREA}
+        return {"state": self.get_state(), "coverage": _coverage_area(parts, self._goal_parts, self._goal_boxes) / T_AREA}
 
     # ---------------------------------------------------------------- TaskEnv API
     def proprio(self) -> np.ndarray:
@@ -422,12 +428,16 @@ class _ScriptedPusher:
                 room = min(room, (self.ENTRY_LO - p) / d)
         return float(room)
 
+    def _near_walls(self, state: np.ndarray) -> tuple[list[bool], list[bool]]:
+        """Per axis, whether the block is closer than ``WALL_GAP`` to the low / the high wall."""
+        verts = T_OUTLINE @ _rot(state[4]) + state[2:4]
+        lo, hi = verts.min(axis=0).tolist(), verts.max(axis=0).tolist()
+        return [v < WALL_LO + self.WALL_GAP for v in lo], [v > WALL_HI - self.WALL_GAP for v in hi]
+
     def _towards_wall(self, state: np.ndarray, direction: np.ndarray) -> bool:
         """Whether pushing along ``direction`` moves the block into a wall closer than ``WALL_GAP``."""
-        verts = T_OUTLINE @ _rot(state[4]) + state[2:4]
-        near_lo = verts.min(axis=0) < WALL_LO + self.WALL_GAP
-        near_hi = verts.max(axis=0) > WALL_HI - self.WALL_GAP
-        return bool(np.any(near_lo & (direction < 0)) or np.any(near_hi & (direction > 0)))
+        near_lo, near_hi = self._near_walls(state)
+        return any((lo and d < 0) or (hi and d > 0) for lo, hi, d in zip(near_lo, near_hi, direction.tolist()))
 
     def _orbit_move(self, agent: np.ndarray, state: np.ndarray) -> np.ndarray | None:
         """Next displacement towards the entry point around the block's bounding circle; None once there."""
@@ -454,12 +464,11 @@ class _ScriptedPusher:
     def _guard(self, move: np.ndarray, agent: np.ndarray, state: np.ndarray) -> np.ndarray:
         """Drop the components of ``move`` towards a wall that the block is close to while the agent is near
         the block: the kinematic agent would squeeze the block into that wall."""
-        if self.env.agent_block_distance(state) > AGENT_RADIUS + 20.0:
+        near_lo, near_hi = self._near_walls(state)
+        if not (any(near_lo) or any(near_hi)) or self.env.agent_block_distance(state) > AGENT_RADIUS + 20.0:
             return move
-        verts = T_OUTLINE @ _rot(state[4]) + state[2:4]
-        near_lo = verts.min(axis=0) < WALL_LO + self.WALL_GAP
-        near_hi = verts.max(axis=0) > WALL_HI - self.WALL_GAP
-        return np.where((near_lo & (move < 0)) | (near_hi & (move > 0)), 0.0, move)
+        return np.array([0.0 if (lo and m < 0) or (hi and m > 0) else m
+                         for lo, hi, m in zip(near_lo, near_hi, move.tolist())])
 
     def __call__(self, obs: dict[str, np.ndarray] | None = None, state: np.ndarray | None = None) -> np.ndarray:
         state = self.env.get_state() if state is None else np.asarray(state, dtype=np.float64)
