@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import sys
 import uuid
 import warnings
 from pathlib import Path
@@ -30,6 +31,20 @@ from ddpwm.data.cache import dataset_fingerprint, feature_cache, frame_offsets, 
 from ddpwm.data.reader import TrajectoryDataset
 
 log = logging.getLogger(__name__)
+
+#: batch buffers kept per field for reuse (enough for the batches a training loop holds at once)
+_POOL_SIZE = 4
+
+
+def _free_refs() -> int:
+    """The refcount ``sys.getrefcount(pool[i])`` reports for a pooled buffer that nobody else holds (measured
+    with the same expression as in ``WindowSet._gather``, so it does not depend on interpreter details)."""
+    pool = [np.empty(1)]
+    for i in range(len(pool)):
+        return sys.getrefcount(pool[i])
+
+
+_FREE_REFS = _free_refs()
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -74,6 +89,7 @@ class WindowSet(Dataset):
         self.token_dtype = np.dtype(token_dtype)
         self._specs = {"visual": visual, "tokens": tokens}
         self._maps: dict[str, np.memmap] = {}
+        self._pools: dict[str, list[np.ndarray]] = {}
         self._pid = os.getpid()
         self.episode_source = episode_source  # (dataset, frame offsets, image size): visual straight from MCAP
 
@@ -82,7 +98,7 @@ class WindowSet(Dataset):
 
     def _map(self, name: str) -> np.memmap:
         if self._pid != os.getpid():
-            self._maps, self._pid = {}, os.getpid()
+            self._maps, self._pools, self._pid = {}, {}, os.getpid()
         if name not in self._maps:
             path, shape, dtype = self._specs[name]
             self._maps[name] = np.memmap(path, dtype=dtype, mode="r", shape=shape)
@@ -90,7 +106,7 @@ class WindowSet(Dataset):
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state["_maps"] = {}
+        state["_maps"], state["_pools"] = {}, {}
         return state
 
     def __getitem__(self, idx) -> dict[str, torch.Tensor]:
@@ -106,16 +122,32 @@ class WindowSet(Dataset):
         }
         flat = fr.reshape(-1)
         if self._specs["visual"] is not None:
-            out["visual"] = self._map("visual")[flat].reshape(B, T, *self._specs["visual"][1][1:])  # (B,T,3,S,S)
+            vis = self._gather("visual", flat)  # (B*T, 3, S, S) uint8
+            out["visual"] = vis.reshape(B, T, *vis.shape[1:])  # (B, T, 3, S, S)
         elif self.episode_source is not None:
             out["visual"] = self._visual_from_mcap(flat).reshape(B, T, *self._visual_shape())
         if self._specs["tokens"] is not None:
-            tok = self._map("tokens")[flat]  # (B*T, N, D) float16, as stored
+            tok = self._gather("tokens", flat)  # (B*T, N, D) float16, as stored
             if tok.dtype != self.token_dtype:
                 tok = tok.astype(self.token_dtype)
             out["tokens"] = tok.reshape(B, T, *tok.shape[1:])  # (B, T, N, D)
         batch = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}
         return {k: v[0] for k, v in batch.items()} if single else batch
+
+    def _gather(self, name: str, rows: np.ndarray) -> np.ndarray:
+        """``memmap[rows]`` into a recycled buffer. A batch of tokens is tens of MB: a fresh allocation that big
+        is a new mmap whose every page faults on first write, which costs as much as the copy itself. A pooled
+        buffer is reused only once nothing else references it (its refcount is back to the pool's own)."""
+        src = self._map(name)
+        shape = (len(rows), *src.shape[1:])
+        pool = self._pools.setdefault(name, [])
+        for i in range(len(pool)):
+            if pool[i].shape == shape and sys.getrefcount(pool[i]) == _FREE_REFS:
+                return np.take(src, rows, axis=0, out=pool[i], mode="clip")
+        buf = np.take(src, rows, axis=0, mode="clip")
+        if len(pool) < _POOL_SIZE:
+            pool.append(buf)
+        return buf
 
     def _visual_shape(self) -> tuple[int, int, int]:
         size = self.episode_source[2]

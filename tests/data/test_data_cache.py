@@ -43,6 +43,13 @@ def test_tokens_match_encoder_and_are_served(hand_dataset, tiny_encoder):
     assert enc.calls == calls
     for b, b_ref in zip(dm3.train_dataloader(), dm.train_dataloader()):
         assert torch.equal(b["tokens"], b_ref["tokens"]) and torch.equal(b["action"], b_ref["action"])
+    # batch buffers are recycled only when free: batches kept by the caller are never overwritten
+    kept = list(dm.train_dataloader())
+    assert len(kept) > 4  # more batches than the pool holds
+    assert len({b["tokens"].data_ptr() for b in kept}) == len({b["visual"].data_ptr() for b in kept}) == len(kept)
+    one_at_a_time = [{k: v.clone() for k, v in b.items()} for b in dm.train_dataloader()]
+    for b, c in zip(kept, one_at_a_time):
+        assert torch.equal(b["tokens"], c["tokens"]) and torch.equal(b["visual"], c["visual"])
 
 
 def test_invalidation(tmp_path, hand_dataset, tiny_encoder, episodes, meta):
