@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Callable
 
-import cv2
 import numpy as np
 import pymunk
 from gymnasium import spaces
@@ -90,6 +90,32 @@ def wall_edges(layout: tuple[str, ...] = U_MAZE) -> list[tuple[tuple[float, floa
     return edges
 
 
+@functools.lru_cache(maxsize=8)
+def maze_background(layout: tuple[str, ...], img_size: int) -> np.ndarray:
+    """(S, S, 3) uint8 picture of the floor checker and the walls, each pixel the exact area average of what it
+    covers (cells and checker squares are boxes, so the areas are products of 1-D overlaps). Read-only."""
+    lo = CELL_OFFSET - 0.5
+    hi = lo + max(len(layout), len(layout[0]))
+    edges = lo + np.arange(img_size + 1) * (hi - lo) / img_size  # pixel borders, both axes
+    width = edges[1] - edges[0]
+
+    def overlap(a: float, b: float) -> np.ndarray:  # (S,) fraction of each pixel inside [a, b]
+        return np.clip((np.minimum(edges[1:], b) - np.maximum(edges[:-1], a)) / width, 0.0, 1.0)
+
+    wall = np.zeros((img_size, img_size))
+    for x_lo, x_hi, y_lo, y_hi in wall_boxes(layout):
+        wall += np.outer(overlap(x_lo, x_hi), overlap(y_lo, y_hi))
+    # D4RL's ground checker: squares of 2 units with edges on even world coordinates (world = state + 1.2)
+    odd = sum(overlap(2 * k - 1.2, 2 * k + 0.8) for k in range(math.floor((lo + 1.2) / 2) - 1, math.ceil(hi / 2) + 2)
+              if k % 2)
+    second = np.outer(odd, 1 - odd) + np.outer(1 - odd, odd)  # share of the second checker colour
+    floor = (1 - second)[..., None] * FLOOR_RGB[0] + second[..., None] * FLOOR_RGB[1]
+    img = wall[..., None] * WALL_RGB + (1 - wall)[..., None] * floor
+    img = np.rint(img).astype(np.uint8)
+    img.flags.writeable = False
+    return img
+
+
 class PointMazeEnv(TaskEnv):
     """PointMaze: drive a ball through D4RL's U-maze to a goal position.
 
@@ -169,7 +195,7 @@ class PointMazeEnv(TaskEnv):
 
         self._build_space()
         self._px_per_unit = self.img_size / (hi - lo)
-        self._background = self._draw_background()
+        self._background = maze_background(self.layout, self.img_size)
 
     def _build_space(self) -> None:
         space = pymunk.Space()
@@ -192,23 +218,6 @@ class PointMazeEnv(TaskEnv):
         """State (x, y) -> OpenCV pixel coordinates (column, row), pixel centres at integers."""
         lo = self._extent[0]
         return (y - lo) * self._px_per_unit - 0.5, (x - lo) * self._px_per_unit - 0.5
-
-    def _draw_background(self) -> np.ndarray:
-        """Floor checker and walls, drawn once at 8x and area-averaged down to ``img_size``."""
-        k = 8
-        size = self.img_size * k
-        lo, hi = self._extent
-        centers = lo + (np.arange(size) + 0.5) * (hi - lo) / size  # state coordinate of each fine pixel
-        # D4RL's ground checker: squares of 2 units with edges on even world coordinates (world = state + 1.2)
-        check = (np.floor((centers + 1.2) / 2.0).astype(np.int64) % 2).astype(bool)
-        img = np.empty((size, size, 3), dtype=np.uint8)
-        img[:] = FLOOR_RGB[0]
-        img[check[:, None] ^ check[None, :]] = FLOOR_RGB[1]
-        for x_lo, x_hi, y_lo, y_hi in self._boxes:
-            rows = (centers >= x_lo) & (centers < x_hi)
-            cols = (centers >= y_lo) & (centers < y_hi)
-            img[np.ix_(rows, cols)] = WALL_RGB
-        return cv2.resize(img, (self.img_size, self.img_size), interpolation=cv2.INTER_AREA)
 
     def render(self) -> np.ndarray:
         """(S, S, 3) uint8 RGB top-down view."""
