@@ -137,6 +137,57 @@ class Normalizer:
         return a * self.action_std + self.action_mean
 
 
+# --------------------------------------------------------------------------------------------- objective
+
+
+def chunked_rollout(
+    model: Any, z0: dict[str, torch.Tensor], actions: torch.Tensor, hist: torch.Tensor | None = None,
+    max_batch: int | None = None,
+) -> dict[str, torch.Tensor]:
+    """``model.rollout`` over (M, ...) rows in chunks of ``max_batch`` rows (all at once by default)."""
+    M = actions.shape[0]
+    step = max_batch or M
+
+    def one(i: int) -> dict[str, torch.Tensor]:
+        z = {k: v[i : i + step] for k, v in z0.items()}
+        if hist is None:
+            return model.rollout(z, actions[i : i + step])
+        return model.rollout(z, actions[i : i + step], hist_actions=hist[i : i + step])
+
+    outs = [one(i) for i in range(0, M, step)]
+    return outs[0] if len(outs) == 1 else {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
+
+
+def rollout_cost(
+    model: Any,
+    z0: dict[str, torch.Tensor],
+    z_goal: dict[str, torch.Tensor],
+    mask: torch.Tensor | None,
+    alpha: float,
+    hist: torch.Tensor | None = None,
+    max_batch: int | None = None,
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The planner's objective for B problems: actions (B, S, H, Da) -> cost (B, S).
+
+    z0 (B, h, ...) the observed history, z_goal (B, 1, ...) the goal, mask (B, N) the cost mask or None,
+    hist (B, h - 1, Da) the actions between the observed frames. All B x S candidates go through one rollout
+    (or chunks of ``max_batch`` rows); the cost is ``goal_cost`` on the last predicted frame.
+    """
+
+    def cost(actions: torch.Tensor) -> torch.Tensor:
+        B, S, H, Da = actions.shape
+        rep = lambda t: t.repeat_interleave(S, dim=0)  # (B, ...) -> (B * S, ...), problem-major
+        z = chunked_rollout(
+            model, {k: rep(v) for k, v in z0.items()}, actions.reshape(B * S, H, Da),
+            None if hist is None else rep(hist), max_batch,
+        )
+        last = {k: z[k][:, -1] for k in ("visual", "proprio")}  # (B * S, N, D), (B * S, Dp)
+        goal = {k: rep(z_goal[k][:, -1]) for k in ("visual", "proprio")}
+        return goal_cost(last, goal, None if mask is None else rep(mask), alpha).reshape(B, S)
+
+    return cost
+
+
 # --------------------------------------------------------------------------------------------- evaluator
 
 
@@ -293,35 +344,6 @@ class MPCEvaluator:
         p = torch.as_tensor(self.norm.proprio(proprio)).to(self.device)  # (B, h, P)
         return model.encode(v, p)
 
-    def _rollout(self, model: Any, z0: dict[str, torch.Tensor], actions: torch.Tensor, hist: torch.Tensor | None):
-        """``model.rollout`` in chunks of ``max_rollout_batch`` rows (all rows at once by default)."""
-        M = actions.shape[0]
-        step = self.max_rollout_batch or M
-
-        def one(i):
-            z = {k: v[i : i + step] for k, v in z0.items()}
-            if hist is None:
-                return model.rollout(z, actions[i : i + step])
-            return model.rollout(z, actions[i : i + step], hist_actions=hist[i : i + step])
-
-        outs = [one(i) for i in range(0, M, step)]
-        return outs[0] if len(outs) == 1 else {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
-
-    def _rollout_cost(self, model, z0, hist, z_goal, mask) -> Callable[[torch.Tensor], torch.Tensor]:
-        """The planner's objective for a batch of B episodes: actions (B, S, H, Da) -> cost (B, S)."""
-
-        def cost(actions: torch.Tensor) -> torch.Tensor:
-            B, S, H, Da = actions.shape
-            rep = lambda t: t.repeat_interleave(S, dim=0)  # (B, ...) -> (B * S, ...), episode-major
-            z = self._rollout(
-                model, {k: rep(v) for k, v in z0.items()}, actions.reshape(B * S, H, Da), None if hist is None else rep(hist)
-            )
-            last = {k: z[k][:, -1] for k in ("visual", "proprio")}  # (B * S, N, D), (B * S, Dp)
-            goal = {k: rep(z_goal[k][:, -1]) for k in ("visual", "proprio")}
-            return goal_cost(last, goal, None if mask is None else rep(mask), self.alpha).reshape(B, S)
-
-        return cost
-
     # ---------------------------------------------------------------- loop
     def _decide(self, model: Any, slots: list[_Slot]) -> tuple[torch.Tensor, dict[str, torch.Tensor] | None]:
         """Plan for the active episodes; returns normalised actions (B, H, Da) and the imagined rollout."""
@@ -345,7 +367,7 @@ class MPCEvaluator:
             goal_img = np.stack([s.inst.goal_visual for s in slots])
             mask = cost_mask(visual, goal_img, grid, self.mask_threshold, self.mask_dilation).to(self.device)
         result = self.planner.plan(
-            self._rollout_cost(model, z0, hist, z_goal, mask),
+            rollout_cost(model, z0, z_goal, mask, self.alpha, hist, self.max_rollout_batch),
             batch=len(slots),
             action_dim=model.action_dim,
             generator=[s.generator for s in slots],
@@ -354,7 +376,7 @@ class MPCEvaluator:
         imagined = None
         if self.decoder is not None and any(s.record for s in slots):
             with torch.no_grad():
-                imagined = self._rollout(model, z0, result.actions, hist)
+                imagined = chunked_rollout(model, z0, result.actions, hist, self.max_rollout_batch)
         return result.actions, imagined
 
     def _frame(self, slot: _Slot, imagined: np.ndarray | None) -> np.ndarray:

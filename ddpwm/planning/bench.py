@@ -1,0 +1,149 @@
+"""MPC decision time: one full CEM plan with DDP-WM and with the dense baseline, side by side in one run.
+
+    python -m ddpwm.planning.bench                                  # Push-T and CPU-demo settings
+    python -m ddpwm.planning.bench --settings pusht --samples 30 --iterations 2    # a shorter measurement
+
+A decision is what ``MPCEvaluator`` does per re-plan after encoding: ``CEMPlanner.plan`` over
+``rollout_cost`` (all episodes x samples in one batched rollout, last-frame goal cost with the sparse cost
+mask). Models are randomly initialised -- decision time does not depend on the weights, except through the
+number of patches DDP-WM's localizer flags, which is pinned with ``--changed`` (``ddpwm.bench.common``).
+
+Settings:
+  pusht  paper-size models of Push-T (196 patches of 384 + 20, history 3; DINO-WM predictor vs DDP-WM parts),
+         CEM 300 samples, horizon 5, 30 iterations, one episode (the paper's Table "MPC decision time").
+  demo   the ``python -m ddpwm.demo`` models (16 patches of a 64-d random ViT, history 1) and its planner
+         (100 samples, 5 iterations) with its 10 episodes planned at once, plus a dense model of the same width.
+
+``--samples`` / ``--iterations`` shorten a setting (a full Push-T dense plan is about 1 PFLOP: hours on a CPU).
+The printed decision time is always the one measured for the settings printed beside it; the "full plan"
+column rescales it to the setting's own samples x iterations (time is linear in both: each iteration is the
+same batched rollout) and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import dataclass
+
+import torch
+
+from ddpwm.bench.common import atomic_write_text, changed_patches, machine, paper_models
+from ddpwm.models import build_world_model
+from ddpwm.models.ddpwm import DDPWMConfig
+from ddpwm.models.dense import DenseConfig
+from ddpwm.planning.cem import CEMPlanner
+from ddpwm.planning.mpc import rollout_cost
+
+
+@dataclass
+class Setting:
+    name: str
+    samples: int
+    elites: int
+    horizon: int
+    iterations: int
+    episodes: int
+    changed: int  # patches DDP-WM's localizer flags per sample
+
+
+SETTINGS = {
+    "pusht": Setting("pusht", samples=300, elites=30, horizon=5, iterations=30, episodes=1, changed=20),
+    "demo": Setting("demo", samples=100, elites=10, horizon=5, iterations=5, episodes=10, changed=2),
+}
+
+
+def demo_models(seed: int = 0) -> dict[str, torch.nn.Module]:
+    """Models of the CPU demo's size (``ddpwm.demo.MODEL_OVERRIDES``, 56 px -> 4 x 4 patches of 64)."""
+    torch.manual_seed(seed)
+    sizes = dict(num_patches=16, visual_dim=64, proprio_dim=2, action_dim=10, num_hist=1)
+    ddp = DDPWMConfig(
+        **sizes,
+        fusion={"heads": 2},
+        localizer={"proj_dim": 32, "depth": 2, "heads": 2, "head_dim": 16},
+        primary={"depth": 2, "heads": 4, "head_dim": 16, "mlp_dim": 256, "k_min": 4},
+        lrm={"heads": 2},
+    )
+    dense = DenseConfig(**sizes, depth=2, heads=4, head_dim=16, mlp_dim=256)
+    return {
+        "ddpwm": build_world_model("ddpwm", ddp).eval().requires_grad_(False),
+        "dense": build_world_model("dense", dense).eval().requires_grad_(False),
+    }
+
+
+def random_problem(wm, episodes: int, gen: torch.Generator):
+    """Encoded history z0 (B, h, ...), goal (B, 1, ...) and a cost mask (B, N) of about a quarter of the patches."""
+    cfg = wm.cfg
+    B, h, N = episodes, cfg.num_hist, cfg.num_patches
+    tok = lambda T: torch.randn(B, T, N, cfg.visual_dim, generator=gen)
+    pro = lambda T: torch.randn(B, T, cfg.proprio_dim, generator=gen)
+    z0, z_goal = wm.encode_tokens(tok(h), pro(h)), wm.encode_tokens(tok(1), pro(1))
+    hist = torch.randn(B, h - 1, cfg.action_dim, generator=gen) if h > 1 else None
+    mask = torch.rand(B, N, generator=gen) < 0.25
+    return z0, hist, z_goal, mask
+
+
+@torch.no_grad()
+def decision_time(wm, s: Setting, samples: int, iterations: int, seed: int = 0) -> float:
+    """Seconds of one CEM plan (after one warm-up iteration)."""
+    gen = torch.Generator().manual_seed(seed)
+    z0, hist, z_goal, mask = random_problem(wm, s.episodes, gen)
+    cost = rollout_cost(wm, z0, z_goal, mask, alpha=1.0, hist=hist)
+    with changed_patches(wm, s.changed, seed=seed):
+        warm = CEMPlanner(s.horizon, min(samples, 8), min(s.elites, samples, 8), 1, seed=seed)  # allocations, caches
+        warm.plan(cost, s.episodes, wm.action_dim)
+        planner = CEMPlanner(s.horizon, samples, min(s.elites, samples), iterations, seed=seed)
+        t0 = time.perf_counter()
+        planner.plan(cost, s.episodes, wm.action_dim)
+        return time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(prog="python -m ddpwm.planning.bench", description=__doc__.split("\n")[0])
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--samples", type=int, default=None, help="override the setting's CEM samples")
+    parser.add_argument("--iterations", type=int, default=None, help="override the setting's CEM iterations")
+    parser.add_argument("--changed", type=int, default=None, help="patches DDP-WM's localizer flags per sample")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    info = machine()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"machine: {info['cpu']} ({info['cores']} cores, torch threads {info['torch_threads']}, "
+          f"load average {load:.1f}), gpu {info['gpu']}; randomly initialised models")
+    rows = []
+    for name in args.settings:
+        s = SETTINGS[name]
+        if args.changed is not None:
+            s = Setting(**{**s.__dict__, "changed": args.changed})
+        samples, iterations = args.samples or s.samples, args.iterations or s.iterations
+        models = paper_models("pusht") if name == "pusht" else demo_models()
+        times = {kind: decision_time(wm, s, samples, iterations) for kind, wm in models.items()}
+        scale = (s.samples * s.iterations) / (samples * iterations)
+        for kind, t in times.items():
+            rows.append({
+                "setting": name, "kind": kind, "episodes": s.episodes, "samples": samples, "horizon": s.horizon,
+                "iterations": iterations, "changed_patches": s.changed if kind == "ddpwm" else None,
+                "measured_s": t, "full_plan_s": t * scale, "full_plan_extrapolated": scale != 1.0,
+                "full_samples": s.samples, "full_iterations": s.iterations,
+            })
+        speedup = times["dense"] / times["ddpwm"]
+        print(f"\n[{name}] {s.episodes} episode(s) x {samples} samples, horizon {s.horizon}, {iterations} iterations"
+              f"{'' if scale == 1 else f' (setting: {s.samples} x {s.iterations})'}, DDP-WM flags {s.changed} patches")
+        print(f"  {'model':8s} {'measured s':>11s} {'full plan s':>12s}")
+        for kind in ("dense", "ddpwm"):
+            full = times[kind] * scale
+            print(f"  {kind:8s} {times[kind]:11.2f} {full:12.1f}{'  (rescaled, linear in samples x iterations)' if scale != 1 else ''}")
+        print(f"  DDP-WM speed-up per decision: {speedup:.2f}x (issue target >= 7.5x at the Push-T setting)")
+        rows.append({"setting": name, "speedup": speedup})
+    if args.json:
+        atomic_write_text(args.json, json.dumps({"machine": info, "load_average": load, "rows": rows}, indent=2) + "\n")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
