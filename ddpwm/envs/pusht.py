@@ -280,7 +280,8 @@ class PushTEnv(TaskEnv):
 
     def _info(self) -> dict[str, Any]:
         parts = self._block_vertices()[:8].astype(np.float32)
-        return {"state": self.get_state(), "coverage": _coverage_area(parts, self._goal_parts, self._goal_boxes) / T_AREA}
+        coverage = _coverage_area(parts, self._goal_parts, self._goal_boxes) / T_AREA
+        return {"state": self.get_state(), "coverage": coverage}
 
     # ---------------------------------------------------------------- TaskEnv API
     def proprio(self) -> np.ndarray:
