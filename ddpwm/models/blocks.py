@@ -25,6 +25,21 @@ class MLP(nn.Module):
         return self.drop(self.fc2(self.drop(F.gelu(self.fc1(x)))))
 
 
+def attention(q, k, v, attn_mask=None, dropout_p: float = 0.0, pad_to: int = 1) -> torch.Tensor:
+    """SDPA on (B, h, L, hd) tensors; with ``pad_to`` > 1 the head dim is zero-padded to a multiple of it.
+
+    Zero dims add nothing to q.k and give zero outputs that are cut off, and the softmax scale stays
+    1 / sqrt(hd), so the result is unchanged; CUDA's fused kernels need hd % 8 == 0 (the reference's
+    cross-attention has 4 heads of 101 over 404-d tokens, which would fall back to the unfused math kernel).
+    """
+    hd = q.shape[-1]
+    pad = (-hd) % pad_to
+    if pad:
+        q, k, v = (F.pad(t, (0, pad)) for t in (q, k, v))
+    y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=dropout_p, scale=hd**-0.5)
+    return y[..., :hd] if pad else y
+
+
 def _head_dim(dim: int, heads: int, head_dim: int | None) -> int:
     if head_dim is None:
         if dim % heads:
@@ -51,9 +66,8 @@ class SelfAttention(nn.Module):
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         B, L, _ = x.shape
         q, k, v = self.qkv(x).view(B, L, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, L, hd)
-        y = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
-        )  # (B, h, L, hd)
+        y = attention(q, k, v, attn_mask, self.dropout if self.training else 0.0,
+                      pad_to=8 if x.is_cuda else 1)  # (B, h, L, hd)
         return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, L, self.heads * self.head_dim)))
 
 
@@ -78,9 +92,8 @@ class Attention(nn.Module):
         Lk = context.shape[1]
         q = self.q(x).view(B, Lq, self.heads, self.head_dim).transpose(1, 2)  # (B, h, Lq, hd)
         k, v = self.kv(context).view(B, Lk, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, Lk, hd)
-        y = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
-        )  # (B, h, Lq, hd)
+        y = attention(q, k, v, attn_mask, self.dropout if self.training else 0.0,
+                      pad_to=8 if x.is_cuda else 1)  # (B, h, Lq, hd)
         return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)))
 
 

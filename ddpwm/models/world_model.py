@@ -132,15 +132,19 @@ class WorldModel(nn.Module):
             acts = torch.cat([hist_actions, actions], dim=1)  # (B, h - 1 + H, Da)
         else:
             acts = actions
-        vis, pro = list(z0["visual"].unbind(1)), list(z0["proprio"].unbind(1))
+        act_emb = self.action_encoder(acts)  # (B, h - 1 + H, Da_emb)
+        # each frame's tokens are built once (its action is known) and the window is stacked from them
+        frames = list(tile_tokens(z0["visual"], z0["proprio"], act_emb[:, :h]).unbind(1))  # h x (B, N, D)
+        vis, pro = [], []
         for t in range(actions.shape[1]):
-            n = len(vis)
-            w = min(n, self.num_hist)
-            window = {"visual": torch.stack(vis[n - w :], 1), "proprio": torch.stack(pro[n - w :], 1)}
-            nxt = self.predict_next(self.tokens(window, acts[:, n - w : n]))
+            n = len(frames)
+            nxt = self.predict_next(torch.stack(frames[max(0, n - self.num_hist) :], 1))
             vis.append(nxt["visual"])
             pro.append(nxt["proprio"])
-        return {"visual": torch.stack(vis[h:], 1), "proprio": torch.stack(pro[h:], 1)}
+            if t + 1 < actions.shape[1]:
+                step = tile_tokens(nxt["visual"][:, None], nxt["proprio"][:, None], act_emb[:, n : n + 1])
+                frames.append(step[:, 0])
+        return {"visual": torch.stack(vis, 1), "proprio": torch.stack(pro, 1)}
 
 
 def _drop_encoder_keys(module, state_dict, prefix, local_metadata):
