@@ -39,7 +39,8 @@ def select_sparse(
     """
     B, N = mask.shape
     k = min(N, max(k_min, int(mask.sum(dim=1).max())))  # one host sync: k sets the shape
-    scores = torch.rand(B, N, generator=generator, device=mask.device) + 2.0 * mask  # (B, N)
+    noise_device = generator.device if generator is not None else mask.device  # a CPU generator may drive CUDA
+    scores = torch.rand(B, N, generator=generator, device=noise_device).to(mask.device) + 2.0 * mask  # (B, N)
     idx = scores.topk(k, dim=1).indices  # (B, k)
     return idx, mask.gather(1, idx)
 
