@@ -122,7 +122,9 @@ class PushTEnv(TaskEnv):
     ## Observation space
     ``Dict(visual=Box(0, 255, (S, S, 3), uint8), proprio=(agent x, y, vx, vy) float32)``. The picture is the
     whole world drawn with OpenCV in the reference colours: white floor, grey walls, the light-green goal T
-    at (256, 256, pi/4), the grey T with a darker outline, the royal-blue agent with its lighter core.
+    at (256, 256, pi/4), the grey T with a darker outline, the royal-blue agent with its lighter core on top.
+    Checked against the reference's pygame drawing at 512 px resized to 224 (5 scenes, by hand): mean
+    |difference| 1.2-1.4 of 255 per channel, along edges only (at most 0.7% of pixels differ by more than 40).
 
     ## State
     ``(agent x, agent y, block x, block y, block angle, agent vx, agent vy)``: block x, y is the body
@@ -234,15 +236,16 @@ class PushTEnv(TaskEnv):
     def render(self) -> np.ndarray:
         """(S, S, 3) uint8 RGB picture of the world."""
         img = self._background.copy()
-        ax, ay = self._agent.position
-        center = (ax * self._scale - 0.5, ay * self._scale - 0.5)
-        draw.fill_circle(img, center, AGENT_RADIUS * self._scale, AGENT_RGB)
-        draw.fill_circle(img, center, (AGENT_RADIUS - 4) * self._scale, AGENT_CORE_RGB)
         # outline = the parts grown by 2 in the outline colour, then the parts shrunk by 2 in the fill colour
         # (the reference strokes every edge with a 4-wide line, the bar/stem joint included)
         verts = draw.fixed_point(self._px(self._block_vertices()[8:])).reshape(4, 4, 2)
         cv2.fillPoly(img, verts[:2], BLOCK_OUTLINE_RGB, cv2.LINE_AA, draw.SHIFT)
         cv2.fillPoly(img, verts[2:], BLOCK_RGB, cv2.LINE_AA, draw.SHIFT)
+        # the agent on top, as the reference's pymunk debug draw puts it
+        ax, ay = self._agent.position
+        center = (ax * self._scale - 0.5, ay * self._scale - 0.5)
+        draw.fill_circle(img, center, AGENT_RADIUS * self._scale, AGENT_RGB)
+        draw.fill_circle(img, center, (AGENT_RADIUS - 4) * self._scale, AGENT_CORE_RGB)
         return img
 
     # ---------------------------------------------------------------- gymnasium API

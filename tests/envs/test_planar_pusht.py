@@ -159,6 +159,9 @@ def test_render_colours_at_known_pixels():
                                   pt.GOAL_RGB)  # middle of the goal T's stem
     np.testing.assert_array_equal(px(420, 150), [255, 255, 255])  # floor
     assert np.abs(px(5, 256).astype(int) - pt.WALL_RGB).max() <= 40  # left wall line
+    env.set_state([300.0, 400.0, 300.0, 380.0, 0.0, 0.0, 0.0])  # agent overlapping the bar: drawn on top
+    img = env.render()
+    np.testing.assert_array_equal(px(300, 400), pt.AGENT_CORE_RGB)
 
 
 def test_data_policy_moves_the_block_without_jamming_it_into_walls():
