@@ -269,6 +269,7 @@ class TrajectoryDataModule(L.LightningDataModule):
         """Fill the frame/feature caches once (Lightning runs this on one process per node before ``setup``, so
         DDP ranks do not build the same cache side by side)."""
         ds = TrajectoryDataset(self.data_dir, strict=self.strict)
+        self.dataset = self.dataset or ds  # image_size may come from its metadata
         if self.return_visual and self.image_cache:
             image_cache(ds, self.image_size, progress=self.progress)
         if self.use_cache:

@@ -115,3 +115,33 @@ def test_bad_arguments(tmp_path, meta):
     dm = TrajectoryDataModule(d, num_hist=10, num_pred=1, frameskip=5, progress=False)
     with pytest.raises(ValueError, match="no training windows"), pytest.warns(UserWarning, match="shorter than"):
         dm.setup()
+
+
+def test_lightning_fit_consumes_batches(tmp_path, meta):
+    import lightning as L
+
+    d, _ = _ramp_dataset(tmp_path, meta)
+    dm = TrajectoryDataModule(d, num_hist=2, num_pred=1, frameskip=2, batch_size=4, progress=False)
+
+    class Probe(L.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.lin = torch.nn.Linear(4, 2)
+            self.shapes = []
+
+        def training_step(self, batch, _):
+            self.shapes.append(tuple(batch["visual"].shape))
+            return self.lin(batch["action"]).pow(2).mean()
+
+        def validation_step(self, batch, _):
+            self.log("val", self.lin(batch["action"]).pow(2).mean())
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.1)
+
+    probe = Probe()
+    trainer = L.Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, accelerator="cpu", default_root_dir=tmp_path)
+    trainer.fit(probe, datamodule=dm)
+    assert probe.shapes and all(s == (4, 3, 3, 8, 8) for s in probe.shapes)
+    assert len(probe.shapes) == len(dm.train_set) // 4 and "val" in trainer.callback_metrics
