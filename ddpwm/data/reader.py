@@ -35,8 +35,9 @@ class EpisodeRef:
     seed: int | None
 
 
-def read_shard_index(path: Path) -> tuple[dict[str, Any], list[EpisodeRef]]:
-    """Dataset record and episode records of one shard, checked against its summary (no message is read)."""
+def read_shard_index(path: Path, check_counts: bool = True) -> tuple[dict[str, Any], list[EpisodeRef]]:
+    """Dataset record and episode records of one shard, checked against its summary (no message is read).
+    ``check_counts``: also compare the per-channel message counts of the summary with the episode records."""
     try:
         with open(path, "rb") as f:
             reader = SeekingReader(f)
@@ -78,6 +79,16 @@ def read_shard_index(path: Path) -> tuple[dict[str, Any], list[EpisodeRef]]:
             raise fmt.DatasetFormatError(f"{path}: an {fmt.EPISODE_RECORD} record lacks fields {missing}: {rec}")
         episodes.append(EpisodeRef(path, int(rec["index"]), int(rec["length"]), int(rec["start_time"]),
                                    int(rec["end_time"]), rec["seed"]))
+    if check_counts and summary.statistics is not None:  # per-channel message counts, without reading one
+        frames = sum(e.length for e in episodes)
+        for topic, ch in topics.items():
+            if topic not in _SCHEMAS:
+                continue
+            want = frames - len(episodes) if topic == fmt.ACTION_TOPIC else frames
+            got = summary.statistics.channel_message_counts.get(ch.id, 0)
+            if got != want:
+                raise fmt.DatasetFormatError(f"{path}: field {topic.strip('/')}: {got} messages in the file, its "
+                                             f"episode records need {want}")
     return meta, episodes
 
 
@@ -104,7 +115,8 @@ class TrajectoryDataset:
         refs: list[EpisodeRef] = []
         for shard in shards:
             try:
-                meta, eps = read_shard_index(shard)
+                # lenient mode checks every episode's messages below, so a miscount there drops one episode
+                meta, eps = read_shard_index(shard, check_counts=strict)
                 if self.meta is None:
                     self.meta = meta
                 elif meta != self.meta:

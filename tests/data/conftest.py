@@ -34,9 +34,10 @@ def make_meta(size=16, action_dim=2, proprio_dim=2, state_dim=3, frameskip=1):
                           policy="hand", seed=0, action_dim=action_dim, proprio_dim=proprio_dim, state_dim=state_dim)
 
 
-def forge_shard(path, meta, episodes, mutate=None, skip_topics=()):
+def forge_shard(path, meta, episodes, mutate=None, skip_topics=(), drop=()):
     """Write a shard by hand from the documented layout (format.py), letting a test damage it:
-    ``mutate(topic, episode_index, step, values) -> values`` edits vectors before encoding."""
+    ``mutate(topic, episode_index, step, values) -> values`` edits vectors before encoding; ``drop`` lists
+    (topic, episode_index, step) messages to leave out."""
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile=fmt.PROFILE, library="forge")
@@ -56,7 +57,7 @@ def forge_shard(path, meta, episodes, mutate=None, skip_topics=()):
                 if t < T - 1:
                     items.append((fmt.ACTION_TOPIC, ep.actions[t]))
                 for topic, vals in items:
-                    if topic not in ch:
+                    if topic not in ch or (topic, ep.index, t) in drop:
                         continue
                     if topic == fmt.CAMERA_TOPIC:
                         msg = fmt.encode_png(ep.images[t], ts)

@@ -181,3 +181,13 @@ def test_empty_or_missing_folder(tmp_path):
         TrajectoryDataset(tmp_path / "nope")
     with pytest.raises(FileNotFoundError, match="no \\*.mcap shards"):
         TrajectoryDataset(tmp_path)
+
+
+def test_message_count_mismatch_found_from_the_summary(tmp_path, forge, episodes, meta):
+    d = _bad_dataset(tmp_path, forge, episodes, meta, drop=[(fmt.CAMERA_TOPIC, 2, 3)])
+    with pytest.raises(DatasetFormatError, match=r"shard_00000.mcap: field camera: 26 messages in the file, its "
+                                                  r"episode records need 27"):
+        TrajectoryDataset(d)
+    with pytest.warns(UserWarning, match="episode 2: field camera: 9 messages, expected 10"):
+        lenient = TrajectoryDataset(d, strict=False)
+    assert [r.index for r in lenient.refs] == [0, 1]
