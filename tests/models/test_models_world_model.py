@@ -132,3 +132,22 @@ def test_paper_configs():
     assert dataclasses.asdict(DDPWMConfig(**push.to_dict())) == dataclasses.asdict(push)
     with pytest.raises(ValueError, match="task"):
         paper_config("ddpwm", "nope")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_bf16_autocast_rollout_and_training_step(kind):
+    wm = build_world_model(kind, tiny(kind))
+    if kind != "dense":
+        spread_localizer(wm)
+    c = wm.cfg
+    z0 = latent(wm.eval(), 2, 1)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = wm.rollout(z0, torch.randn(2, 3, c.action_dim))
+    assert torch.isfinite(out["visual"]).all() and out["visual"].shape == (2, 3, c.num_patches, c.visual_dim)
+    wm.train()
+    tokens = wm.embed(torch.randn(2, 3, c.num_patches, c.visual_dim), torch.randn(2, 3, c.proprio_dim),
+                      torch.randn(2, 3, c.action_dim))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        pred = wm(tokens) if kind == "dense" else wm.step(tokens)["next"]
+    pred.float().square().mean().backward()
+    assert all(torch.isfinite(p.grad).all() for p in wm.parameters() if p.grad is not None)
