@@ -32,6 +32,7 @@ class OracleWorldModel:
         self.num_hist = num_hist
         self.token_dims = list(token_dims)
         self.rollout_calls = 0
+        self.hist_shapes: list[tuple[int, ...]] = []
         self.rows = 0
 
     def encode(self, visual: torch.Tensor, proprio: torch.Tensor) -> dict:
@@ -43,6 +44,10 @@ class OracleWorldModel:
     def rollout(self, z0: dict, actions: torch.Tensor, hist_actions: torch.Tensor | None = None) -> dict:
         self.rollout_calls += 1
         self.rows += actions.shape[0]
+        h = z0["state"].shape[1]
+        if h > 1:  # the MPC passes the actions executed between its observed frames
+            assert hist_actions is not None and hist_actions.shape == (actions.shape[0], h - 1, self.action_dim)
+            self.hist_shapes.append(tuple(hist_actions.shape))
         M, H, _ = actions.shape
         env_actions = np.clip(self.norm.env_actions(actions, self.frameskip), self.env.action_space.low,
                               self.env.action_space.high)  # (M, H, frameskip, A)

@@ -118,3 +118,37 @@ def test_mpc_with_true_simulator_solves_pointmaze():
     # the same instances without planning stay unsolved
     zero = pointmaze_evaluator(CEMPlanner(horizon=5, num_samples=1, num_elites=1, iterations=1, init_std=1e-6))
     assert zero.run(oracle)["metrics"]["success_rate"] == 0.0
+
+
+def test_mpc_history_feeds_observed_frames_and_executed_actions():
+    oracle = OracleWorldModel("wall", WALL_STATS, frameskip=5, state_of=lambda p: np.array([p[0], p[1], *WALL_LAYOUT]),
+                              env_kwargs={"img_size": 16}, num_hist=2)
+    ev = wall_evaluator(episodes=1, history=2, step_budget=50,
+                        planner=CEMPlanner(horizon=5, num_samples=4, num_elites=2, iterations=1))
+    ev.run(oracle)
+    assert oracle.hist_shapes and oracle.hist_shapes[0] == (4, 1, 10)  # 1 episode x 4 samples, h - 1 = 1 action
+    with pytest.raises(ValueError, match="num_hist"):
+        wall_evaluator(episodes=1, history=3).run(oracle)
+
+
+def test_pusht_goal_from_replayed_dataset_segment(tmp_path):
+    """DINO-WM's Push-T goals: a dataset segment's first state, and the state its 25 actions reach in the env."""
+    from ddpwm.data import TrajectoryDataset
+    from ddpwm.data.collect import collect
+
+    collect(env="pusht", episodes=2, output_dir=tmp_path, episode_length=40, env_kwargs={"img_size": 32},
+            workers=0, seed=0, progress=False)
+    ds = TrajectoryDataset(tmp_path)
+    env = make_env("pusht", {"img_size": 32})
+    inst = sample_instance(env, 0, 99, dataset=ds, goal_steps=25)
+    starts = [ds.episode(i).states for i in range(len(ds))]
+    hit = [(i, t) for i, st in enumerate(starts) for t in range(len(st)) if np.allclose(st[t], inst.start_state)]
+    assert hit, "the start state is a dataset state"
+    i, t = hit[0]
+    env.reset(options={"state": ds.episode(i).states[t]})
+    for a in ds.episode(i).actions[t : t + 25]:
+        env.step(np.asarray(a, dtype=np.float64))
+    assert np.allclose(env.get_state(), inst.goal_state)
+    assert inst.goal_visual.shape == (32, 32, 3)
+    with pytest.raises(ValueError, match="no episode with >= 61 frames"):
+        sample_instance(env, 0, 99, dataset=ds, goal_steps=60)

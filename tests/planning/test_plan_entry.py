@@ -50,3 +50,21 @@ def test_plan_rejects_another_env_or_action_dim(smoke_dense_ckpt, tmp_path):
         plan.plan(cfg, tmp_path)
     with pytest.raises(ValueError, match=r"action_dim 10, but wall with its frameskip 5 needs 5 x 3 = 15"):
         run_plan(smoke_dense_ckpt, tmp_path, ["env.action_dim=3"])
+
+
+def test_video_shows_decoded_imagined_rollout(smoke_dense_ckpt):
+    from ddpwm.models.decoder import Decoder, DecoderConfig
+    from ddpwm.planning import CEMPlanner, MPCEvaluator
+    from ddpwm.planning.evaluate import decoder_fn
+    from ddpwm.training.checkpoints import load_world_model
+
+    model, meta = load_world_model(smoke_dense_ckpt)
+    torch.manual_seed(0)
+    decoder = Decoder(DecoderConfig(in_dim=model.visual_dim, channel=8, res_blocks=1, res_channel=4)).eval()
+    ev = MPCEvaluator("wall", CEMPlanner(horizon=5, num_samples=4, num_elites=2, iterations=1), meta["stats"],
+                      frameskip=5, episodes=1, step_budget=10, record_videos=1, env_kwargs={"img_size": 56},
+                      decoder=decoder_fn(decoder), progress=False)
+    frames = ev.run(model)["video_frames"][0]
+    assert len(frames) == 11  # the start frame and one per env step
+    assert all(f.shape == (56, 3 * 56, 3) for f in frames)  # real | goal | imagined
+    assert frames[0][:, 112:].max() == 0 and frames[1][:, 112:].max() > 0  # imagined panel filled once planned
