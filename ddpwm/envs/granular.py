@@ -38,10 +38,14 @@ U(0.4, 1.0) before it and ending U(0.2, 0.8) past it.
 
 **Physics.** 2-D MLS-MPM (:mod:`ddpwm.envs.mpm.simulator`), grid ``n_grid``^2 over the table (64^2: dx =
 0.109), Drucker-Prager sand (E = 400, nu = 0.3, friction angle 35 deg, no cohesion, no hardening), table
-Coulomb friction 10 units/s^2, walls at the table border. Pushed sand flows plastically and stays where it is
-put (it does not spring back like jelly); in front of the board it gathers and spills round the board's ends.
-The sand in this top-down plane cannot heap up in height: pushing moves material sideways and forward
-instead. At the end of each step the sand's elastic strain is reset to zero (it is at rest).
+Coulomb friction 10 units/s^2, walls at the table border. The table plane cannot show height, so heaping up
+is modelled as packing: where the sand is looser than ``max_packing`` (3) times its starting density,
+compression packs it instead of loading it, so the footprint of pushed-together sand shrinks to as little as
+a third (every DINO-WM goal, down to 0.6^2 = 0.36 of the area, is reachable); denser sand resists
+compression and is pushed along. A board push clears its path, heaps the sand it meets in front of it and
+leaves the rest of the pile untouched; sand flows plastically and stays where it is put (it does not spring
+back like jelly). At the end of each step the sand's elastic strain is reset to zero (it is at rest), and the
+packing follows from the particle positions, so the positions are the whole state.
 
 **Taichi.** ``arch`` cpu | cuda | vulkan | auto, ``deterministic`` (one CPU thread, bit-identical runs),
 see :mod:`ddpwm.envs.mpm.runtime`. Taichi initialises once per process; collection workers must be started
@@ -75,6 +79,7 @@ class GranularEnv(MPMTaskEnv):
         particles_per_side: int = 32,
         youngs: float = 400.0,
         friction_angle_deg: float = 35.0,
+        max_packing: float = 3.0,
         board_width: float = 1.3,
         board_thickness: float = 0.2,
         success_threshold: float = 0.15,
@@ -89,7 +94,9 @@ class GranularEnv(MPMTaskEnv):
         mpm = MPMConfig(
             n_particles=n,
             particle_volume=self.patch**2 / n,
-            material=MaterialConfig(kind="sand", youngs=youngs, poisson=0.3, friction_angle_deg=friction_angle_deg),
+            material=MaterialConfig(
+                kind="sand", youngs=youngs, poisson=0.3, friction_angle_deg=friction_angle_deg, max_packing=max_packing
+            ),
             pusher=PusherConfig(shape="board", width=board_width, thickness=board_thickness),
             n_grid=n_grid,
             arch=arch,

@@ -70,6 +70,7 @@ def test_a_forked_child_is_told_to_use_spawn():
     "kw, match",
     [
         ({"material": MaterialConfig(kind="jelly")}, "material.kind"),
+        ({"material": MaterialConfig(kind="sand", max_packing=0.5)}, "max_packing"),
         ({"pusher": PusherConfig(shape="sphere")}, "pusher.shape"),
         ({"n_grid": 8}, "n_grid"),
     ],

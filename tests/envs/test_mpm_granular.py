@@ -30,18 +30,33 @@ def test_registered_and_passes_check_env(env):
     assert info["state"].shape == (2048,)
 
 
-def test_a_board_push_clears_its_path_and_spreads_the_pile(env):
+def test_a_board_push_clears_its_path_and_gathers_the_sand_in_front(env):
     p0 = env._lattice  # the 2.2 x 2.2 patch centred at the origin, unjittered
     env.reset(seed=0, options={"state": p0.reshape(-1)})
-    _, _, _, _, info = env.step(np.array([0.0, -1.7, 0.0, 0.2]))  # board 1.3 wide, up through the middle
+    _, _, _, _, info = env.step(np.array([0.0, -1.7, 0.0, 0.2]))  # board 1.3 wide, up into the middle
     p = info["state"].reshape(-1, 2)
-    swept = (np.abs(p[:, 0]) < 0.5) & (p[:, 1] > -1.1) & (p[:, 1] < 0.0)
-    assert ((np.abs(p0[:, 0]) < 0.5) & (p0[:, 1] > -1.1) & (p0[:, 1] < 0.0)).sum() > 150
-    assert swept.sum() < 10  # the board's path is (almost) empty now
-    assert p[:, 1].max() > p0[:, 1].max() + 0.3  # sand was driven ahead of the board
-    assert np.ptp(p[:, 0]) > np.ptp(p0[:, 0]) + 0.2  # and spilled sideways round its ends: the pile spread
+
+    def swept(q):
+        return ((np.abs(q[:, 0]) < 0.5) & (q[:, 1] > -1.1) & (q[:, 1] < 0.0)).sum()
+
+    def in_front(q):
+        return ((np.abs(q[:, 0]) < 0.6) & (q[:, 1] > 0.3) & (q[:, 1] < 0.7)).sum()
+
+    assert swept(p0) > 150 and swept(p) < 10  # the board's path is (almost) empty now
+    assert in_front(p) > 2 * in_front(p0)  # the sand it met is heaped up in front of it
+    corner = (p0[:, 0] < -0.9) & (p0[:, 1] < -0.9)
+    np.testing.assert_allclose(p[corner], p0[corner], atol=0.02)  # far from the board (almost) nothing moved
     _, _, _, _, info2 = env.step(np.array([2.5, 2.5, 2.5, 2.0]))  # a push that misses: the sand stays put
     np.testing.assert_allclose(info2["state"], info["state"], atol=1e-6)
+
+
+def test_a_push_out_of_the_pile_spreads_it(env):
+    p0 = env._lattice
+    env.reset(seed=0, options={"state": p0.reshape(-1)})
+    _, _, _, _, info = env.step(np.array([0.0, 0.0, 0.0, 2.0]))  # from the centre out past the top edge
+    p = info["state"].reshape(-1, 2)
+    assert (p[:, 1] > p0[:, 1].max() + 0.1).sum() > 100  # sand was carried out of the patch
+    assert np.ptp(p[:, 1]) > np.ptp(p0[:, 1]) + 1.0  # the pile now covers a longer stretch of the table
 
 
 def test_push_sequence_conserves_mass_stays_finite_and_on_the_table(env):

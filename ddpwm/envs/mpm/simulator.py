@@ -14,7 +14,10 @@ integration, as in Taichi's public ``mpm88``/``mpm99`` examples (read for the fo
 - G2P gathers ``v`` and ``C`` back and advects the particles.
 
 Materials: ``elastic`` is fixed-corotated elasticity (the rope); ``sand`` is Drucker-Prager elastoplasticity
-with the Hencky-strain return mapping of Klar et al. 2016, no cohesion and no hardening (the granular pile).
+with the Hencky-strain return mapping of Klar et al. 2016, no cohesion and no hardening (the granular pile),
+plus packing: while the grid density at a particle is below ``max_packing`` times the starting density, the
+volumetric part of a compression is dropped (the loose sand packs together; in our top-down plane this stands
+for granules heaping up), so the material only resists compression once it is densely packed.
 
 Speed: on the CPU all substeps of one pusher phase run inside ONE kernel launch (``fuse_substeps``): the
 substep loop is serialised and the particle/grid loops inside it run on one thread. For a few hundred to a
@@ -50,6 +53,9 @@ class MaterialConfig:
     poisson: float = 0.3
     density: float = 1.0
     friction_angle_deg: float = 30.0  # sand only: internal friction angle
+    #: sand only: the density (in units of the starting density) up to which compression packs the sand
+    #: instead of loading it; 1 = classic Drucker-Prager (the footprint cannot shrink)
+    max_packing: float = 1.0
 
     @property
     def lame(self) -> tuple[float, float]:
@@ -97,6 +103,8 @@ class MPMConfig:
     def __post_init__(self) -> None:
         if self.material.kind not in ("elastic", "sand"):
             raise ValueError(f"material.kind must be 'elastic' or 'sand', got {self.material.kind!r}")
+        if self.material.max_packing < 1.0:
+            raise ValueError(f"material.max_packing must be >= 1, got {self.material.max_packing}")
         if self.pusher.shape not in ("disc", "board"):
             raise ValueError(f"pusher.shape must be 'disc' or 'board', got {self.pusher.shape!r}")
         if self.n_grid < 16:
@@ -139,6 +147,7 @@ class MPMSimulator:
         phi = math.radians(cfg.material.friction_angle_deg)
         # Drucker-Prager cone slope in Hencky-strain space (Klar et al. 2016, eq. 27)
         self.dp_alpha = math.sqrt(2.0 / 3.0) * 2 * math.sin(phi) / (3 - math.sin(phi))
+        self.rho_max = cfg.material.max_packing * cfg.material.density
         self.is_sand = cfg.material.kind == "sand"
         self.is_disc = cfg.pusher.shape == "disc"
         self.radius = cfg.pusher.radius
@@ -152,6 +161,7 @@ class MPMSimulator:
         self.v = ti.Vector.field(2, dtype=ti.f32, shape=self.n)
         self.C = ti.Matrix.field(2, 2, dtype=ti.f32, shape=self.n)
         self.F = ti.Matrix.field(2, 2, dtype=ti.f32, shape=self.n)
+        self.rho = ti.field(dtype=ti.f32, shape=self.n)  # grid density at the particle after the last G2P
         self.grid_v = ti.Vector.field(2, dtype=ti.f32, shape=(self.n_grid, self.n_grid))
         self.grid_m = ti.field(dtype=ti.f32, shape=(self.n_grid, self.n_grid))
         self.substeps_run = 0
@@ -167,6 +177,9 @@ class MPMSimulator:
             U, sig, V = ti.svd(F)
             e = ti.Vector([ti.log(ti.max(sig[0, 0], 1e-4)), ti.log(ti.max(sig[1, 1], 1e-4))])
             tr = e[0] + e[1]
+            if tr < 0 and self.rho[p] < self.rho_max:  # loosely packed: compression packs it (the pile heaps up)
+                e -= tr / 2
+                tr = 0.0
             e_hat = e - tr / 2
             e_hat_norm = e_hat.norm()
             if tr >= 0:  # expansion: cohesionless sand carries no stress (project to the cone's tip)
@@ -268,6 +281,7 @@ class MPMSimulator:
             w = [0.5 * (1.5 - fx) ** 2, 0.75 - (fx - 1.0) ** 2, 0.5 * (fx - 0.5) ** 2]
             new_v = ti.Vector([0.0, 0.0])
             new_C = ti.Matrix.zero(ti.f32, 2, 2)
+            rho = 0.0
             for a, b in ti.static(ti.ndrange(3, 3)):
                 offset = ti.Vector([a, b])
                 dpos = ti.cast(offset, ti.f32) - fx
@@ -275,6 +289,8 @@ class MPMSimulator:
                 weight = w[a][0] * w[b][1]
                 new_v += weight * g_v
                 new_C += 4 * inv_dx * weight * g_v.outer_product(dpos)
+                rho += weight * self.grid_m[base + offset]
+            self.rho[p] = rho * inv_dx * inv_dx
             self.v[p] = new_v
             self.C[p] = new_C
             self.x[p] = ti.min(ti.max(self.x[p] + dt * new_v, self.x_min), self.x_max)
@@ -298,6 +314,7 @@ class MPMSimulator:
             self.v[p] = ti.Vector([0.0, 0.0])
             self.C[p] = ti.Matrix.zero(ti.f32, 2, 2)
             self.F[p] = ti.Matrix.identity(ti.f32, 2)
+            self.rho[p] = 0.0  # unknown until the next G2P: the first substep treats the material as loose
 
     # ----------------------------------------------------------------------------------------------- python API
     def _advance(self, n_sub: int, c0: np.ndarray, vel: np.ndarray, u: np.ndarray, active: bool) -> None:
