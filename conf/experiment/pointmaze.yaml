@@ -1,0 +1,15 @@
+# @package _global_
+# PointMaze at the paper's scale: DINOv2 ViT-S/14 at 196 px (N = 196 patches, 404-d tokens), history 3, frameskip 5 (conf/env),
+# the Appendix D model dims (conf/model), AdamW lr 7e-4, weight decay 0.01, batch 64, constant lr, 100 epochs.
+#   python -m ddpwm.data.collect env=pointmaze output_dir=data/pointmaze     (or ingest DINO-WM's dataset)
+#   python train.py experiment=pointmaze stage=all          (stage=dense for the DINO-WM baseline)
+defaults:
+  - override /env: pointmaze
+experiment_name: pointmaze
+tags: [pointmaze, paper]
+data:
+  data_dir: data/pointmaze
+  batch_size: 64
+  use_cache: true         # the frozen encoder runs once per frame (feature cache), not once per epoch
+trainer:
+  max_epochs: 100

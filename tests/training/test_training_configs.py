@@ -1,0 +1,95 @@
+"""Every experiment config composes with every stage (compose and resolve only, no training)."""
+
+import hydra
+import pytest
+from conftest import CONF_DIR, compose_train
+from omegaconf import OmegaConf
+
+EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
+STAGES = ("localizer", "primary", "lrm", "dense", "decoder", "all")
+MODULES = {"localizer": "LocalizerModule", "primary": "PrimaryModule", "lrm": "LRMModule", "dense": "DenseModule",
+           "decoder": "DecoderModule"}
+
+
+def test_every_task_has_a_paper_and_a_cpu_experiment():
+    tasks = {"pusht", "pointmaze", "wall", "rope", "granular"}
+    assert tasks | {f"{t}_cpu" for t in tasks} <= set(EXPERIMENTS)
+
+
+def check_composed(cfg, experiment, stage):
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    assert resolved["paths"]["output_dir"].endswith(f"{cfg.experiment_name}/{stage}")
+    assert cfg.env.name == experiment.removesuffix("_cpu") and cfg.module.settings.env_id == cfg.env.id
+    assert resolved["optimizer"] == {"_target_": "torch.optim.AdamW", "_partial_": True, "lr": 7e-4,
+                                     "weight_decay": 0.01}
+    assert resolved["scheduler"] is None  # constant learning rate
+    if stage == "all":
+        assert list(cfg.stage.chain) == ["localizer", "primary", "lrm"]
+        return
+    assert cfg.module._target_.endswith(MODULES[stage])
+    hydra.utils.get_class(cfg.module._target_)  # importable
+    assert cfg.model.kind == {"dense": "dense", "decoder": "decoder"}.get(stage, "ddpwm")
+    if experiment.endswith("_cpu"):
+        assert cfg.data.use_cache and cfg.encoder.image_size <= 112 and cfg.encoder.pretrained is False
+    else:
+        assert cfg.data.batch_size == 64 and cfg.trainer.max_epochs == 100
+        assert cfg.encoder.image_size == 196 and cfg.encoder.pretrained is True
+
+
+# Composition costs ~0.5-2 s here, so every experiment is composed once and every stage with one experiment.
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiment_composes(experiment):
+    check_composed(compose_train([f"experiment={experiment}"]), experiment, "localizer")
+
+
+@pytest.mark.parametrize("stage", ["primary", "lrm", "dense", "decoder", "all"])
+def test_every_stage_composes_with_an_experiment(stage):
+    check_composed(compose_train(["experiment=pusht", f"stage={stage}"]), "pusht", stage)
+
+
+def test_cpu_experiment_composes_with_the_dense_baseline():
+    check_composed(compose_train(["experiment=pusht_cpu", "stage=dense"]), "pusht_cpu", "dense")
+
+
+def test_paper_model_dims():
+    cfg = compose_train(["experiment=pusht", "stage=localizer"])
+    loc, prim = cfg.model.localizer, cfg.model.primary
+    assert (loc.proj_dim, loc.depth, loc.mlp_ratio) == (192, 6, 4.0)
+    assert (prim.depth, prim.heads, prim.head_dim, prim.mlp_dim, prim.k_min) == (6, 16, 64, 2048, 32)
+    assert cfg.module.pos_weight == 10.0 and cfg.module.history == "all"
+    assert (cfg.data.num_hist, cfg.data.frameskip) == (3, 5)
+    dense = compose_train(["experiment=pusht", "stage=dense"]).model
+    assert (dense.depth, dense.heads, dense.head_dim, dense.mlp_dim) == (6, 16, 64, 2048)
+
+
+@pytest.mark.parametrize("stage", ["localizer", "dense", "decoder"])
+def test_smoke_shrinks_every_model_kind(stage):
+    cfg = compose_train(["debug=smoke", f"stage={stage}"])
+    assert cfg.data.data_dir is None and cfg.smoke_data.env == "wall" and cfg.trainer.limit_train_batches == 4
+    if stage in ("localizer", "primary", "lrm"):
+        assert cfg.model.primary.depth == 1 and cfg.model.localizer.depth == 1
+    elif stage == "dense":
+        assert cfg.model.depth == 1
+    elif stage == "decoder":
+        assert cfg.model.stages == 1
+
+
+@pytest.mark.parametrize(
+    "logger, trainer", [("csv", "cpu"), ("tensorboard", "default"), ("mlflow", "ddp"), ("many", "default")]
+)
+def test_logger_and_trainer_groups_compose(logger, trainer):
+    cfg = compose_train([f"logger={logger}", f"trainer={trainer}"])
+    targets = [node._target_ for node in cfg.logger.values()]
+    assert targets and all(t.startswith(("lightning.pytorch.loggers.", "ddpwm.utils.loggers.")) for t in targets)
+    if "mlflow" in logger or logger == "many":
+        assert cfg.logger.mlflow.tracking_uri.startswith("sqlite:///")
+    assert cfg.trainer._target_ == "lightning.pytorch.Trainer"
+    if trainer == "ddp":
+        assert cfg.trainer.strategy == "ddp" and cfg.trainer.devices == 2
+
+
+def test_callbacks_checkpoint_top_k_and_last():
+    cfg = compose_train([])
+    ckpt = cfg.callbacks.model_checkpoint
+    assert ckpt.save_top_k == 3 and ckpt.save_last and ckpt.monitor == "val/loss"
+    assert not compose_train(["callbacks=none"]).get("callbacks")
