@@ -34,3 +34,20 @@ def test_frame_grid():
     frames = np.arange(10)[:, None, None, None] * np.ones((10, 4, 4, 3), np.uint8)
     grid = _frame_grid(frames, columns=4)
     assert grid.shape == (4, 16, 3) and grid[0, 0, 0] == 0 and grid[0, -1, 0] == 9
+
+
+@pytest.mark.slow
+def test_callback_in_spawned_worker(tmp_path):
+    """worker=spawn: the episodes run in a separate process with a CPU copy of the model."""
+    import train
+    from conftest import SMOKE_MPC, compose
+
+    cfg = compose("train", ["stage=dense", "debug=smoke", f"paths.output_root={tmp_path}", "trainer.max_epochs=1",
+                            "trainer.limit_train_batches=1", "trainer.limit_val_batches=1", *SMOKE_MPC,
+                            "callbacks.mpc_eval.worker=spawn"])
+    train.train(cfg)
+    rows = []
+    for f in Path(cfg.paths.output_dir).rglob("metrics.csv"):
+        with f.open() as fh:
+            rows += list(csv.DictReader(fh))
+    assert [r for r in rows if r.get("mpc/success_rate")]
