@@ -106,3 +106,13 @@ def test_an_unstable_time_step_raises_instead_of_returning_garbage():
     with pytest.raises(SimulationError, match="phase"):
         for _ in range(3):
             sim.push(np.array([-0.8, 0.0]), np.array([0.2, 0.0]))
+
+
+def test_closed_simulators_free_their_fields_and_refuse_work():
+    for _ in range(3):  # build and free a few: each lives in its own taichi SNode tree
+        sim = MPMSimulator(block_config())
+        sim.set_positions(block_positions())
+        sim.close()
+        sim.close()  # idempotent
+    with pytest.raises(RuntimeError, match="closed"):
+        sim.push(np.zeros(2), np.ones(2))

@@ -124,6 +124,11 @@ class MPMTaskEnv(TaskEnv):
             cv2.circle(img, (cx, cy), radius, self.material_rgb, -1, cv2.LINE_AA, 4)
         return img
 
+    def close(self) -> None:
+        """Free the simulator's Taichi fields (the env cannot be stepped afterwards)."""
+        self.sim.close()
+        super().close()
+
     # ------------------------------------------------------------------------------------- TaskEnv
     def proprio(self) -> np.ndarray:
         """The pusher's xy at the end of the last push ((0, 0) before the first), (2,) float32."""

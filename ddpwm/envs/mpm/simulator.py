@@ -157,14 +157,27 @@ class MPMSimulator:
         self.x_min = -self.h + 2 * self.dx  # particles stay where their 3x3 stencil is on the grid
         self.x_max = self.h - 2 * self.dx
 
-        self.x = ti.Vector.field(2, dtype=ti.f32, shape=self.n)
-        self.v = ti.Vector.field(2, dtype=ti.f32, shape=self.n)
-        self.C = ti.Matrix.field(2, 2, dtype=ti.f32, shape=self.n)
-        self.F = ti.Matrix.field(2, 2, dtype=ti.f32, shape=self.n)
-        self.rho = ti.field(dtype=ti.f32, shape=self.n)  # grid density at the particle after the last G2P
-        self.grid_v = ti.Vector.field(2, dtype=ti.f32, shape=(self.n_grid, self.n_grid))
-        self.grid_m = ti.field(dtype=ti.f32, shape=(self.n_grid, self.n_grid))
+        # the fields live in their own SNode tree, freed by close(): a process may build many simulators
+        # (evaluation rounds, tests) and taichi allows only a few hundred live trees
+        fb = ti.FieldsBuilder()
+        self.x = ti.Vector.field(2, dtype=ti.f32)
+        self.v = ti.Vector.field(2, dtype=ti.f32)
+        self.C = ti.Matrix.field(2, 2, dtype=ti.f32)
+        self.F = ti.Matrix.field(2, 2, dtype=ti.f32)
+        self.rho = ti.field(dtype=ti.f32)  # grid density at the particle after the last G2P
+        fb.dense(ti.i, self.n).place(self.x, self.v, self.C, self.F, self.rho)
+        self.grid_v = ti.Vector.field(2, dtype=ti.f32)
+        self.grid_m = ti.field(dtype=ti.f32)
+        fb.dense(ti.ij, (self.n_grid, self.n_grid)).place(self.grid_v, self.grid_m)
+        self._tree = fb.finalize()
         self.substeps_run = 0
+
+    def close(self) -> None:
+        """Free the fields; the simulator cannot be used afterwards. Calling it again does nothing."""
+        if self._tree is not None:
+            check_process()
+            self._tree.destroy()
+            self._tree = None
 
     # ----------------------------------------------------------------------------------------------- kernels
     @ti.func
@@ -317,8 +330,13 @@ class MPMSimulator:
             self.rho[p] = 0.0  # unknown until the next G2P: the first substep treats the material as loose
 
     # ----------------------------------------------------------------------------------------------- python API
-    def _advance(self, n_sub: int, c0: np.ndarray, vel: np.ndarray, u: np.ndarray, active: bool) -> None:
+    def _ready(self) -> None:
         check_process()
+        if self._tree is None:
+            raise RuntimeError("this MPMSimulator was closed")
+
+    def _advance(self, n_sub: int, c0: np.ndarray, vel: np.ndarray, u: np.ndarray, active: bool) -> None:
+        self._ready()
         if n_sub <= 0:
             return
         if self.fused:
@@ -339,20 +357,23 @@ class MPMSimulator:
                 f"positions must be finite and inside [{self.x_min:.3f}, {self.x_max:.3f}] (the domain less "
                 f"2 grid cells), got range [{lo:.3f}, {hi:.3f}]"
             )
-        check_process()
+        self._ready()
         self.x.from_numpy(pos)
         self._relax()
 
     def positions(self) -> np.ndarray:
         """Particle positions (n, 2) float32, a copy."""
+        self._ready()
         return self.x.to_numpy()
 
     def velocities(self) -> np.ndarray:
         """Particle velocities (n, 2) float32, a copy."""
+        self._ready()
         return self.v.to_numpy()
 
     def grid_mass(self) -> float:
         """Total mass on the grid after the last substep's P2G (equals the particle mass when nothing is lost)."""
+        self._ready()
         return float(self.grid_m.to_numpy().astype(np.float64).sum())
 
     @property
