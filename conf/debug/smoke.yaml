@@ -32,8 +32,6 @@ trainer:
   limit_train_batches: 4
   limit_val_batches: 2
   log_every_n_steps: 1
-  accelerator: cpu
-  devices: 1
   enable_model_summary: false
 callbacks:
   progress_bar:

@@ -229,7 +229,7 @@ class StageModule(L.LightningModule):
         on_step = split == "train"
         for k, v in values.items():
             self.log(f"{split}/{k}", v, on_step=on_step, on_epoch=True, prog_bar=k == "loss",
-                     batch_size=batch_size, sync_dist=not on_step)
+                     batch_size=batch_size, sync_dist=True)
 
     @property
     def checkpoint_dir(self) -> Path | None:
