@@ -10,6 +10,7 @@ Episode i uses env seed ``SeedSequence([seed, i])``, so a dataset does not depen
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import multiprocessing as mp
@@ -27,7 +28,7 @@ from ddpwm.data.writer import ShardWriter, check_existing_shard, dataset_record
 
 log = logging.getLogger(__name__)
 
-_ENV = None  # the worker's env, made once per process
+_ENV = None  # (env id + kwargs, env): the worker's env, made once per process and task
 _PROGRESS = None  # queue of finished-episode ticks to the parent's progress bar
 
 
@@ -82,11 +83,15 @@ def _init_worker(progress) -> None:
 def write_collected_shard(path: str, meta: dict[str, Any], indices: list[int], episode_length: int) -> str:
     """Roll out episodes ``indices`` and write them to ``path`` (atomically); runs in a worker process."""
     global _ENV
-    if _ENV is None:
-        _ENV = make_env(meta["env_id"], meta["env_kwargs"])
+    key = json.dumps([meta["env_id"], meta["env_kwargs"]], sort_keys=True)
+    if _ENV is None or _ENV[0] != key:
+        if _ENV is not None:
+            _ENV[1].close()
+        _ENV = (key, make_env(meta["env_id"], meta["env_kwargs"]))
+    env = _ENV[1]
     with ShardWriter(path, meta) as w:
         for i in indices:
-            w.add_episode(rollout(_ENV, i, meta["seed"], episode_length))
+            w.add_episode(rollout(env, i, meta["seed"], episode_length))
             if _PROGRESS is not None:
                 _PROGRESS.put(1)
     return path

@@ -84,3 +84,11 @@ def test_resume_after_interruption(tmp_path, monkeypatch):
         collect("wall", 6, out, episode_length=4, env_kwargs=KW, shard_size=2, workers=0, seed=1, progress=False)
     with pytest.raises(ValueError, match="holds episodes"):
         collect("wall", 6, out, episode_length=4, env_kwargs=KW, shard_size=3, workers=0, progress=False)
+
+
+def test_in_process_collection_of_two_tasks(tmp_path):
+    """The in-process env is made per task: a second task in the same process gets its own env."""
+    collect("wall", 1, tmp_path / "a", episode_length=2, env_kwargs=KW, workers=0, progress=False)
+    collect("pointmaze", 1, tmp_path / "b", episode_length=2, env_kwargs=KW, workers=0, progress=False)
+    ds = TrajectoryDataset(tmp_path / "b")
+    assert ds.meta["env_id"] == "ddpwm/PointMaze-v0" and ds.episode(0).proprio.shape == (3, 4)
