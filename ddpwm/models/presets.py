@@ -14,7 +14,7 @@ from ddpwm.models.world_model import WorldModel
 PAPER_TASKS = {
     "pusht": dict(num_hist=3, proprio_dim=4, action_dim=5 * 2),
     "pointmaze": dict(num_hist=3, proprio_dim=4, action_dim=5 * 2),
-    "wall": dict(num_hist=1, proprio_dim=4, action_dim=5 * 2),
+    "wall": dict(num_hist=1, proprio_dim=2, action_dim=5 * 2),
     "rope": dict(num_hist=1, proprio_dim=2, action_dim=1 * 4),
     "granular": dict(num_hist=1, proprio_dim=2, action_dim=1 * 4),
 }
