@@ -26,7 +26,7 @@ VARIANTS = (("DDP-WM (Ours)", "ddpwm", True), ("", "ddpwm", False), ("", "naive"
 def run(ddpwm: str, naive: str, episodes: int = 50, seed: int = 99, step_budget: int = 50, horizon: int = 5,
         num_samples: int = 300, num_elites: int = 30, iterations: int = 30, init_std: float = 1.0,
         alpha: float = 1.0, batch_episodes: int = 10, env_kwargs: dict | None = None, goal_data: str | None = None,
-        goal_steps: int | None = None, progress: bool = False) -> dict:
+        goal_steps: int | None = None, n_exec: int | None = None, progress: bool = False) -> dict:
     models = {"ddpwm": load_world_model(ddpwm), "naive": load_world_model(naive)}
     for key, want in (("ddpwm", "ddpwm"), ("naive", "naive_sparse")):
         if models[key][1]["kind"] != want:
@@ -41,7 +41,7 @@ def run(ddpwm: str, naive: str, episodes: int = 50, seed: int = 99, step_budget:
         wm, meta = models[key]
         planner = CEMPlanner(horizon, num_samples, num_elites, iterations, init_std, seed=seed)
         ev = MPCEvaluator(meta["data"]["env_id"], planner, meta["stats"], int(meta["data"]["frameskip"]),
-                          episodes=episodes, seed=seed, step_budget=step_budget, alpha=alpha, use_cost_mask=mask,
+                          episodes=episodes, seed=seed, step_budget=step_budget, n_exec=n_exec or horizon, alpha=alpha, use_cost_mask=mask,
                           batch_episodes=batch_episodes, record_videos=0, env_kwargs=env_kwargs, dataset=dataset,
                           goal_steps=goal_steps, progress=progress)
         res = ev.run(wm)
@@ -63,6 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--elites", type=int, default=30)
     ap.add_argument("--iterations", type=int, default=30)
     ap.add_argument("--init-std", type=float, default=1.0)
+    ap.add_argument("--n-exec", type=int, default=None, help="model steps executed per decision (default: horizon)")
     ap.add_argument("--alpha", type=float, default=1.0)
     ap.add_argument("--batch-episodes", type=int, default=10)
     ap.add_argument("--env-kwargs", default="{}", help="JSON dict of env constructor kwargs")
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     res = run(args.ddpwm, args.naive, args.episodes, args.seed, args.step_budget, args.horizon, args.samples,
               args.elites, args.iterations, args.init_std, args.alpha, args.batch_episodes, json.loads(args.env_kwargs),
-              args.goal_data, args.goal_steps, progress=True)
+              args.goal_data, args.goal_steps, args.n_exec, progress=True)
     out = run_dir(args.out)
     write_json(out / "ablation.json", res)
     tick = lambda b: "yes" if b else "no"

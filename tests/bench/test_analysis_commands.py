@@ -1,0 +1,117 @@
+"""Each analysis command runs end to end on tiny random-init checkpoints and a tiny Wall dataset and writes its
+figure/table into the run folder."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ddpwm.analysis import ablation, bg_pca, cost_landscape, mask_quality, openloop
+from ddpwm.analysis.common import load_ddpwm_checkpoint, split_episodes, validation_windows
+from ddpwm.training.checkpoints import CheckpointError
+
+
+def test_validation_windows_are_seeded_and_normalised(tiny_world):
+    _, meta = load_ddpwm_checkpoint(tiny_world["ckpt"]["lrm"], need="lrm", attach_encoder=False)
+    a = list(validation_windows(tiny_world["data"], meta, 4, 10, seed=3, batch_size=4))
+    b = list(validation_windows(tiny_world["data"], meta, 4, 10, seed=3, batch_size=4))
+    assert [x["visual"].shape for x in a] == [(4, 4, 3, 56, 56), (4, 4, 3, 56, 56), (2, 4, 3, 56, 56)]
+    assert all(torch.equal(x["visual"], y["visual"]) for x, y in zip(a, b))
+    _, val = split_episodes(6, 0.1, 42)
+    assert set(torch.cat([x["episode"] for x in a]).tolist()) <= set(val.tolist())
+    w = a[0]
+    assert w["action"].shape == (4, 3, 2)
+    # proprio is z-scored with the checkpoint's stats: the Wall dot's position in [0, 64] px -> about [-2, 2]
+    assert w["proprio"].abs().max() < 3
+
+
+def test_stage_too_early_is_refused(tiny_world):
+    with pytest.raises(CheckpointError, match="stage 'lrm' or later"):
+        load_ddpwm_checkpoint(tiny_world["ckpt"]["localizer"], need="lrm")
+
+
+def test_mask_quality(tiny_world, tmp_path):
+    c = tiny_world["ckpt"]
+    res = mask_quality.main(["--hp", c["lrm"], "--patch", c["localizer_patch"], "--data", tiny_world["data"],
+                             "--out", str(tmp_path), "--samples", "8"])
+    for r in res["results"].values():
+        assert 0.0 <= r["mask_iou"] <= 1.0 and 0.0 <= r["mask_precision"] <= 1.0 and 0.0 <= r["mask_recall"] <= 1.0
+    hp = res["results"]["High-Precision"]
+    assert 0 < hp["mean_changed"] < 16  # the fixture's localizer flags some patches, not all
+    assert "IoU" in (tmp_path / "mask_quality.md").read_text()
+    assert json.loads((tmp_path / "mask_quality.json").read_text())["samples"] == 8
+
+
+def test_openloop(tiny_world, tmp_path):
+    c = tiny_world["ckpt"]
+    res = openloop.main(["--ckpt", f"dense={c['dense']}", "--ckpt", f"naive_sparse={c['primary']}",
+                         "--ckpt", f"ddpwm={c['lrm']}", "--decoder", c["decoder"], "--data", tiny_world["data"],
+                         "--out", str(tmp_path), "--samples", "6", "--steps", "3"])
+    kinds = {n: r["kind"] for n, r in res["results"].items()}
+    assert kinds == {"dense": "dense", "naive_sparse": "naive_sparse", "ddpwm": "ddpwm"}
+    for r in res["results"].values():
+        assert 0 <= r["error_pixels_mean"] <= 64 * 64
+    assert res["decoder_output_px"] == 64
+    assert (tmp_path / "openloop.md").is_file()
+
+
+def test_error_pixels_counts_threshold_exceedances():
+    target = torch.zeros(1, 3, 4, 4)
+    decoded = target.clone()
+    decoded[0, 1, 0, :3] = 0.5  # |error| 0.25 in [0, 1] units on 3 pixels
+    assert openloop.error_pixels(decoded, target, 0.1).tolist() == [3]
+    assert openloop.error_pixels(decoded, target, 0.3).tolist() == [0]
+
+
+def test_cost_landscape(tiny_world, tmp_path):
+    c = tiny_world["ckpt"]
+    res = cost_landscape.main(["--ckpt", f"naive_sparse={c['primary']}", "--ckpt", f"ddpwm={c['lrm']}",
+                               "--data", tiny_world["data"], "--out", str(tmp_path), "--windows", "1", "--grid", "5",
+                               "--horizon", "2", "--cost-mask"])
+    for r in res["models"].values():
+        assert np.asarray(r["grid_2d"]).shape == (5, 5)
+        assert np.isfinite(np.asarray(r["grid_2d"])).all()
+        assert r["summary"]["tv_ratio"] >= 1.0
+    for name in ("landscape_1d.png", "landscape_2d.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_roughness_measures():
+    assert cost_landscape.tv_ratio(np.array([3.0, 2.0, 1.0, 2.0, 3.0])) == pytest.approx(1.0)
+    assert cost_landscape.tv_ratio(np.array([3.0, 1.0, 2.0, 1.0, 3.0])) == pytest.approx(6.0 / 4.0)
+    x = np.linspace(-1, 1, 7)
+    bowl = x[:, None] ** 2 + x[None] ** 2
+    assert cost_landscape.local_minima(bowl) == 1
+    egg = np.cos(6 * x)[:, None] + np.cos(6 * x)[None]
+    assert cost_landscape.local_minima(egg) > 1
+
+
+def test_bg_pca(tiny_world, tmp_path):
+    res = bg_pca.main(["--ckpt", tiny_world["ckpt"]["lrm"], "--data", tiny_world["data"], "--out", str(tmp_path),
+                       "--samples", "8", "--components", "10"])
+    assert res["vectors"] > 1 and res["dim"] == 32
+    for curve in res["curves"].values():
+        assert all(a <= b + 1e-9 for a, b in zip(curve, curve[1:])) and curve[-1] <= 1 + 1e-9
+    assert (tmp_path / "bg_pca.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_explained_variance_of_rank_two_data():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(200, 2, generator=g) @ torch.randn(2, 16, generator=g)
+    cum = bg_pca.explained_variance(x)
+    assert cum[1] == pytest.approx(1.0) and cum[0] < 1.0
+    assert bg_pca.components_for(cum, 0.99) <= 2
+
+
+def test_ablation(tiny_world, tmp_path):
+    c = tiny_world["ckpt"]
+    res = ablation.main(["--ddpwm", c["lrm"], "--naive", c["primary"], "--out", str(tmp_path), "--episodes", "1",
+                         "--step-budget", "2", "--horizon", "2", "--samples", "6", "--elites", "2",
+                         "--iterations", "1", "--batch-episodes", "1", "--env-kwargs", '{"img_size": 56}'])
+    assert [(r["lrm"], r["cost_mask"]) for r in res["rows"]] == [(True, True), (True, False), (False, True),
+                                                                 (False, False)]
+    for r in res["rows"]:
+        assert 0.0 <= r["metrics"]["success_rate"] <= 1.0 and r["metrics"]["episodes"] == 1
+        assert r["settings"]["cost_mask"]["enabled"] == r["cost_mask"]
+    assert "cost mask" in (tmp_path / "ablation.md").read_text()

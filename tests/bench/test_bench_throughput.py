@@ -1,0 +1,57 @@
+"""Throughput harness on tiny models: positive figures, alternating timing, the trained-k distribution."""
+
+import numpy as np
+import torch
+
+from ddpwm.bench import throughput as tp
+from ddpwm.bench.common import changed_patches
+from ddpwm.models import build_world_model
+
+from test_bench_flops import DENSE, PARTS, SIZES
+
+
+def tiny_models(task):
+    torch.manual_seed(0)
+    return {"ddpwm": build_world_model("ddpwm", dict(SIZES, num_hist=2, **PARTS)).eval(),
+            "dense": build_world_model("dense", dict(SIZES, num_hist=2, **DENSE)).eval()}
+
+
+def test_run_returns_positive_figures_for_every_setting():
+    res = tp.run(["tiny"], [3, 5], ["fp32", "bf16"], reps=2, k_counts={"tiny": np.array([1, 6, 2, 9])},
+                 models_for=tiny_models)
+    assert len(res["runs"]) == 4
+    for r in res["runs"]:
+        names = set(r["results"])
+        assert names == {"dense", "ddpwm@k_min", "ddpwm@trained_p50", "ddpwm@trained_p90"}
+        for v in r["results"].values():
+            assert len(v["seconds"]) == 2 and all(s > 0 for s in v["seconds"])
+            assert v["samples_per_s"] > 0
+        assert all(v["speedup"] > 0 for n, v in r["results"].items() if n != "dense")
+    assert "k_min" in tp.format_table(res)
+
+
+def test_changed_patches_pins_k():
+    wm = tiny_models("x")["ddpwm"]
+    z = {"visual": torch.randn(4, 2, 16, 32), "proprio": torch.randn(4, 2, 5)}
+    for n, k in ((0, 4), (3, 4), (7, 7)):
+        with torch.no_grad(), changed_patches(wm, n):
+            out = wm.step(wm.tokens(z, torch.randn(4, 2, 4)))
+        assert out["mask"].sum(1).tolist() == [n] * 4
+        assert out["idx"].shape[1] == k
+    with torch.no_grad():  # the hook is gone afterwards
+        assert wm.localizer.mask(wm.localize(wm.fuse(wm.tokens(z, torch.randn(4, 2, 4))))).shape == (4, 16)
+    assert not wm.localizer._forward_hooks
+
+
+def test_k_distribution_is_batch_max_floored_at_k_min():
+    d = tp.k_distribution(np.array([1] * 99 + [50]), batch=300, k_min=32, draws=20)
+    assert d["k_batch"]["p50"] == 50  # a batch of 300 almost surely holds the one busy sample
+    d = tp.k_distribution(np.array([1, 2, 3]), batch=4, k_min=32, draws=20)
+    assert d["k_batch"] == {"p50": 32, "p90": 32}
+
+
+def test_alternate_flips_order():
+    calls = []
+    steps = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
+    tp.alternate(steps, reps=2, warm={})
+    assert calls == ["a", "b", "b", "a"]
