@@ -106,3 +106,15 @@ def test_render_shows_the_sand_where_the_state_says(env):
     np.testing.assert_allclose(drawn.mean(0) + 0.5, [px[:, 1].mean(), px[:, 0].mean()], atol=1.0)
     corner = img[:8, :8]  # the pile starts within 2.3 of the centre: the image corners show the table
     assert (corner == BACKGROUND_RGB).all()
+
+
+@pytest.mark.slow
+def test_a_collection_sized_run_stays_stable(env):
+    """30 data-policy episodes of 5 steps and one of 40: no blow-up, nothing leaves the table, mass kept."""
+    for episode in range(31):
+        obs, info = env.reset(seed=episode)
+        policy = env.data_policy(np.random.default_rng(episode))
+        for _ in range(5 if episode < 30 else 40):
+            obs, _, _, _, info = env.step(policy(obs))
+        assert np.isfinite(info["state"]).all() and np.abs(info["state"]).max() < 3.5
+        np.testing.assert_allclose(env.sim.grid_mass(), env.sim.total_mass, rtol=1e-5)

@@ -141,3 +141,15 @@ def test_a_blown_up_step_raises_naming_the_env_and_step(env):
                 env.step(np.array([0.0, -0.6, 0.0, 0.6]))
     finally:
         env.sim = stable
+
+
+@pytest.mark.slow
+def test_a_collection_sized_run_stays_stable(env):
+    """30 data-policy episodes of 5 steps and one of 40: no blow-up, nothing leaves the table, mass kept."""
+    for episode in range(31):
+        obs, info = env.reset(seed=episode)
+        policy = env.data_policy(np.random.default_rng(episode))
+        for _ in range(5 if episode < 30 else 40):
+            obs, _, _, _, info = env.step(policy(obs))
+        assert np.isfinite(info["state"]).all() and np.abs(info["state"]).max() < 3.5
+        np.testing.assert_allclose(env.sim.grid_mass(), env.sim.total_mass, rtol=1e-5)
