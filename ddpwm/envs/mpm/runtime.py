@@ -74,6 +74,8 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
     global _SETTINGS
     if arch not in ARCHS:
         raise ValueError(f"taichi arch must be one of {ARCHS}, got {arch!r}")
+    if _SETTINGS is None:
+        _SETTINGS = _adopt_external_init()
     if _SETTINGS is not None:
         check_process()
         if arch != "auto" and arch != _SETTINGS.requested and not (arch == "cpu" and _SETTINGS.is_cpu):
@@ -119,6 +121,25 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
         pid=os.getpid(),
     )
     return _SETTINGS
+
+
+def _adopt_external_init() -> TaichiSettings | None:
+    """Settings of a ``ti.init`` that user code ran itself (re-initialising would drop its fields), or None."""
+    from taichi.lang import impl
+
+    if impl.get_runtime().prog is None:
+        return None
+    cfg = impl.current_cfg()
+    running = str(cfg.arch).split(".")[-1]
+    threads = int(cfg.cpu_max_num_threads)
+    return TaichiSettings(
+        arch=running,
+        requested="cpu" if running in ("x64", "arm64") else running,
+        deterministic=threads == 1,
+        num_threads=threads,
+        cache_dir=str(cfg.offline_cache_file_path),
+        pid=os.getpid(),
+    )
 
 
 def _best_gpu():
