@@ -132,18 +132,23 @@ def bench_collection(tasks, episodes: int, workers: int, img_size: int, tmp: Pat
             print(f"{task:10s} skipped: {type(e).__name__}: {e}", flush=True)
             rows.append({"task": task, "skipped": f"{type(e).__name__}: {e}"})
             continue
-        t0 = time.perf_counter()
-        for i in range(episodes):
-            rollout(env, i, 0, length)
-        inproc = episodes / (time.perf_counter() - t0)
-        env.close()
-        rates = {}
-        for nw in (0, workers):
+        try:
             t0 = time.perf_counter()
-            collect(task, episodes, tmp / f"collect_{task}_w{nw}", episode_length=length, env_kwargs=kwargs,
-                    shard_size=max(1, episodes // max(nw, 1)), workers=nw, seed=0,
-                    frameskip=int(cfg.frameskip), progress=False)
-            rates[nw] = episodes / (time.perf_counter() - t0)
+            for i in range(episodes):
+                rollout(env, i, 0, length)
+            inproc = episodes / (time.perf_counter() - t0)
+            env.close()
+            rates = {}
+            for nw in (0, workers):
+                t0 = time.perf_counter()
+                collect(task, episodes, tmp / f"collect_{task}_w{nw}", episode_length=length, env_kwargs=kwargs,
+                        shard_size=max(1, episodes // max(nw, 1)), workers=nw, seed=0,
+                        frameskip=int(cfg.frameskip), progress=False)
+                rates[nw] = episodes / (time.perf_counter() - t0)
+        except Exception as e:  # report the task's failure and go on with the others
+            print(f"{task:10s} failed: {type(e).__name__}: {str(e).strip().splitlines()[-1]}", flush=True)
+            rows.append({"task": task, "failed": f"{type(e).__name__}: {e}"})
+            continue
         rows.append({"task": task, "episode_length": length, "img_size": img_size, "episodes": episodes,
                      "env_make_s": round(make_s, 2), "rollout_eps_per_s": round(inproc, 3),
                      "collect_eps_per_s_in_process": round(rates[0], 3),
