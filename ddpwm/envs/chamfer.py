@@ -26,7 +26,9 @@ def chamfer_distance(a: torch.Tensor | np.ndarray, b: torch.Tensor | np.ndarray,
     if tb.ndim == 2:
         tb = tb.unsqueeze(0)
     if ta.ndim != 3 or tb.ndim != 3 or ta.shape[-1] != tb.shape[-1]:
-        raise ValueError(f"chamfer_distance expects (B, N, D) and (B, M, D) point sets, got {tuple(ta.shape)} and {tuple(tb.shape)}")
+        raise ValueError(
+            f"chamfer_distance expects (B, N, D) and (B, M, D) point sets, got {tuple(ta.shape)} and {tuple(tb.shape)}"
+        )
     if ta.shape[1] == 0 or tb.shape[1] == 0:
         raise ValueError(f"chamfer_distance needs non-empty point sets, got {tuple(ta.shape)} and {tuple(tb.shape)}")
     ta, tb = _broadcast_batch(ta, tb)  # a single goal set scores a batch of states, and vice versa

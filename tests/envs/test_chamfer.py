@@ -41,7 +41,8 @@ def test_batched_matches_per_item_and_broadcasts_a_single_goal():
     for i in range(5):
         np.testing.assert_allclose(float(cd[i]), brute_force(a[i].numpy(), b[i].numpy()), rtol=1e-12)
     goal = b[0]  # (M, 2) against a batch of states
-    np.testing.assert_allclose(chamfer_distance(a, goal).numpy(), [brute_force(x.numpy(), goal.numpy()) for x in a], rtol=1e-12)
+    expected = [brute_force(x.numpy(), goal.numpy()) for x in a]
+    np.testing.assert_allclose(chamfer_distance(a, goal).numpy(), expected, rtol=1e-12)
 
 
 def test_a_shift_costs_twice_its_length_for_far_apart_copies():
@@ -49,7 +50,10 @@ def test_a_shift_costs_twice_its_length_for_far_apart_copies():
     assert float(chamfer_distance(pts, pts + [0.0, 2.0])) == pytest.approx(4.0)
 
 
-@pytest.mark.parametrize("a, b", [(np.zeros((4, 2)), np.zeros((4, 3))), (np.zeros((0, 2)), np.zeros((3, 2))), (np.zeros(4), np.zeros(4))])
+@pytest.mark.parametrize(
+    "a, b",
+    [(np.zeros((4, 2)), np.zeros((4, 3))), (np.zeros((0, 2)), np.zeros((3, 2))), (np.zeros(4), np.zeros(4))],
+)
 def test_bad_shapes_raise(a, b):
     with pytest.raises(ValueError, match="chamfer_distance"):
         chamfer_distance(a, b)

@@ -8,7 +8,15 @@ import sys
 import numpy as np
 import pytest
 
-from ddpwm.envs.mpm import MaterialConfig, MPMConfig, MPMSimulator, PusherConfig, SimulationError, check_process, ti_init
+from ddpwm.envs.mpm import (
+    MaterialConfig,
+    MPMConfig,
+    MPMSimulator,
+    PusherConfig,
+    SimulationError,
+    check_process,
+    ti_init,
+)
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args = parser.parse_args(argv)
     ctx = mp.get_context("spawn")
     results = []
-    print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (a shared machine slows all figures)")
+    load = os.getloadavg()[0]
+    print(f"load average at start: {load:.2f} on {os.cpu_count()} cores (a shared machine slows all figures)")
     header = (
         f"{'env':9s} {'cache':5s} {'compile_s':>9s} {'steps/s':>8s} {'steps/cpu_s':>11s} {'substeps':>8s} "
         f"{'us/sub':>7s} {'render_ms':>9s} {'arch':>6s}"
@@ -96,8 +97,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for cache in ("cold", "warm"):
                 # a worker that exits normally (not a terminated Pool worker) writes taichi's kernel cache
                 with ProcessPoolExecutor(1, mp_context=ctx) as pool:
-                    r = pool.submit(_measure, name, args.steps, args.img_size, args.arch, args.threads, cache_root).result()
+                    job = pool.submit(_measure, name, args.steps, args.img_size, args.arch, args.threads, cache_root)
+                    r = job.result()
                 r["cache"] = cache
+                r["load_avg_1min"] = round(os.getloadavg()[0], 2)
                 results.append(r)
                 print(
                     f"{name:9s} {cache:5s} {r['compile_s']:9.2f} {r['steps_per_s']:8.2f} {r['steps_per_cpu_s']:11.2f} "

@@ -51,7 +51,9 @@ class MPMTaskEnv(TaskEnv):
         if int(img_size) < 16:
             raise ValueError(f"{self.name}: img_size must be >= 16 pixels, got {img_size}")
         if mpm.half_extent != TABLE_HALF:
-            raise ValueError(f"{self.name}: the MPM domain must be the table, half extent {TABLE_HALF}, got {mpm.half_extent}")
+            raise ValueError(
+                f"{self.name}: the MPM domain must be the table, half extent {TABLE_HALF}, got {mpm.half_extent}"
+            )
         self.render_mode = render_mode
         self.img_size = int(img_size)
         self.success_threshold = float(success_threshold)

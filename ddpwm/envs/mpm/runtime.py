@@ -84,11 +84,14 @@ def ti_init(arch: str = "cpu", deterministic: bool = False, num_threads: int | N
                 f"cannot switch to {arch!r}"
             )
         if deterministic and not _SETTINGS.is_cpu:
-            raise RuntimeError(f"deterministic=True needs the CPU backend; taichi runs on {_SETTINGS.arch} in this process")
+            raise RuntimeError(
+                f"deterministic=True needs the CPU backend; taichi runs on {_SETTINGS.arch} in this process"
+            )
         return _SETTINGS
     if deterministic and arch not in ("cpu", "auto"):
         raise ValueError(f"deterministic=True needs the CPU backend, got arch={arch!r}")
-    ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}.get(arch) or (ti.cpu if deterministic else _best_gpu())
+    named = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
+    ti_arch = named[arch] if arch in named else (ti.cpu if deterministic else _best_gpu())
     threads = 1 if deterministic else num_threads
     kwargs = {"cpu_max_num_threads": threads} if threads else {}
     folder = cache_dir()

@@ -110,7 +110,9 @@ class MPMConfig:
         if self.n_grid < 16:
             raise ValueError(f"n_grid must be >= 16, got {self.n_grid}")
         if self.n_particles < 1 or self.particle_volume <= 0:
-            raise ValueError(f"need n_particles >= 1 and particle_volume > 0, got {self.n_particles}, {self.particle_volume}")
+            raise ValueError(
+                f"need n_particles >= 1 and particle_volume > 0, got {self.n_particles}, {self.particle_volume}"
+            )
 
     @property
     def dx(self) -> float:
@@ -203,7 +205,9 @@ class MPMSimulator:
                     e = e - dgamma / e_hat_norm * e_hat
             F = U @ ti.Matrix([[ti.exp(e[0]), 0.0], [0.0, ti.exp(e[1])]]) @ V.transpose()
             tr_e = e[0] + e[1]
-            tau = U @ ti.Matrix([[2 * self.mu * e[0] + self.la * tr_e, 0.0], [0.0, 2 * self.mu * e[1] + self.la * tr_e]]) @ U.transpose()
+            t0 = 2 * self.mu * e[0] + self.la * tr_e
+            t1 = 2 * self.mu * e[1] + self.la * tr_e
+            tau = U @ ti.Matrix([[t0, 0.0], [0.0, t1]]) @ U.transpose()
         else:
             J = F.determinant()
             R, _ = ti.polar_decompose(F)
