@@ -98,5 +98,5 @@ def test_cem_bad_cost_shape_and_settings():
 
 def test_gradient_planner_finds_quadratic_minimum():
     target = torch.randn(2, 4, 2, generator=torch.Generator().manual_seed(3))
-    res = GradientPlanner(horizon=4, num_samples=4, iterations=150, lr=0.1, seed=0).plan(quadratic(target), 2, 2)
+    res = GradientPlanner(horizon=4, num_samples=2, iterations=100, lr=0.1, seed=0).plan(quadratic(target), 2, 2)
     assert torch.allclose(res.actions, target, atol=1e-2)

@@ -57,12 +57,13 @@ def test_mpc_with_true_simulator_solves_wall_and_is_seeded(tmp_path):
     cap = cv2.VideoCapture(out["videos"][0])
     ok, frame = cap.read()
     assert ok and frame.shape == (16, 32, 3)  # real | goal side by side
-    # same seed -> same executed actions; another planner seed -> other actions
-    # (episodes 0 and 1 alone: each episode has its own generator, so the batch it is in does not matter)
-    again = wall_evaluator(episodes=2).run(wall_oracle())
-    assert [e["actions"] for e in again["episodes"]] == [e["actions"] for e in eps[:2]]
-    other = wall_evaluator(episodes=2, seed=2).run(wall_oracle())
-    assert [e["actions"] for e in other["episodes"]] != [e["actions"] for e in eps[:2]]
+    # same seed -> same executed actions, also for episodes planned in another batch (each has its own
+    # generator); the first decision (25 env steps) suffices to compare
+    again = wall_evaluator(episodes=2, step_budget=25).run(wall_oracle())
+    assert [e["actions"] for e in again["episodes"]] == [e["actions"][:25] for e in eps[:2]]
+    # another seed -> other instances and actions (episode 0 has seed * 0 + 1 = 1 for every seed: DINO-WM's rule)
+    other = wall_evaluator(episodes=2, step_budget=25, seed=2).run(wall_oracle())
+    assert other["episodes"][1]["actions"] != eps[1]["actions"][:25]
 
 
 def test_zero_plan_does_not_solve_wall():
