@@ -114,7 +114,9 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--throughput-json", nargs="+", default=None, help="reuse these throughput runs")
     ap.add_argument("--mpc-samples", type=int, default=30, help="CEM samples measured (rescaled to 300)")
     ap.add_argument("--mpc-iterations", type=int, default=1, help="CEM iterations measured (rescaled to 30)")
+    ap.add_argument("--mpc-json", default=None, help="reuse a `ddpwm.planning.bench --json` file")
     ap.add_argument("--train-steps", type=int, default=3)
+    ap.add_argument("--train-json", default=None, help="reuse a `ddpwm.training.bench --json` file")
     ap.add_argument("--skip", nargs="*", default=[], choices=["flops", "throughput", "mpc", "train"])
     args = ap.parse_args(argv)
     command = "python -m ddpwm.bench.report " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
@@ -144,22 +146,31 @@ def main(argv: list[str] | None = None) -> str:
             "The paper: 2080 Ti, batch 128, Push-T 170 vs 1563 (9.2x), Wall 802 vs 2170 (2.7x).\n\n"
             + throughput.format_table(tp) + "\n\n" + "\n".join(f"- {s}" for s in speedup_summary(tp)))
     if "mpc" not in args.skip:
-        mpc, why = optional_bench("ddpwm.planning.bench", ["--settings", "pusht", "--samples", str(args.mpc_samples),
-                                                          "--iterations", str(args.mpc_iterations)])
+        if args.mpc_json:
+            mpc, why = json.loads(Path(args.mpc_json).read_text()), None
+        else:
+            mpc, why = optional_bench("ddpwm.planning.bench", ["--settings", "pusht", "--samples",
+                                                              str(args.mpc_samples), "--iterations",
+                                                              str(args.mpc_iterations)])
         raw["mpc"] = mpc
+        src = f" (reused from `{args.mpc_json}`)" if args.mpc_json else ""
         sections["MPC decision time (Table 4)"] = why or (
             f"`python -m ddpwm.planning.bench --settings pusht --samples {args.mpc_samples} --iterations "
-            f"{args.mpc_iterations}`: one CEM plan, horizon 5; the full-plan column rescales linearly to 300 x 30. "
+            f"{args.mpc_iterations}`{src}: one CEM plan, horizon 5; the full-plan column rescales linearly to 300 x 30. "
             "The paper (A5880): Push-T 120 s vs 16 s (7.5x).\n\n" + mpc_table(mpc))
     if "train" not in args.skip:
-        tr, why = optional_bench("ddpwm.training.bench", ["--steps", str(args.train_steps)])
+        if args.train_json:
+            tr, why = json.loads(Path(args.train_json).read_text()), None
+        else:
+            tr, why = optional_bench("ddpwm.training.bench", ["--steps", str(args.train_steps)])
         raw["train"] = tr
         if why:
             sections["Training samples/s"] = why
         else:
             rows = "\n".join(f"| {k} | {v:.2f} |" for k, v in tr["samples_per_s"].items())
             sections["Training samples/s"] = (
-                f"`python -m ddpwm.training.bench --steps {args.train_steps}`: {tr['config']}, batch {tr['batch']}, "
+                f"`python -m ddpwm.training.bench --steps {args.train_steps}`"
+                f"{f' (reused from `{args.train_json}`)' if args.train_json else ''}: {tr['config']}, batch {tr['batch']}, "
                 f"median of timed steps.\n\n| stage | samples/s |\n|---|---|\n{rows}\n\n(localizer + primary) / dense "
                 f"cost per sample: {json.dumps(tr.get('cost_ratio_localizer_plus_primary_over_dense'))}")
     finished = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
