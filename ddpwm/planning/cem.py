@@ -43,10 +43,10 @@ def _generators(
 
 def _randn(shape: tuple[int, ...], gens: list[torch.Generator] | torch.Generator, device, dtype) -> torch.Tensor:
     """Standard normal (B, ...): from one generator, or row b from generator b (then a problem's samples do
-    not depend on which other problems share the batch)."""
+    not depend on which other problems share the batch). Drawn on the generators' device, then moved."""
     if isinstance(gens, torch.Generator):
-        return torch.randn(shape, generator=gens, device=device, dtype=dtype)
-    return torch.stack([torch.randn(shape[1:], generator=g, device=device, dtype=dtype) for g in gens])
+        return torch.randn(shape, generator=gens, device=gens.device, dtype=dtype).to(device)
+    return torch.stack([torch.randn(shape[1:], generator=g, device=g.device, dtype=dtype) for g in gens]).to(device)
 
 
 def _check_costs(cost: torch.Tensor, batch: int, samples: int) -> torch.Tensor:
@@ -197,7 +197,8 @@ class GradientPlanner:
                     bad = torch.nonzero(~torch.isfinite(cost)).tolist()
                     raise FloatingPointError(f"gradient planner iteration {it}: non-finite cost at (problem, sample) {bad}")
                 opt.zero_grad(set_to_none=True)
-                cost.sum().backward()
+                # gradients for the actions only: a model in training keeps its parameters' .grad untouched
+                (x.grad,) = torch.autograd.grad(cost.sum(), [x])
                 opt.step()
                 history.append(cost.detach().min(dim=1).values.cpu())
         with torch.no_grad():

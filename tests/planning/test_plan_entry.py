@@ -68,3 +68,14 @@ def test_video_shows_decoded_imagined_rollout(smoke_dense_ckpt):
     assert len(frames) == 11  # the start frame and one per env step
     assert all(f.shape == (56, 3 * 56, 3) for f in frames)  # real | goal | imagined
     assert frames[0][:, 112:].max() == 0 and frames[1][:, 112:].max() > 0  # imagined panel filled once planned
+
+
+def test_plan_with_the_gradient_planner(smoke_dense_ckpt, tmp_path):
+    import plan
+
+    cfg = compose("plan", [f"ckpt={smoke_dense_ckpt}", "env=wall", "planner=gradient", "planner.num_samples=2",
+                           "planner.iterations=2", "episodes=1", "step_budget=5", "env.kwargs.img_size=56",
+                           "progress=false", "record_videos=0"])
+    res = plan.plan(cfg, tmp_path)
+    assert res["settings"]["planner"]["type"] == "GradientPlanner"
+    assert res["episodes_detail"][0]["env_steps"] == 5
