@@ -21,7 +21,7 @@ cost_mask:                # sparse MPC cost mask (Eq. 4)
   threshold: 0.1          # sqrt(mean ||delta rgb||^2) per patch, RGB in [0, 1]
   dilation: 1             # patches
 batch_episodes: 10        # episodes planned at once (episodes x samples in one rollout)
-max_rollout_batch: 1500   # rows per rollout call (memory: a dense Push-T step at 1500 rows peaks near 8 GB); null = one call
+max_rollout_batch: 1500   # rows per rollout call, a memory bound (estimate: a dense Push-T step at 1500 rows holds ~7 GB of MLP activations); null = one call
 record_videos: 3          # the first this many episodes get a video
 device: cpu
 progress: true
