@@ -76,10 +76,14 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict[str, float]:
     """One stage, or each stage of ``stage.chain`` in turn, composed with the same overrides."""
     if not cfg.stage.get("chain"):
         return train(cfg)
+    if cfg.get("init_from") or cfg.get("ckpt_path") not in (None, "last"):
+        raise ValueError("a chain finds each previous stage in its experiment folder: give init_from / a ckpt_path"
+                         " file to single stages only (ckpt_path=last resumes the chain)")
     metrics: dict[str, float] = {}
     for stage in cfg.stage.chain:
         stage_cfg = compose_stage(overrides, stage)
-        if stage_cfg.get("ckpt_path") == "last" and not (Path(stage_cfg.paths.output_dir) / "checkpoints" / "last.ckpt").is_file():
+        last = Path(stage_cfg.paths.output_dir) / "checkpoints" / "last.ckpt"
+        if stage_cfg.get("ckpt_path") == "last" and not last.is_file():
             with open_dict(stage_cfg):  # resuming a chain: the stages it had not reached start afresh
                 stage_cfg.ckpt_path = None
         stage_metrics = train(stage_cfg)

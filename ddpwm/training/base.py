@@ -93,7 +93,7 @@ class StageModule(L.LightningModule):
         self.previous_path: str | None = None
         if ck.PREVIOUS_STAGE[self.stage] is not None:
             if not init_from and not experiment_dir:
-                raise ValueError(f"stage {self.stage!r} needs init_from=PATH or experiment_dir to find its previous stage")
+                raise ValueError(f"stage {self.stage!r} needs init_from=PATH or experiment_dir (previous stage)")
             self.previous_path = str(ck.previous_stage_checkpoint(self.stage, init_from, experiment_dir or "."))
         encoder_meta = dict(encoder, cache_key=self.encoder_module.cache_key(), name=self.encoder_module.name)
         self.save_hyperparameters(

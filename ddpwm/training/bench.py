@@ -115,8 +115,9 @@ def main(argv=None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for history in args.history:
             for name, module in build_chain(history, Path(tmp)).items():
-                sps[f"{name}[history={history}]"] = args.batch / time_training(module, batch, args.steps, device=args.device)
-                print(f"  {name:<10} history={history:<4}  {sps[f'{name}[history={history}]']:8.2f} samples/s")
+                key = f"{name}[history={history}]"
+                sps[key] = args.batch / time_training(module, batch, args.steps, device=args.device)
+                print(f"  {name:<10} history={history:<4}  {sps[key]:8.2f} samples/s")
                 del module
     dense = DenseModule(model=DENSE_MODEL, encoder=ENCODER, settings=PUSHT, optimizer=OPTIMIZER)
     sps["dense"] = args.batch / time_training(dense, batch, args.steps, device=args.device)

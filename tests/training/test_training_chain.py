@@ -117,7 +117,8 @@ def _instantiate_module(overrides):
 def test_incompatible_previous_stage_is_refused(chain, smoke_data_root, tmp_path, override, setting):
     exp, _ = chain
     best = ck.best_checkpoint(exp / "localizer" / "checkpoints")
-    msg = _instantiate_module(smoke_overrides(tmp_path, smoke_data_root, "stage=primary", f"init_from={best}", override))
+    overrides = smoke_overrides(tmp_path, smoke_data_root, "stage=primary", f"init_from={best}", override)
+    msg = _instantiate_module(overrides)
     assert setting in msg and "incompatible" in msg, msg
 
 
