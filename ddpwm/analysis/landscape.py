@@ -40,6 +40,7 @@ from torch import nn
 from ddpwm.models.ssl_encoder import changed_patches, preprocess
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+DEFAULT_ENCODER = "pretrained"  # the encoder group option of conf/landscape.yaml's defaults
 
 
 class PixelPatches(nn.Module):
@@ -278,8 +279,9 @@ def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:
             else:  # a group option of conf/encoder, composed like the selected one
                 base = [o for o in overrides if not o.lstrip("+~").startswith(("encoder=", "encoder."))]
                 encoders[name] = hydra_compose(config_name="landscape", overrides=base + [f"encoder={name}"]).encoder
-        if cfg.get("encoder") is not None:
-            encoders[cfg.encoder.get("kind", "encoder")] = cfg.encoder
+        if cfg.get("encoder") is not None:  # labelled by its group option, as the baselines
+            chosen = [o.split("=", 1)[1] for o in overrides if o.lstrip("+").startswith("encoder=")]
+            encoders[chosen[-1] if chosen else DEFAULT_ENCODER] = cfg.encoder
     return cfg, encoders
 
 

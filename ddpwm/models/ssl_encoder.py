@@ -46,6 +46,8 @@ class SSLEncoderConfig:
     depth: int = 4
     num_heads: int = 4
     mlp_ratio: float = 4.0
+    #: "sincos": fixed 2D sine-cosine position embedding (MAE); "learned": a learned one (ViT, DINOv2)
+    pos_embed: str = "sincos"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -53,6 +55,10 @@ class SSLEncoderConfig:
             raise ValueError(
                 f"SSLEncoderConfig: image_size {self.image_size} must be a multiple of patch_size {self.patch_size}"
             )
+        if self.pos_embed not in ("sincos", "learned"):
+            raise ValueError(f"SSLEncoderConfig: pos_embed must be 'sincos' or 'learned', got {self.pos_embed!r}")
+        if self.pos_embed == "sincos" and self.embed_dim % 4:
+            raise ValueError(f"SSLEncoderConfig: sincos position embedding needs embed_dim % 4 == 0, got {self.embed_dim}")
         if self.embed_dim % self.num_heads != 0:
             raise ValueError(
                 f"SSLEncoderConfig: embed_dim {self.embed_dim} must be a multiple of num_heads {self.num_heads}"
@@ -90,6 +96,18 @@ def changed_patches(prev: torch.Tensor, nxt: torch.Tensor, image_size: int, patc
     return F.max_pool2d(diff, patch_size).flatten(1) > threshold  # (B, N)
 
 
+def sincos_2d(grid: int, dim: int) -> torch.Tensor:
+    """Fixed 2D sine-cosine position embedding (MAE's): (grid*grid, dim), half the channels for the row and half
+    for the column, each half sin/cos of the index at dim/4 geometric frequencies."""
+    omega = 1.0 / 10000 ** (torch.arange(dim // 4, dtype=torch.float64) / (dim // 4))  # (dim/4,)
+    pos = torch.arange(grid, dtype=torch.float64)
+    ang = pos[:, None] * omega[None]  # (grid, dim/4)
+    axis = torch.cat([ang.sin(), ang.cos()], dim=1)  # (grid, dim/2)
+    rows = axis[:, None, :].expand(grid, grid, -1)
+    cols = axis[None, :, :].expand(grid, grid, -1)
+    return torch.cat([rows, cols], dim=-1).reshape(grid * grid, dim).float()  # (N, dim)
+
+
 class SSLViT(nn.Module):
     """Pre-LN ViT over non-overlapping patches, no class token: images -> patch tokens (B, N, D).
 
@@ -108,7 +126,12 @@ class SSLViT(nn.Module):
 
         gen = torch.Generator().manual_seed(cfg.seed)
         self.patch_embed = nn.Conv2d(3, cfg.embed_dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
-        self.pos_embed = nn.Parameter(torch.zeros(1, self.num_patches, cfg.embed_dim))
+        if cfg.pos_embed == "sincos":
+            # fixed and smooth in the patch position: the agent's position is readable from the first step on,
+            # which is what the objectives need to learn a coordinate of it (measured: see encoder_module)
+            self.register_buffer("pos_embed", sincos_2d(self.grid, cfg.embed_dim)[None], persistent=False)
+        else:
+            self.pos_embed = nn.Parameter(torch.zeros(1, self.num_patches, cfg.embed_dim))
         # torch's pre-LN encoder layer is the standard ViT block (MHSA + GELU MLP, residuals)
         layer = nn.TransformerEncoderLayer(
             cfg.embed_dim,
@@ -125,7 +148,12 @@ class SSLViT(nn.Module):
 
     def _init_weights(self, gen: torch.Generator) -> None:
         for name, p in self.named_parameters():
-            if p.ndim >= 2:
+            if name == "patch_embed.weight":
+                # as a linear layer (MAE): with 0.02 the few pixels of a small agent barely register next to
+                # the position embedding, and the objectives learn much more slowly
+                w = p.data.view(p.shape[0], -1)
+                nn.init.xavier_uniform_(w, generator=gen)
+            elif p.ndim >= 2:
                 nn.init.trunc_normal_(p, std=0.02, a=-0.04, b=0.04, generator=gen)
             elif "norm" in name and name.endswith("weight"):
                 nn.init.ones_(p)

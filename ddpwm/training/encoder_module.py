@@ -15,8 +15,10 @@ T frames of one episode each (the datamodule's ``num_hist + num_pred`` frames, `
   log p(s_{t+k} | s_t) / p(s_{t+k}) + const = -|s_{t+k} - s_t|^2 / (2 k sigma^2) + const, so the token MSE is
   pushed towards the squared state distance: exactly the landscape a CEM planner wants. The negatives prevent
   collapse (a collapsed encoder has uniform logits, loss log M); tau is learned.
-* ``idm`` -- inverse dynamics: a small head predicts the (z-scored) action chunk between consecutive frames
-  from their patch tokens; no negatives needed, the regression target cannot collapse.
+* ``idm`` -- linear inverse dynamics: for every frame pair i < j of a window, a unit-norm linear readout of each
+  patch's token difference predicts the summed (z-scored) action between them, times ``idm_scale``. Additive
+  over time, it makes the readout a global coordinate of the agent carried by every patch, and the token
+  distance is at least the predicted displacement. The regression target cannot collapse.
 * ``sparse`` (added to either, weight ``sparse_weight``) -- keeps the paper's premise (Fig. 1b): the share of
   the token change between consecutive frames that falls in patches whose pixels did not change is penalised.
   The mask comes from the images themselves, so this stays self-supervised.
@@ -50,20 +52,21 @@ def token_mse_matrix(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return sq.clamp_min(0.0) / fa.shape[1]
 
 
-class InverseDynamicsHead(nn.Module):
-    """(z_t, z_{t+1}) patch tokens -> the action chunk between them. Each token pair is squeezed to a few
-    channels and the grid is flattened, so the head sees *where* things moved, not only that they did."""
+class LinearInverseDynamics(nn.Module):
+    """Linear inverse dynamics: the summed action between frames i < j of a window, from their token difference.
 
-    def __init__(self, num_patches: int, embed_dim: int, action_dim: int, channels: int = 16, hidden: int = 256):
+    One unit-norm linear readout per action dimension, shared by all patches, ``u_n(z) = W z_n`` with
+    ``|W_a| = 1``; every patch n predicts ``u_n(z_j) - u_n(z_i)``. So every token carries the agent's coordinate
+    (a LayerNormed token is too short to hold it in the agent's patch alone, and all patches must agree), and
+    since ``|dz_n| >= |du_n|``, the token distance of far-apart frames grows with the displacement: no flat cost."""
+
+    def __init__(self, embed_dim: int, action_dim: int):
         super().__init__()
-        self.squeeze = nn.Linear(2 * embed_dim, channels)
-        self.mlp = nn.Sequential(
-            nn.GELU(), nn.Linear(num_patches * channels, hidden), nn.GELU(), nn.Linear(hidden, action_dim)
-        )
+        self.weight = nn.Parameter(torch.randn(action_dim, embed_dim) * 0.02)
 
-    def forward(self, z0: torch.Tensor, z1: torch.Tensor) -> torch.Tensor:
-        h = self.squeeze(torch.cat([z0, z1], dim=-1))  # (B, N, C)
-        return self.mlp(h.flatten(1))  # (B, Da)
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        w = F.normalize(self.weight, dim=1)  # (A, D)
+        return z @ w.T  # (..., N, D) -> (..., N, A)
 
 
 class EncoderPretrainModule(L.LightningModule):
@@ -77,6 +80,8 @@ class EncoderPretrainModule(L.LightningModule):
         optimizer: a ``_partial_`` optimizer node; scheduler: an optional ``_partial_`` LR-scheduler node
             (null = linear warm-up over ``warmup_steps``, then constant).
         tc_weight / idm_weight / sparse_weight: weights of the three terms (0 switches a term off).
+        idm_scale: length in token space of one summed z-scored action unit (the idm target's scale): larger
+            makes the agent's coordinate a larger share of the token distance.
         init_tau: initial temperature of the contrastive critic (learned, in log space).
         change_threshold: pixel change (in [0, 1]) above which a patch counts as changed, for ``sparse``.
         export_path: where to write the frozen encoder; null = ``<trainer.default_root_dir>/encoder.pt``.
@@ -93,6 +98,7 @@ class EncoderPretrainModule(L.LightningModule):
         scheduler: dict[str, Any] | None = None,
         tc_weight: float = 1.0,
         idm_weight: float = 0.0,
+        idm_scale: float = 1.0,
         sparse_weight: float = 0.0,
         init_tau: float = 0.1,
         change_threshold: float = 0.02,
@@ -114,6 +120,7 @@ class EncoderPretrainModule(L.LightningModule):
                 "scheduler": to_plain(scheduler),
                 "tc_weight": float(tc_weight),
                 "idm_weight": float(idm_weight),
+                "idm_scale": float(idm_scale),
                 "sparse_weight": float(sparse_weight),
                 "init_tau": float(init_tau),
                 "change_threshold": float(change_threshold),
@@ -133,9 +140,9 @@ class EncoderPretrainModule(L.LightningModule):
         self.enc_cfg = SSLEncoderConfig.from_dict({**vit, **shape}, source="module.vit + encoder")
         self.encoder = SSLViT(self.enc_cfg)
         self.log_tau = nn.Parameter(torch.tensor(math.log(init_tau)))
-        action_dim = int(settings["frameskip"]) * int(settings["action_dim"])
+        self.env_action_dim = int(settings["action_dim"])
         self.idm_head = (
-            InverseDynamicsHead(self.encoder.num_patches, self.enc_cfg.embed_dim, action_dim)
+            LinearInverseDynamics(self.enc_cfg.embed_dim, self.env_action_dim)
             if idm_weight > 0
             else None
         )
@@ -171,11 +178,21 @@ class EncoderPretrainModule(L.LightningModule):
         return torch.stack(losses).mean(), torch.stack(accs).mean()
 
     def idm_loss(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Inverse dynamics MSE: tokens (B, T, N, D), actions (B, T-1, Da) -> scalar."""
-        if action.shape[1] != z.shape[1] - 1:
-            raise ValueError(f"idm: {z.shape[1]} frames need {z.shape[1] - 1} actions, got {tuple(action.shape)}")
-        pred = self.idm_head(z[:, :-1].flatten(0, 1), z[:, 1:].flatten(0, 1))  # (B*(T-1), Da)
-        return F.mse_loss(pred, action.flatten(0, 1).to(pred.dtype))
+        """Linear inverse dynamics over every frame pair i < j of the windows: tokens (B, T, N, D), z-scored
+        actions (B, T-1, frameskip * A) -> scalar. The target is the sum of the env actions between the frames;
+        each pair's squared error is divided by its number of env steps (the target's variance grows so)."""
+        B, T = z.shape[:2]
+        if action.shape[:2] != (B, T - 1) or action.shape[2] % self.env_action_dim:
+            raise ValueError(f"idm: {T} frames need actions (B, {T - 1}, frameskip * {self.env_action_dim}), "
+                             f"got {tuple(action.shape)}")
+        fs = action.shape[2] // self.env_action_dim
+        step_sum = action.unflatten(2, (fs, self.env_action_dim)).sum(2)  # (B, T-1, A)
+        cum = F.pad(step_sum.cumsum(1), (0, 0, 1, 0)) * self.hparams.idm_scale  # (B, T, A): from frame 0 to t
+        u = self.idm_head(z)  # (B, T, N, A)
+        i, j = torch.triu_indices(T, T, offset=1, device=z.device)  # all pairs i < j
+        err = (u[:, j] - u[:, i]) - (cum[:, j] - cum[:, i]).unsqueeze(2).to(u.dtype)  # (B, P, N, A)
+        norm = (j - i).to(u.dtype)[:, None] * fs * self.hparams.idm_scale**2  # (P, 1)
+        return (err.pow(2).sum(-1) / norm).mean()
 
     def sparse_loss(self, z: torch.Tensor, visual: torch.Tensor) -> torch.Tensor:
         """Share of consecutive-frame token-change energy outside the pixel-changed patches: -> scalar."""
