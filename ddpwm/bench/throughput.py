@@ -257,8 +257,15 @@ def main(argv: list[str] | None = None) -> dict:
             ap.error("--localizer-ckpt needs --data (the dataset whose validation split it runs on)")
         from ddpwm.analysis.common import load_ddpwm_checkpoint
 
-        task = load_ddpwm_checkpoint(args.localizer_ckpt, need="localizer")[1]["data"]["env_id"]
-        task = next((t for t in args.tasks if t in task.lower()), args.tasks[0])
+        meta = load_ddpwm_checkpoint(args.localizer_ckpt, need="localizer", attach_encoder=False)[1]
+        env = meta["data"]["env_id"].lower()
+        task = next((t for t in args.tasks if t in env), None)
+        if task is None:
+            ap.error(f"--localizer-ckpt is a {meta['data']['env_id']} checkpoint; none of --tasks {args.tasks}")
+        n_ckpt, n_bench = meta["model"]["num_patches"], paper_models(task, kinds=("ddpwm",))["ddpwm"].cfg.num_patches
+        if n_ckpt != n_bench:
+            ap.error(f"--localizer-ckpt has {n_ckpt} patches, the paper-scale benchmark model {n_bench}: its changed "
+                     f"counts do not transfer (print them with ddpwm.bench.throughput.localizer_counts instead)")
         k_counts = {task: localizer_counts(args.localizer_ckpt, args.data, args.k_samples, seed=0)}
     save = (lambda res: atomic_write_text(args.json, json.dumps(res, indent=2))) if args.json else None
     results = run(args.tasks, args.batches, args.dtypes, args.reps, args.warmup_batch or None, k_counts, args.device, on_result=save)
