@@ -215,6 +215,7 @@ class _Slot:
     history: list[dict[str, np.ndarray]] = field(default_factory=list)  # observations at model-step boundaries
     hist_actions: list[np.ndarray] = field(default_factory=list)  # executed normalised model-step actions
     actions: list[list[float]] = field(default_factory=list)
+    warm_start: torch.Tensor | None = None  # the planned actions not executed (n_exec < horizon), shifted
     steps: int = 0
     decisions: int = 0
     success: bool = False
@@ -366,13 +367,21 @@ class MPCEvaluator:
                 raise ValueError(f"cost mask needs a square patch grid, got {z0['visual'].shape[-2]} tokens")
             goal_img = np.stack([s.inst.goal_visual for s in slots])
             mask = cost_mask(visual, goal_img, grid, self.mask_threshold, self.mask_dilation).to(self.device)
+        init_mean = None
+        if any(s.warm_start is not None for s in slots):
+            zeros = torch.zeros(self.planner.horizon, model.action_dim)
+            init_mean = torch.stack([zeros if s.warm_start is None else s.warm_start for s in slots])
         result = self.planner.plan(
             rollout_cost(model, z0, z_goal, mask, self.alpha, hist, self.max_rollout_batch),
             batch=len(slots),
             action_dim=model.action_dim,
+            init_mean=init_mean,
             generator=[s.generator for s in slots],
             device=self.device,
         )
+        if self.n_exec < self.planner.horizon:  # DINO-WM warm-starts the next plan with the unexecuted actions
+            for s, a in zip(slots, result.actions.detach().cpu()):
+                s.warm_start = torch.cat([a[self.n_exec :], torch.zeros(self.n_exec, a.shape[-1])])
         imagined = None
         if self.decoder is not None and any(s.record for s in slots):
             with torch.no_grad():

@@ -153,3 +153,18 @@ def test_pusht_goal_from_replayed_dataset_segment(tmp_path):
     assert inst.goal_visual.shape == (32, 32, 3)
     with pytest.raises(ValueError, match="no episode with >= 61 frames"):
         sample_instance(env, 0, 99, dataset=ds, goal_steps=60)
+
+
+def test_mpc_replans_after_n_exec_steps_with_a_warm_start():
+    seen = []
+
+    class Recorder(CEMPlanner):
+        def plan(self, rollout_cost, batch, action_dim, init_mean=None, **kw):
+            seen.append(None if init_mean is None else init_mean.clone())
+            return super().plan(rollout_cost, batch, action_dim, init_mean=init_mean, **kw)
+
+    ev = wall_evaluator(episodes=1, n_exec=2, step_budget=20,
+                        planner=Recorder(horizon=5, num_samples=4, num_elites=2, iterations=1))
+    out = ev.run(wall_oracle())
+    assert out["episodes"][0]["env_steps"] == 20 and out["episodes"][0]["decisions"] == 2  # 2 x 2 model steps x 5
+    assert seen[0] is None and seen[1].shape == (1, 5, 10) and torch.equal(seen[1][0, 3:], torch.zeros(2, 10))
