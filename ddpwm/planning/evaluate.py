@@ -194,8 +194,7 @@ def summary(results: Mapping[str, Any]) -> str:
     if results["primary_metric"] == "chamfer":
         head = f"Chamfer distance {results['chamfer_mean']:.4f} +- {results['chamfer_std']:.4f} over {n} episodes"
     else:
-        sr = results["success_rate"]
-        se = (sr * (1 - sr) / max(n, 1)) ** 0.5
-        head = f"success rate {sr:.1%} +- {se:.1%} (binomial s.e.) over {n} episodes"
+        head = (f"success rate {results['success_rate']:.1%} +- {results['success_rate_stderr']:.1%} "
+                f"(binomial s.e.) over {n} episodes")
     return (f"{head}, step budget {budget} env steps, {results['decision_time_s']:.2f} s per batched decision "
             f"({results['decision_time_per_episode_s']:.2f} s per episode)")

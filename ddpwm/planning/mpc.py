@@ -520,6 +520,7 @@ class MPCEvaluator:
         per_ep = np.array([t["seconds"] / t["episodes"] for t in times]) if times else np.zeros(1)
         m = {
             "success_rate": float(np.mean([r.success for r in records])),
+            "success_rate_stderr": float(np.std([r.success for r in records]) / math.sqrt(max(len(records), 1))),
             "episodes": float(len(records)),
             "mean_env_steps": float(np.mean([r.env_steps for r in records])),
             "decision_time_s": float(secs.mean()),
