@@ -115,3 +115,11 @@ def test_ablation(tiny_world, tmp_path):
         assert 0.0 <= r["metrics"]["success_rate"] <= 1.0 and r["metrics"]["episodes"] == 1
         assert r["settings"]["cost_mask"]["enabled"] == r["cost_mask"]
     assert "cost mask" in (tmp_path / "ablation.md").read_text()
+
+
+def test_trained_localizer_counts(tiny_world):
+    from ddpwm.bench.throughput import k_distribution, localizer_counts
+
+    counts = localizer_counts(tiny_world["ckpt"]["localizer"], tiny_world["data"], samples=8, seed=0)
+    assert counts.shape == (8,) and ((counts >= 0) & (counts <= 16)).all() and counts.max() > 0
+    assert k_distribution(counts, batch=4, k_min=4)["k_batch"]["p50"] >= 4
