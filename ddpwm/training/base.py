@@ -166,6 +166,7 @@ class StageModule(L.LightningModule):
         if missing:
             raise ck.CheckpointError(f"{path} lacks {len(missing)} parameters of {prefixes}, e.g. {missing[:3]}")
         self.model.load_state_dict(state, strict=False)
+        self.previous_meta = meta
         log.info("Loaded and froze %s from %s", ", ".join(p.rstrip(".") for p in prefixes), path)
         return meta
 
@@ -188,7 +189,7 @@ class StageModule(L.LightningModule):
             raise ValueError(f"dataset {dm.data_dir} does not match the {self.stage} stage config: " + "; ".join(bad))
         stats = to_plain(dm.stats)
         if self.previous_path is not None:
-            prev_stats = ck.read_checkpoint(self.previous_path)["hyper_parameters"].get("stats")
+            prev_stats = getattr(self, "previous_meta", {}).get("stats")
             if prev_stats is not None and prev_stats != stats:
                 log.warning("normalisation stats differ from the previous stage's (%s): another dataset split?",
                             self.previous_path)

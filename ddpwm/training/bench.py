@@ -10,6 +10,12 @@ loads stage 2). The sparse stages run at the paper's operating point k = k_min =
 localizer's output bias so no patch is flagged (the primary predictor's cost depends only on k, not on which
 slots are foreground). The issue target: localizer + primary cost at most 1/5 of the dense baseline per sample.
 
+Two figures per stage: samples per wall-clock second, and samples per second of this process's CPU time, which
+is what a step costs even when other processes share the cores (run with ``--threads 1`` for the single-core
+cost). The stage's history mode matters: ``history=all`` (the reference) trains h = 1..3 per window, i.e. three
+localizer / primary passes per sample, like the dense baseline's three teacher-forced targets; ``history=last``
+trains h = 3 only.
+
     python -m ddpwm.training.bench [--batch 8] [--steps 5] [--history all last] [--json out.json]
 """
 
@@ -61,24 +67,29 @@ def save_stage(module, path: Path) -> str:
     return str(path)
 
 
-def time_training(module, batch: dict, steps: int, warmup: int = 1, device: str = "cpu") -> float:
-    """Seconds per training step (shared_step + backward + optimizer step), median over ``steps``."""
+def time_training(module, batch: dict, steps: int, warmup: int = 1, device: str = "cpu") -> tuple[float, float]:
+    """(wall, CPU) seconds per training step (shared_step + backward + optimizer step), medians over ``steps``.
+
+    The CPU time of this process is what the step costs even on a busy machine (other processes inflate the
+    wall time); with one torch thread it is the single-core cost.
+    """
     module.to(device).train()
     batch = {k: v.to(device) for k, v in batch.items()}
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     module.log = module.log_dict = lambda *a, **k: None  # no Trainer: logging is not what is measured
     opt = module.configure_optimizers()
-    times = []
+    wall, cpu = [], []
     for i in range(warmup + steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         loss = module.shared_step(batch, "train")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         sync()
         if i >= warmup:
-            times.append(time.perf_counter() - t0)
-    return sorted(times)[len(times) // 2]
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+    return sorted(wall)[len(wall) // 2], sorted(cpu)[len(cpu) // 2]
 
 
 def build_chain(history: str, tmp: Path):
@@ -112,29 +123,32 @@ def main(argv=None) -> dict:
     sps = results["samples_per_s"]
     print(f"{results['config']}; batch {args.batch}; device {args.device}; {results['threads']} torch threads; "
           f"{os.cpu_count()} CPUs; load average {results['load_average_at_start']:.1f}")
+    sps_cpu = results["samples_per_cpu_s"] = {}
+
+    def measure(key, module, label):
+        wall, cpu = time_training(module, batch, args.steps, device=args.device)
+        sps[key], sps_cpu[key] = args.batch / wall, args.batch / cpu
+        print(f"  {label:<28} {sps[key]:9.2f} samples/s   {sps_cpu[key]:9.2f} samples/CPU-s")
+
+    print(f"  {'stage':<28} {'wall clock':>19}   {'process CPU time':>21}")
     with tempfile.TemporaryDirectory() as tmp:
         for history in args.history:
             for name, module in build_chain(history, Path(tmp)).items():
-                key = f"{name}[history={history}]"
-                sps[key] = args.batch / time_training(module, batch, args.steps, device=args.device)
-                print(f"  {name:<10} history={history:<4}  {sps[key]:8.2f} samples/s")
+                measure(f"{name}[history={history}]", module, f"{name} (history={history})")
                 del module
-    dense = DenseModule(model=DENSE_MODEL, encoder=ENCODER, settings=PUSHT, optimizer=OPTIMIZER)
-    sps["dense"] = args.batch / time_training(dense, batch, args.steps, device=args.device)
-    print(f"  {'dense':<10} (DINO-WM)      {sps['dense']:8.2f} samples/s")
-    del dense
+    measure("dense", DenseModule(model=DENSE_MODEL, encoder=ENCODER, settings=PUSHT, optimizer=OPTIMIZER),
+            "dense (DINO-WM)")
     if not args.skip_decoder:
-        dec = DecoderModule(model=DECODER_MODEL, encoder=ENCODER, settings=PUSHT, optimizer=OPTIMIZER)
-        sps["decoder"] = args.batch / time_training(dec, batch, args.steps, device=args.device)
-        print(f"  {'decoder':<10} (4 frames/sample, 224 px)  {sps['decoder']:8.2f} samples/s")
-    results["cost_ratio_localizer_plus_primary_over_dense"] = {}
-    for history in args.history:
-        per_sample = 1 / sps[f"localizer[history={history}]"] + 1 / sps[f"primary[history={history}]"]
-        ratio = per_sample * sps["dense"]
-        results["cost_ratio_localizer_plus_primary_over_dense"][history] = ratio
-        verdict = "meets" if ratio <= 0.2 else "misses"
-        print(f"  (localizer + primary) / dense cost per sample, history={history}: {ratio:.3f} "
-              f"({verdict} the 1/5 target)")
+        measure("decoder", DecoderModule(model=DECODER_MODEL, encoder=ENCODER, settings=PUSHT, optimizer=OPTIMIZER),
+                "decoder (4 frames, 224 px)")
+    for name, table in (("", sps), ("_cpu_time", sps_cpu)):
+        ratios = results[f"cost_ratio_localizer_plus_primary_over_dense{name}"] = {}
+        for history in args.history:
+            per_sample = 1 / table[f"localizer[history={history}]"] + 1 / table[f"primary[history={history}]"]
+            ratios[history] = per_sample * table["dense"]
+            verdict = "meets" if ratios[history] <= 0.2 else "misses"
+            print(f"  (localizer + primary) / dense cost per sample, history={history}, "
+                  f"{'CPU time' if name else 'wall clock'}: {ratios[history]:.3f} ({verdict} the 1/5 target)")
     results["load_average_at_end"] = os.getloadavg()[0]
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))

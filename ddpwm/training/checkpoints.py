@@ -34,6 +34,9 @@ STAGES = tuple(PREVIOUS_STAGE)
 PLANNABLE = {"lrm": "ddpwm", "primary": "naive_sparse", "dense": "dense"}
 #: data settings that must agree between chained stages (and between a checkpoint and the data it plans on)
 DATA_SETTINGS = ("env_id", "frameskip", "num_hist", "image_size", "action_dim", "proprio_dim")
+#: model-config keys that do not change a frozen component's weights or shapes (mask threshold, dropout, sparse
+#: padding size, initialisation): a later stage may set them differently from the checkpoint it loads
+NON_ARCH_KEYS = frozenset({"tau", "dropout", "k_min", "prior"})
 #: name of a stage's checkpoint folder inside its run folder
 CHECKPOINT_DIR = "checkpoints"
 #: prefix of the frozen observation model's weights in a module's state dict; never stored
@@ -97,7 +100,8 @@ def check_compatible(
     """Refuse ``meta`` (a checkpoint's hyper_parameters) unless it matches what this run expects.
 
     ``stage``: the required stage; ``data``: the data settings (only ``DATA_SETTINGS`` are compared);
-    ``encoder_key``: the encoder's ``cache_key``; ``model``: the model sub-configs that must be identical.
+    ``encoder_key``: the encoder's ``cache_key``; ``model``: the model sub-configs that must be identical
+    (but for ``NON_ARCH_KEYS``).
     """
     if stage is not None and meta["stage"] != stage:
         raise CheckpointError(
@@ -114,7 +118,8 @@ def check_compatible(
         problems += differing_settings(found, {k: data.get(k) for k in DATA_SETTINGS})
     if model is not None:
         found = {k: meta["model"].get(k) for k in model}
-        problems += differing_settings(found, model, prefix="model.")
+        problems += [p for p in differing_settings(found, model, prefix="model.")
+                     if p.split(":")[0].rsplit(".", 1)[-1] not in NON_ARCH_KEYS]
     if problems:
         raise CheckpointError(f"checkpoint {path} is incompatible with this run: " + "; ".join(problems))
 

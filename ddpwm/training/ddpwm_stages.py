@@ -112,8 +112,9 @@ class DDPWMStageModule(StageModule):
 
     def log_mask(self, split: str, mask: torch.Tensor, labels: torch.Tensor | None, batch_size: int) -> None:
         """Mask IoU / precision / recall / F1 (epoch-accumulated) and the changed-token counts."""
-        values = {"changed": mask.sum(1).float().mean(), "k": torch.tensor(float(max(
-            self.model.cfg.primary.k_min, int(mask.sum(1).max()))))}
+        counts = mask.sum(1)  # (M,) flagged patches per sample
+        k = min(mask.shape[1], max(self.model.cfg.primary.k_min, int(counts.max())))  # the adaptive sparse size
+        values = {"changed": counts.float().mean(), "k": torch.tensor(float(k))}
         if labels is not None:
             truth = labels.amax(-1) > 0  # (M, N) a patch is changed if any sub-patch is
             values["label_changed"] = truth.sum(1).float().mean()
