@@ -8,7 +8,6 @@ Batch contract (docs/ARCHITECTURE.md, Data): ``visual`` (B, T, 3, S, S) uint8 an
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 from typing import Any, ClassVar
 
 import hydra
@@ -231,8 +230,3 @@ class StageModule(L.LightningModule):
         for k, v in values.items():
             self.log(f"{split}/{k}", v, on_step=on_step, on_epoch=True, prog_bar=k == "loss",
                      batch_size=batch_size, sync_dist=True)
-
-    @property
-    def checkpoint_dir(self) -> Path | None:
-        cb = getattr(self.trainer, "checkpoint_callback", None)
-        return Path(cb.dirpath) if cb is not None and cb.dirpath else None

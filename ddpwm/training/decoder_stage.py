@@ -8,7 +8,6 @@ decoder keeps what the encoder sees (0 by default = DINO-WM).
 
 from __future__ import annotations
 
-import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
