@@ -51,3 +51,21 @@ def test_callback_in_spawned_worker(tmp_path):
         with f.open() as fh:
             rows += list(csv.DictReader(fh))
     assert [r for r in rows if r.get("mpc/success_rate")]
+
+
+def test_video_to_tensorboard_without_moviepy_is_an_image_grid(tmp_path, caplog, monkeypatch):
+    import importlib.util
+    import types
+
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "moviepy" else real_find_spec(name, *a))
+    tb = TensorBoardLogger(save_dir=str(tmp_path), name="tb", version="")
+    trainer = types.SimpleNamespace(loggers=[tb], global_step=3, current_epoch=0)
+    frames = np.zeros((6, 8, 16, 3), np.uint8)
+    with caplog.at_level("WARNING", logger="callbacks.mpc_eval"):
+        MPCEvalCallback()._log_video(trainer, frames, "mpc/episode_000")
+    tb.experiment.flush()
+    assert "moviepy is not installed" in caplog.text
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
