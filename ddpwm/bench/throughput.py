@@ -8,7 +8,8 @@
 One step = ``wm.predict(z, action)`` from a full history window (Push-T 3 x 196 tokens, Wall 1 x 196) on
 paper-scale, randomly initialised models (the cost does not depend on the weights, only on k). Both models run
 in the same process, alternating (the order flips every repetition), each timed call after an untimed warm-up;
-the figure is the median of ``reps`` calls, in fp32 and under bf16 autocast.
+the figure is the median of ``reps`` calls, in fp32 and under bf16 autocast (``bf16``), and optionally with the
+model and inputs cast to bf16 once (``bf16-weights``: no per-op casts, which dominate autocast on CPU).
 
 DDP-WM's cost depends on k = max(k_min, max changed count over the batch): it is measured at k = k_min (every
 sample has k_min changed patches) and, given a trained localizer checkpoint and a dataset, at the k a trained
@@ -23,6 +24,7 @@ Without a checkpoint that row says "not measured".
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import statistics
 import time
@@ -36,7 +38,8 @@ import torch
 from ddpwm.bench.common import atomic_write_text, changed_patches, machine, paper_models, step_inputs
 from ddpwm.models import DDPWM, WorldModel
 
-DTYPES = {"fp32": None, "bf16": torch.bfloat16}
+#: fp32; bf16 autocast (weights fp32, cast per op); bf16-weights: the model and its inputs cast to bf16 once
+DTYPES = {"fp32": None, "bf16": torch.bfloat16, "bf16-weights": None}
 
 
 def _autocast(dtype: torch.dtype | None, device: torch.device):
@@ -46,7 +49,10 @@ def _autocast(dtype: torch.dtype | None, device: torch.device):
 def make_step(wm: WorldModel, batch: int, dtype: str, changed: int | None, seed: int = 0) -> Callable[[], None]:
     """A no-argument callable running one timed prediction step of ``batch`` samples."""
     device = next(wm.parameters()).device
-    z, action = step_inputs(wm, batch, torch.Generator().manual_seed(seed))
+    if dtype == "bf16-weights":
+        wm = copy.deepcopy(wm).to(torch.bfloat16)
+    in_dtype = torch.bfloat16 if dtype == "bf16-weights" else torch.float32
+    z, action = step_inputs(wm, batch, torch.Generator().manual_seed(seed), dtype=in_dtype)
     z = {k: v.to(device) for k, v in z.items()}
     action = action.to(device)
     ac = DTYPES[dtype]
