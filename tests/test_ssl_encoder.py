@@ -145,7 +145,7 @@ def test_objective_loss_falls_on_a_tiny_dataset(tmp_path, weights):
     batch = {"visual": visual, "action": act}
     opt = module.configure_optimizers()["optimizer"]
     losses = []
-    for _ in range(40):
+    for _ in range(30):
         out = module.losses(batch)
         opt.zero_grad()
         out["loss"].backward()

@@ -14,7 +14,8 @@ module:
   _target_: ddpwm.training.encoder_module.EncoderPretrainModule
   vit: {embed_dim: 96, depth: 3, num_heads: 4, mlp_ratio: 4.0, seed: 0}
   tc_weight: 1.0
-  idm_weight: 0.0
+  idm_weight: 1.0
+  idm_scale: 0.25
   sparse_weight: 0.0
   init_tau: 0.1
   change_threshold: 0.02
@@ -33,4 +34,5 @@ optimizer:
   weight_decay: 0.05
 trainer:
   max_epochs: 100
-  max_steps: 600
+  max_steps: 800
+  limit_val_batches: 20

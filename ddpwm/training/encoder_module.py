@@ -23,9 +23,24 @@ T frames of one episode each (the datamodule's ``num_hist + num_pred`` frames, `
   the token change between consecutive frames that falls in patches whose pixels did not change is penalised.
   The mask comes from the images themselves, so this stays self-supervised.
 
-Which one, by measurement (``python -m ddpwm.analysis.landscape``, see the stage config for the numbers): the
-objective weights default to the best measured combination and conf/stage/encoder.yaml records the
-comparison.
+Which one, by measurement (Wall, 400 random episodes at 64 px, ViT 64 px / 8 px patches, dim 96 x 3 layers,
+16 windows of 6 frames per step, AdamW 2e-3; ``ddpwm.analysis.landscape`` numbers: Spearman of cost vs true
+distance / share of flat far pairs / share of the change energy in the moved patches, which are 7.6 %):
+
+    pixels 0.17 / 0.69 / 1.00;  random-init ViT 0.05 / 0.52 / 1.00;  random DINOv2 (196 px) 0.23 / 0.47 / 1.00
+    tc alone, 200 steps                                0.23 / 0.61 / 0.97
+    idm alone, 200 steps                               0.09 / 0.54 / 0.65   (the readout never found the agent)
+    tc + idm, 200 steps                                0.34 / 0.43 / 0.91
+    tc + idm, 600 steps (283 s on 2 shared cores)      0.90 / 0.19 / 0.39   (readout coordinate alone: 0.95)
+
+tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
+beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
+far-field order in principle but learns nothing until something finds the agent. Together (the default, weight
+1 each, ``idm_scale`` 0.25) the coordinate appears after ~400 steps. The xavier-initialised patch embedding
+mattered (0.28 -> 0.34 at 200 steps): with a 0.02 init a small agent's pixels barely register next to the
+position embedding; the fixed sine-cosine position embedding was adopted on the same argument (not measured
+alone). ``sparse_weight`` (off by default; not measured yet) would trade some of the coordinate's spread over
+the patches for concentration of the change in the moved ones.
 """
 
 from __future__ import annotations
