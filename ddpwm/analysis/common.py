@@ -17,7 +17,7 @@ import torch
 
 from ddpwm.bench.common import atomic_write_text
 from ddpwm.data import TrajectoryDataset
-from ddpwm.models import DDPWM, build_world_model
+from ddpwm.models import build_world_model
 from ddpwm.models.encoders import build_encoder
 from ddpwm.training.checkpoints import CheckpointError, read_checkpoint
 

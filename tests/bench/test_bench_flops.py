@@ -1,7 +1,6 @@
 """FLOPs counter: attention is counted under the MATH backend and scales with the tokens; parts sum to the whole."""
 
 import pytest
-import torch
 
 from ddpwm.bench.flops import count_step
 from ddpwm.models import build_world_model
