@@ -27,7 +27,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 CONF_DIR = REPO_ROOT / "conf"
 
 
-def compose_train(overrides=()):
+def _compose_train(overrides=()):
     """The composed ``conf/train.yaml`` under ``overrides`` (Hydra's global state is cleared before and after)."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -39,9 +39,27 @@ def compose_train(overrides=()):
         return compose(config_name="train", overrides=list(overrides))
 
 
-def smoke_overrides(output_root, smoke_data_root, *extra):
+def _smoke_overrides(output_root, smoke_data_root, *extra):
     """Overrides of a ``debug=smoke`` training run writing under ``output_root``, sharing one smoke dataset."""
     return ["debug=smoke", f"paths.output_root={output_root}", f"smoke_data.root={smoke_data_root}", *extra]
+
+
+# Test modules take these as fixtures: ``from conftest import ...`` is ambiguous with several conftest.py files.
+@pytest.fixture(scope="session")
+def compose_train():
+    """``compose_train(overrides) -> DictConfig`` of ``conf/train.yaml``."""
+    return _compose_train
+
+
+@pytest.fixture(scope="session")
+def smoke_overrides():
+    """``smoke_overrides(output_root, smoke_data_root, *extra) -> list[str]`` of a ``debug=smoke`` run."""
+    return _smoke_overrides
+
+
+@pytest.fixture(scope="session")
+def repo_root():
+    return REPO_ROOT
 
 
 @pytest.fixture(scope="session")
@@ -64,7 +82,7 @@ def cfg_train(tmp_path, smoke_data_root):
     """A factory: ``cfg_train(*overrides) -> (cfg, overrides)`` of a smoke run under this test's tmp_path."""
 
     def make(*extra, output_root=None):
-        overrides = smoke_overrides(output_root or tmp_path, smoke_data_root, *extra)
-        return compose_train(overrides), overrides
+        overrides = _smoke_overrides(output_root or tmp_path, smoke_data_root, *extra)
+        return _compose_train(overrides), overrides
 
     return make

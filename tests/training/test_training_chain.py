@@ -6,7 +6,6 @@ import csv
 import hydra
 import pytest
 import torch
-from conftest import compose_train, smoke_overrides
 
 from ddpwm.training import checkpoints as ck
 
@@ -14,7 +13,7 @@ STAGES = ("localizer", "primary", "lrm")
 
 
 @pytest.fixture(scope="module")
-def chain(tmp_path_factory, smoke_data_root, train_script):
+def chain(tmp_path_factory, smoke_data_root, train_script, compose_train, smoke_overrides):
     """``train.py stage=all debug=smoke`` (3 epochs of 4 steps per stage), run once for this module's tests."""
     root = tmp_path_factory.mktemp("chain")
     overrides = smoke_overrides(root, smoke_data_root, "stage=all")
@@ -96,7 +95,7 @@ def test_load_world_model_for_planning(chain):
         ck.load_world_model(exp / "localizer" / "checkpoints" / "last.ckpt")
 
 
-def _instantiate_module(overrides):
+def _instantiate_module(compose_train, overrides):
     with pytest.raises(hydra.errors.InstantiationException) as e:
         hydra.utils.instantiate(compose_train(overrides).module)
     assert isinstance(e.value.__cause__, ck.CheckpointError), e.value
@@ -114,22 +113,24 @@ def _instantiate_module(overrides):
         ("model.localizer.depth=2", "model.localizer.depth"),
     ],
 )
-def test_incompatible_previous_stage_is_refused(chain, smoke_data_root, tmp_path, override, setting):
+def test_incompatible_previous_stage_is_refused(chain, smoke_data_root, tmp_path, override, setting, compose_train,
+                                                smoke_overrides):
     exp, _ = chain
     best = ck.best_checkpoint(exp / "localizer" / "checkpoints")
     overrides = smoke_overrides(tmp_path, smoke_data_root, "stage=primary", f"init_from={best}", override)
-    msg = _instantiate_module(overrides)
+    msg = _instantiate_module(compose_train, overrides)
     assert setting in msg and "incompatible" in msg, msg
 
 
-def test_wrong_stage_or_missing_previous_stage_is_refused(chain, smoke_data_root, tmp_path):
+def test_wrong_stage_or_missing_previous_stage_is_refused(chain, smoke_data_root, tmp_path, compose_train,
+                                                         smoke_overrides):
     exp, _ = chain
     loc = ck.best_checkpoint(exp / "localizer" / "checkpoints")
-    msg = _instantiate_module(smoke_overrides(tmp_path, smoke_data_root, "stage=lrm", f"init_from={loc}"))
+    msg = _instantiate_module(compose_train, smoke_overrides(tmp_path, smoke_data_root, "stage=lrm", f"init_from={loc}"))
     assert "stage 'localizer'" in msg and "'primary' is needed" in msg
-    msg = _instantiate_module(smoke_overrides(tmp_path, smoke_data_root, "stage=primary"))  # fresh experiment
+    msg = _instantiate_module(compose_train, smoke_overrides(tmp_path, smoke_data_root, "stage=primary"))  # fresh experiment
     assert "needs a trained 'localizer' stage" in msg
     bad = tmp_path / "not_a.ckpt"
     bad.write_bytes(b"garbage")
-    msg = _instantiate_module(smoke_overrides(tmp_path, smoke_data_root, "stage=primary", f"init_from={bad}"))
+    msg = _instantiate_module(compose_train, smoke_overrides(tmp_path, smoke_data_root, "stage=primary", f"init_from={bad}"))
     assert "not a readable torch checkpoint" in msg

@@ -1,9 +1,12 @@
 """Every experiment config composes with every stage (compose and resolve only, no training)."""
 
+from pathlib import Path
+
 import hydra
 import pytest
-from conftest import CONF_DIR, compose_train
 from omegaconf import OmegaConf
+
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
 STAGES = ("localizer", "primary", "lrm", "dense", "decoder", "all")
@@ -38,20 +41,20 @@ def check_composed(cfg, experiment, stage):
 
 # Composition costs ~0.5-2 s here, so every experiment is composed once and every stage with one experiment.
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
-def test_every_experiment_composes(experiment):
+def test_every_experiment_composes(experiment, compose_train):
     check_composed(compose_train([f"experiment={experiment}"]), experiment, "localizer")
 
 
 @pytest.mark.parametrize("stage", ["primary", "lrm", "dense", "decoder", "all"])
-def test_every_stage_composes_with_an_experiment(stage):
+def test_every_stage_composes_with_an_experiment(stage, compose_train):
     check_composed(compose_train(["experiment=pusht", f"stage={stage}"]), "pusht", stage)
 
 
-def test_cpu_experiment_composes_with_the_dense_baseline():
+def test_cpu_experiment_composes_with_the_dense_baseline(compose_train):
     check_composed(compose_train(["experiment=pusht_cpu", "stage=dense"]), "pusht_cpu", "dense")
 
 
-def test_paper_model_dims():
+def test_paper_model_dims(compose_train):
     cfg = compose_train(["experiment=pusht", "stage=localizer"])
     loc, prim = cfg.model.localizer, cfg.model.primary
     assert (loc.proj_dim, loc.depth, loc.mlp_ratio) == (192, 6, 4.0)
@@ -63,7 +66,7 @@ def test_paper_model_dims():
 
 
 @pytest.mark.parametrize("stage", ["localizer", "dense", "decoder"])
-def test_smoke_shrinks_every_model_kind(stage):
+def test_smoke_shrinks_every_model_kind(stage, compose_train):
     cfg = compose_train(["debug=smoke", f"stage={stage}"])
     assert cfg.data.data_dir is None and cfg.smoke_data.env == "wall" and cfg.trainer.limit_train_batches == 4
     if stage in ("localizer", "primary", "lrm"):
@@ -77,7 +80,7 @@ def test_smoke_shrinks_every_model_kind(stage):
 @pytest.mark.parametrize(
     "logger, trainer", [("csv", "cpu"), ("tensorboard", "default"), ("mlflow", "ddp"), ("many", "default")]
 )
-def test_logger_and_trainer_groups_compose(logger, trainer):
+def test_logger_and_trainer_groups_compose(logger, trainer, compose_train):
     cfg = compose_train([f"logger={logger}", f"trainer={trainer}"])
     targets = [node._target_ for node in cfg.logger.values()]
     assert targets and all(t.startswith(("lightning.pytorch.loggers.", "ddpwm.utils.loggers.")) for t in targets)
@@ -88,7 +91,7 @@ def test_logger_and_trainer_groups_compose(logger, trainer):
         assert cfg.trainer.strategy == "ddp" and cfg.trainer.devices == 2
 
 
-def test_callbacks_checkpoint_top_k_and_last():
+def test_callbacks_checkpoint_top_k_and_last(compose_train):
     cfg = compose_train([])
     ckpt = cfg.callbacks.model_checkpoint
     assert ckpt.save_top_k == 3 and ckpt.save_last and ckpt.monitor == "val/loss"

@@ -6,17 +6,16 @@ import sys
 
 import pytest
 import torch
-from conftest import REPO_ROOT
 
 from ddpwm.training import checkpoints as ck
 
 
 @pytest.mark.slow
-def test_ddp_two_cpu_processes(tmp_path, smoke_data_root):
+def test_ddp_two_cpu_processes(tmp_path, smoke_data_root, repo_root):
     cmd = [sys.executable, "train.py", "stage=localizer", "debug=smoke", "trainer=ddp", "trainer.accelerator=cpu",
            "trainer.devices=2", f"paths.output_root={tmp_path}", f"smoke_data.root={smoke_data_root}"]
     env = dict(os.environ, DDPWM_CACHE_DIR=str(tmp_path / "cache"))
-    proc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(cmd, cwd=repo_root, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert "Starting with 2 processes" in proc.stdout + proc.stderr
     last = tmp_path / "smoke" / "localizer" / "checkpoints" / "last.ckpt"
