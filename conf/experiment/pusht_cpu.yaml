@@ -1,14 +1,17 @@
 # @package _global_
-# Push-T at CPU scale: the whole chain (stage=all) on a 2-core CPU machine in well under 30 minutes.
+# Push-T at CPU scale: the whole chain (stage=all) on a 2-core CPU machine in under 30 minutes of training.
 # What differs from experiment=pusht (paper scale), all for speed, nothing else:
 #   - 112 px images: 8 x 8 = 64 patches instead of 196;
 #   - DINOv2 with seeded random weights (encoder=random, "dinov2-random-init"): this machine has no DINOv2
 #     weights; where you have them, add encoder=dinov2 encoder.weights=... to the command;
-#   - bf16 autocast in the encoder and the feature cache (features computed once per frame);
-#   - a small dataset: 60 episodes of 100 steps
-#       python -m ddpwm.data.collect env=pusht episodes=60 episode_length=100 env.kwargs.img_size=112 output_dir=data/pusht_cpu
-#   - batch 32, 2 epochs per stage.
+#   - bf16 autocast in the encoder and the feature cache (features computed once per frame, not per epoch);
+#   - a small dataset: 40 episodes of 100 steps, a window every 4 env step(s) (data.window_stride)
+#       python -m ddpwm.data.collect env=pusht episodes=40 episode_length=100 env.kwargs.img_size=112 output_dir=data/pusht_cpu
+#   - batch 32, 3 epochs per stage.
 # The model dims, optimizer (AdamW lr 7e-4, wd 0.01, constant lr), history and frameskip are the paper's.
+# Sizing: on this machine one training step of batch 32 at 64 patches costs, single-threaded, 0.75 / 1.85 / 0.66
+# CPU-s (localizer / primary / lrm, history 1; history 3 about 3x), measured with the stage modules on synthetic
+# batches; the chain was not run end to end here (the machine was shared, load 12-16).
 defaults:
   - override /env: pusht
   - override /encoder: random
@@ -22,6 +25,7 @@ data:
   batch_size: 32
   use_cache: true
   num_workers: 0
+  window_stride: 4
 trainer:
-  max_epochs: 2
+  max_epochs: 3
   accelerator: cpu

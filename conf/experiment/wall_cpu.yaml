@@ -1,14 +1,17 @@
 # @package _global_
-# Wall at CPU scale: the whole chain (stage=all) on a 2-core CPU machine in well under 30 minutes.
+# Wall at CPU scale: the whole chain (stage=all) on a 2-core CPU machine in under 30 minutes of training.
 # What differs from experiment=wall (paper scale), all for speed, nothing else:
 #   - 112 px images: 8 x 8 = 64 patches instead of 196;
 #   - DINOv2 with seeded random weights (encoder=random, "dinov2-random-init"): this machine has no DINOv2
 #     weights; where you have them, add encoder=dinov2 encoder.weights=... to the command;
-#   - bf16 autocast in the encoder and the feature cache (features computed once per frame);
-#   - a small dataset: 100 episodes of 50 steps
+#   - bf16 autocast in the encoder and the feature cache (features computed once per frame, not per epoch);
+#   - a small dataset: 100 episodes of 50 steps, a window every 2 env step(s) (data.window_stride)
 #       python -m ddpwm.data.collect env=wall episodes=100 episode_length=50 env.kwargs.img_size=112 output_dir=data/wall_cpu
 #   - batch 32, 3 epochs per stage.
 # The model dims, optimizer (AdamW lr 7e-4, wd 0.01, constant lr), history and frameskip are the paper's.
+# Sizing: on this machine one training step of batch 32 at 64 patches costs, single-threaded, 0.75 / 1.85 / 0.66
+# CPU-s (localizer / primary / lrm, history 1; history 3 about 3x), measured with the stage modules on synthetic
+# batches; the chain was not run end to end here (the machine was shared, load 12-16).
 defaults:
   - override /env: wall
   - override /encoder: random
@@ -22,6 +25,7 @@ data:
   batch_size: 32
   use_cache: true
   num_workers: 0
+  window_stride: 2
 trainer:
   max_epochs: 3
   accelerator: cpu
