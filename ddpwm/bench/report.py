@@ -73,13 +73,20 @@ def mpc_table(data: dict) -> str:
     return "\n".join(lines + [""] + speed)
 
 
+#: the paper's single-step speedups (Table 3, 2080 Ti, batch 128)
+PAPER_SPEEDUP = {"pusht": 9.2, "wall": 2.7}
+
+
 def speedup_summary(tp: dict) -> list[str]:
     out = []
-    for r in tp["runs"]:
+    for r in sorted(tp["runs"], key=lambda r: (r["task"], r["batch"], r["dtype"])):
         v = r["results"].get("ddpwm@k_min")
         if v and "speedup" in v:
-            out.append(f"{r['task']} batch {r['batch']} {r['dtype']}: {v['speedup']:.2f}x at k = k_min "
-                       f"({'meets' if v['speedup'] >= 9.2 else 'below'} the paper's 9.2x)")
+            line = f"{r['task']} batch {r['batch']} {r['dtype']}: {v['speedup']:.2f}x at k = k_min"
+            if r["task"] in PAPER_SPEEDUP:
+                ref = PAPER_SPEEDUP[r["task"]]
+                line += f" ({'at or above' if v['speedup'] >= ref else 'below'} the paper's {ref}x)"
+            out.append(line)
     return out
 
 

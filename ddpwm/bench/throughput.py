@@ -205,7 +205,9 @@ def run(
 def format_table(results: dict) -> str:
     lines = ["| task | batch | dtype | dense samples/s | DDP-WM samples/s (k) | speedup | raw seconds (dense; DDP-WM) |",
              "|---|---|---|---|---|---|---|"]
-    for r in results["runs"]:
+    order = {d: i for i, d in enumerate(DTYPES)}
+    runs = sorted(results["runs"], key=lambda r: (r["task"], r["batch"], order.get(r["dtype"], 99)))
+    for r in runs:
         res = r["results"]
         d = res.get("dense")
         for name, v in res.items():
@@ -213,11 +215,11 @@ def format_table(results: dict) -> str:
                 continue
             k = max(v["changed"], r["k_min"])
             raw = f"{', '.join(f'{s:.2f}' for s in d['seconds'])}; {', '.join(f'{s:.2f}' for s in v['seconds'])}" if d else ""
-            lines.append(f"| {r['task']} | {r['batch']} | {r['dtype']} | {d['samples_per_s']:.1f} | "
-                         f"{v['samples_per_s']:.1f} ({name.split('@')[1]}: k={k}) | {v.get('speedup', float('nan')):.2f}x | {raw} |")
-        if r["k_trained"] is None and d:
-            lines.append(f"| {r['task']} | {r['batch']} | {r['dtype']} | | trained-localizer k: not measured "
-                         f"(no --localizer-ckpt) | | |")
+            lines.append(f"| {r['task']} | {r['batch']} | {r['dtype']} | {d['samples_per_s']:.2f} | "
+                         f"{v['samples_per_s']:.2f} ({name.split('@')[1]}: k={k}) | {v.get('speedup', float('nan')):.2f}x | {raw} |")
+    missing = sorted({r["task"] for r in runs if r["k_trained"] is None})
+    if missing:
+        lines += ["", f"k from a trained localizer: not measured for {', '.join(missing)} (no --localizer-ckpt)."]
     return "\n".join(lines)
 
 
