@@ -67,6 +67,24 @@ class TaskEnv(gym.Env):
             raise ValueError(f"{self.name}: action must be finite, got {a.tolist()}")
         return a
 
+    def init_render(self, render_mode: str | None, img_size: int, min_size: int = 8) -> None:
+        """Validate and store the render settings shared by every task (``rgb_array`` at a square size)."""
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"{self.name}: render_mode must be 'rgb_array' (or None), got {render_mode!r}")
+        if int(img_size) != img_size or img_size < min_size:
+            raise ValueError(f"{self.name}: img_size must be an integer >= {min_size}, got {img_size!r}")
+        self.render_mode = render_mode
+        self.img_size = int(img_size)
+
+    def check_state_pair(self, goal_state: Any, state: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Validate the two states of ``eval_state``; returns them flat, float64."""
+        goal = np.asarray(goal_state, dtype=np.float64).reshape(-1)
+        cur = np.asarray(state, dtype=np.float64).reshape(-1)
+        if goal.shape != (self.state_dim,) or cur.shape != (self.state_dim,):
+            raise ValueError(f"{self.name}: eval_state needs two states of {self.state_dim} values, "
+                             f"got {goal.size} and {cur.size}")
+        return goal, cur
+
     def check_state(self, state: Any) -> np.ndarray:
         """Validate a state for ``set_state``: length and finiteness; returns float64."""
         s = np.asarray(state, dtype=np.float64).reshape(-1)

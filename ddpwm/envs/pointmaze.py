@@ -166,12 +166,7 @@ class PointMazeEnv(TaskEnv):
     primary_metric = "success_rate"
 
     def __init__(self, render_mode: str | None = "rgb_array", img_size: int = 224):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"pointmaze: render_mode must be 'rgb_array' (or None), got {render_mode!r}")
-        if int(img_size) != img_size or img_size < 8:
-            raise ValueError(f"pointmaze: img_size must be an integer >= 8, got {img_size!r}")
-        self.render_mode = render_mode
-        self.img_size = int(img_size)
+        self.init_render(render_mode, img_size)
         self.layout = U_MAZE
         self._boxes = wall_boxes(self.layout)
         rows, cols = len(self.layout), len(self.layout[0])
@@ -276,11 +271,7 @@ class PointMazeEnv(TaskEnv):
         self._space.reindex_shapes_for_body(self._ball)
 
     def eval_state(self, goal_state, state) -> dict[str, Any]:
-        goal = np.asarray(goal_state, dtype=np.float64).reshape(-1)
-        cur = np.asarray(state, dtype=np.float64).reshape(-1)
-        if goal.shape != (self.state_dim,) or cur.shape != (self.state_dim,):
-            raise ValueError(f"pointmaze: eval_state needs two states of {self.state_dim} values, "
-                             f"got {goal.size} and {cur.size}")
+        goal, cur = self.check_state_pair(goal_state, state)
         pos_dist = float(np.linalg.norm(goal[:2] - cur[:2]))
         return {
             "success": bool(pos_dist < SUCCESS_RADIUS),

@@ -46,16 +46,11 @@ class MPMTaskEnv(TaskEnv):
         img_size: int = 224,
         success_threshold: float = 0.2,
     ):
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"{self.name}: render_mode must be 'rgb_array' (or None), got {render_mode!r}")
-        if int(img_size) < 16:
-            raise ValueError(f"{self.name}: img_size must be >= 16 pixels, got {img_size}")
+        self.init_render(render_mode, img_size, min_size=16)
         if mpm.half_extent != TABLE_HALF:
             raise ValueError(
                 f"{self.name}: the MPM domain must be the table, half extent {TABLE_HALF}, got {mpm.half_extent}"
             )
-        self.render_mode = render_mode
-        self.img_size = int(img_size)
         self.success_threshold = float(success_threshold)
         self.sim = MPMSimulator(mpm)
         self.n_particles = mpm.n_particles
