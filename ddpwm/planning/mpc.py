@@ -65,7 +65,13 @@ class Instance:
 
 
 def episode_seed(seed: int, n: int) -> int:
-    """DINO-WM's per-episode seed: ``seed * n + 1`` for episode n."""
+    """DINO-WM's per-episode seed: ``seed * n + 1`` for episode n.
+
+    That rule gives every episode the same seed when ``seed`` is 0, so seed 0 is refused rather than silently
+    evaluating one instance ``episodes`` times.
+    """
+    if seed == 0:
+        raise ValueError("planning seed 0 makes every episode seed 1 (DINO-WM's seed * n + 1): use a seed >= 1")
     return seed * n + 1
 
 

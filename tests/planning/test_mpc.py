@@ -168,3 +168,9 @@ def test_mpc_replans_after_n_exec_steps_with_a_warm_start():
     out = ev.run(wall_oracle())
     assert out["episodes"][0]["env_steps"] == 20 and out["episodes"][0]["decisions"] == 2  # 2 x 2 model steps x 5
     assert seen[0] is None and seen[1].shape == (1, 5, 10) and torch.equal(seen[1][0, 3:], torch.zeros(2, 10))
+
+
+def test_seed_zero_is_refused_since_every_episode_would_be_the_same():
+    assert episode_seed(99, 0) == 1 and episode_seed(99, 2) == 199
+    with pytest.raises(ValueError, match="seed 0"):
+        episode_seed(0, 3)
