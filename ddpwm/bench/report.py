@@ -82,10 +82,12 @@ def speedup_summary(tp: dict) -> list[str]:
     for r in sorted(tp["runs"], key=lambda r: (r["task"], r["batch"], r["dtype"])):
         v = r["results"].get("ddpwm@k_min")
         if v and "speedup" in v:
-            line = f"{r['task']} batch {r['batch']} {r['dtype']}: {v['speedup']:.2f}x at k = k_min"
+            paired = throughput.paired_speedup(r["results"]["dense"]["seconds"], v["seconds"])
+            line = (f"{r['task']} batch {r['batch']} {r['dtype']}: {v['speedup']:.2f}x at k = k_min (ratio of medians), "
+                    f"{paired:.2f}x paired")
             if r["task"] in PAPER_SPEEDUP:
                 ref = PAPER_SPEEDUP[r["task"]]
-                line += f" ({'at or above' if v['speedup'] >= ref else 'below'} the paper's {ref}x)"
+                line += f"; the paper: {ref}x"
             out.append(line)
     return out
 

@@ -125,7 +125,14 @@ def measure(
         for name, r in out.items():
             if name != "dense":
                 r["speedup"] = r["samples_per_s"] / out["dense"]["samples_per_s"]
+                r["paired_speedup"] = paired_speedup(out["dense"]["seconds"], r["seconds"])
     return out
+
+
+def paired_speedup(dense_s: list[float], ddpwm_s: list[float]) -> float:
+    """Median over repetitions of dense / DDP-WM seconds of the same repetition (adjacent in time, so a load
+    change on a shared machine hits both); more robust than the ratio of the medians when the load drifts."""
+    return statistics.median(d / s for d, s in zip(dense_s, ddpwm_s))
 
 
 def k_distribution(counts: np.ndarray, batch: int, k_min: int, draws: int = 200, seed: int = 0) -> dict:
@@ -203,8 +210,9 @@ def run(
 
 
 def format_table(results: dict) -> str:
-    lines = ["| task | batch | dtype | dense samples/s | DDP-WM samples/s (k) | speedup | raw seconds (dense; DDP-WM) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| task | batch | dtype | dense samples/s | DDP-WM samples/s (k) | speedup (ratio of medians) | "
+             "paired speedup (median of per-rep ratios) | raw seconds (dense; DDP-WM) |",
+             "|---|---|---|---|---|---|---|---|"]
     order = {d: i for i, d in enumerate(DTYPES)}
     runs = sorted(results["runs"], key=lambda r: (r["task"], r["batch"], order.get(r["dtype"], 99)))
     for r in runs:
@@ -216,7 +224,8 @@ def format_table(results: dict) -> str:
             k = max(v["changed"], r["k_min"])
             raw = f"{', '.join(f'{s:.2f}' for s in d['seconds'])}; {', '.join(f'{s:.2f}' for s in v['seconds'])}" if d else ""
             lines.append(f"| {r['task']} | {r['batch']} | {r['dtype']} | {d['samples_per_s']:.2f} | "
-                         f"{v['samples_per_s']:.2f} ({name.split('@')[1]}: k={k}) | {v.get('speedup', float('nan')):.2f}x | {raw} |")
+                         f"{v['samples_per_s']:.2f} ({name.split('@')[1]}: k={k}) | {v.get('speedup', float('nan')):.2f}x | "
+                         f"{paired_speedup(d['seconds'], v['seconds']) if d else float('nan'):.2f}x | {raw} |")
     missing = sorted({r["task"] for r in runs if r["k_trained"] is None})
     if missing:
         lines += ["", f"k from a trained localizer: not measured for {', '.join(missing)} (no --localizer-ckpt)."]

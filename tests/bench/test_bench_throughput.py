@@ -55,3 +55,10 @@ def test_alternate_flips_order():
     steps = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
     tp.alternate(steps, reps=2, warm={})
     assert calls == ["a", "b", "b", "a"]
+
+
+def test_paired_speedup_follows_a_drifting_load():
+    # the load halves between repetitions: each rep's ratio is 8, the ratio of the medians is not
+    dense, ddpwm = [80.0, 40.0, 20.0], [10.0, 5.0, 2.5]
+    assert tp.paired_speedup(dense, ddpwm) == 8.0
+    assert tp.paired_speedup([10.0, 40.0, 20.0], [1.0, 10.0, 1.0]) == 10.0
