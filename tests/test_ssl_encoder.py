@@ -66,6 +66,10 @@ def test_checkpoint_round_trip_and_cache_key(tmp_path):
     # built through the registry as encoder kind "pretrained"
     built = build_encoder({"kind": "pretrained", "ckpt": str(path), "image_size": 32, "patch_size": 8})
     assert built.cache_key() == loaded.cache_key()
+    bf16 = build_encoder({"kind": "pretrained", "ckpt": str(path), "dtype": "bfloat16"})
+    assert bf16.cache_key() != loaded.cache_key()  # other dtype, other features
+    with torch.no_grad():
+        assert bf16(imgs).dtype == torch.float32
     assert not list(tmp_path.glob("sub/*.tmp"))  # the atomic write left no temp file
     # other weights -> other checkpoint content -> other cache key
     other = save_encoder_checkpoint(SSLViT(SSLEncoderConfig(**TINY, seed=4)), tmp_path / "other.pt")
@@ -127,7 +131,7 @@ def _wall_windows(episodes: int, length: int, size: int, seed: int = 0):
     return torch.from_numpy(np.stack(frames)).permute(0, 1, 4, 2, 3), torch.from_numpy(np.stack(actions))
 
 
-@pytest.mark.parametrize("weights", [dict(tc_weight=1.0, sparse_weight=0.5), dict(tc_weight=0.0, idm_weight=1.0)])
+@pytest.mark.parametrize("weights", [dict(tc_weight=1.0, idm_weight=1.0, sparse_weight=1.0), dict(tc_weight=0.0, idm_weight=1.0)])
 def test_objective_loss_falls_on_a_tiny_dataset(tmp_path, weights):
     torch.manual_seed(0)
     frames, actions = _wall_windows(episodes=6, length=16, size=32)

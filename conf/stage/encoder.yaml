@@ -16,7 +16,7 @@ module:
   tc_weight: 1.0
   idm_weight: 1.0
   idm_scale: 0.25
-  sparse_weight: 0.0
+  sparse_weight: 1.0
   init_tau: 0.1
   change_threshold: 0.02
   warmup_steps: 50

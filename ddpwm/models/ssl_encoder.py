@@ -123,6 +123,8 @@ class SSLViT(nn.Module):
         self.num_patches = self.grid * self.grid
         self.name = f"ssl-vit-{cfg.image_size}px-p{cfg.patch_size}-d{cfg.embed_dim}x{cfg.depth}"
         self._content_hash: str | None = None
+        #: "float32", or "bfloat16" for bf16 autocast of the forward pass (weights stay float32)
+        self.dtype = "float32"
 
         gen = torch.Generator().manual_seed(cfg.seed)
         self.patch_embed = nn.Conv2d(3, cfg.embed_dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
@@ -162,9 +164,11 @@ class SSLViT(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = preprocess(images, self.image_size)  # (B, 3, S, S)
-        x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B, N, D)
-        x = self.blocks(x + self.pos_embed)  # (B, N, D)
-        return self.norm(x)  # (B, N, D)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.dtype == "bfloat16"):
+            x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B, N, D)
+            x = self.blocks(x + self.pos_embed)  # (B, N, D)
+            x = self.norm(x)  # (B, N, D)
+        return x.float()
 
     def freeze(self) -> "SSLViT":
         """Frozen observation model: eval mode, no gradients."""
@@ -182,8 +186,7 @@ class SSLViT(nn.Module):
         """Changes whenever the features would: architecture, image size, dtype and the weights' content hash
         (the checkpoint file's sha256 when loaded from one, else a hash of the current weights)."""
         digest = self._content_hash or _state_dict_hash(self.state_dict())
-        dtype = str(next(self.parameters()).dtype).removeprefix("torch.")
-        return f"{self.name}-{dtype}-{digest[:16]}"
+        return f"{self.name}-{self.dtype}-{digest[:16]}"
 
 
 def _state_dict_hash(state_dict: dict[str, torch.Tensor]) -> str:
@@ -267,7 +270,7 @@ def load_encoder_checkpoint(
 @register_encoder("pretrained")
 def build_pretrained_encoder(cfg: Any) -> SSLViT:
     """Builder registered as encoder kind ``pretrained``: ``cfg`` has ``ckpt`` and optional ``image_size``,
-    ``patch_size`` (refused when they differ from the checkpoint's) and ``dtype`` (float32 only on CPU)."""
+    ``patch_size`` (refused when they differ from the checkpoint's) and ``dtype`` (float32, or bfloat16 autocast)."""
     get = cfg.get if hasattr(cfg, "get") else lambda k, d=None: getattr(cfg, k, d)
     ckpt = get("ckpt")
     if not ckpt:
@@ -277,6 +280,7 @@ def build_pretrained_encoder(cfg: Any) -> SSLViT:
         )
     model, _ = load_encoder_checkpoint(ckpt, image_size=get("image_size"), patch_size=get("patch_size"))
     dtype = get("dtype", "float32") or "float32"
-    if dtype != "float32":
-        model = model.to(getattr(torch, dtype))
+    if dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"encoder.dtype={dtype!r}, expected 'float32' or 'bfloat16'")
+    model.dtype = dtype
     return model
