@@ -131,7 +131,10 @@ def _wall_windows(episodes: int, length: int, size: int, seed: int = 0):
     return torch.from_numpy(np.stack(frames)).permute(0, 1, 4, 2, 3), torch.from_numpy(np.stack(actions))
 
 
-@pytest.mark.parametrize("weights", [dict(tc_weight=1.0, idm_weight=1.0, sparse_weight=1.0), dict(tc_weight=0.0, idm_weight=1.0)])
+DEFAULT_OBJECTIVE = dict(tc_weight=1.0, idm_weight=1.0, sparse_weight=1.0)
+
+
+@pytest.mark.parametrize("weights", [DEFAULT_OBJECTIVE, dict(tc_weight=0.0, idm_weight=1.0)])
 def test_objective_loss_falls_on_a_tiny_dataset(tmp_path, weights):
     torch.manual_seed(0)
     frames, actions = _wall_windows(episodes=6, length=16, size=32)

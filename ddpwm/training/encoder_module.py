@@ -23,24 +23,33 @@ T frames of one episode each (the datamodule's ``num_hist + num_pred`` frames, `
   the token change between consecutive frames that falls in patches whose pixels did not change is penalised.
   The mask comes from the images themselves, so this stays self-supervised.
 
-Which one, by measurement (Wall, 400 random episodes at 64 px, ViT 64 px / 8 px patches, dim 96 x 3 layers,
-16 windows of 6 frames per step, AdamW 2e-3; ``ddpwm.analysis.landscape`` numbers: Spearman of cost vs true
-distance / share of flat far pairs / share of the change energy in the moved patches, which are 7.6 %):
+Which one, by measurement. ViT 64 px / 8 px patches (64 tokens), dim 96 x 3 layers, 16 windows of 6 frames per
+step, AdamW 2e-3; datasets of random-policy episodes at 64 px (Wall 400 x 50 steps, PointMaze 300 x 100). Numbers
+of ``python -m ddpwm.analysis.landscape`` (seed 0): Spearman of cost vs true distance / share of flat far pairs /
+share of the one-step change energy in the patches whose pixels changed (7.6 % of the patches on Wall, 7.4 % on
+PointMaze: what an even spread would give). 2 CPU cores shared with other jobs throughout.
 
-    pixels 0.17 / 0.69 / 1.00;  random-init ViT 0.05 / 0.52 / 1.00;  random DINOv2 (196 px) 0.23 / 0.47 / 1.00
-    tc alone, 200 steps                                0.23 / 0.61 / 0.97
-    idm alone, 200 steps                               0.09 / 0.54 / 0.65   (the readout never found the agent)
-    tc + idm, 200 steps                                0.34 / 0.43 / 0.91
-    tc + idm, 600 steps (283 s on 2 shared cores)      0.90 / 0.19 / 0.39   (readout coordinate alone: 0.95)
+    Wall       pixels 0.17 / 0.69 / 1.00    random DINOv2 stand-in (196 px) 0.23 / 0.47 / 1.00
+               random-init ViT (this one)   0.05 / 0.52 / 1.00
+               tc alone, 200 steps          0.23 / 0.61 / 0.97
+               idm alone, 200 steps         0.09 / 0.54 / 0.65   (the readout never found the agent)
+               tc + idm, 200 steps          0.34 / 0.43 / 0.91
+               tc + idm, 600 steps          0.90 / 0.19 / 0.39   (the idm readout alone: 0.95)
+               tc + idm + sparse, 600 steps 0.93 / 0.14 / 0.85
+    PointMaze  pixels 0.26 / 0.45 / 1.00    random DINOv2 stand-in (196 px) 0.27 / 0.46 / 1.00
+               tc + idm, frameskip 5, 800   0.83 / 0.50 / 0.10
+               tc + idm, frameskip 1, 500   0.89 / 0.24 / 0.26
 
 tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
 beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
-far-field order in principle but learns nothing until something finds the agent. Together (the default, weight
-1 each, ``idm_scale`` 0.25) the coordinate appears after ~400 steps. The xavier-initialised patch embedding
-mattered (0.28 -> 0.34 at 200 steps): with a 0.02 init a small agent's pixels barely register next to the
-position embedding; the fixed sine-cosine position embedding was adopted on the same argument (not measured
-alone). ``sparse_weight`` (off by default; not measured yet) would trade some of the coordinate's spread over
-the patches for concentration of the change in the moved ones.
+far-field order in principle but learns nothing until something finds the agent. Together the coordinate
+appears after ~400-600 steps (a sudden drop of the idm loss). The sparse term then costs no Spearman and
+brings the change back into the moved patches, so the default is tc + idm + sparse, weight 1 each,
+``idm_scale`` 0.25. On PointMaze the ball moves fast (the data's velocities): windows one env step apart
+(``data.frameskip=1`` for this stage) gave the contrastive term learnable positives. The xavier-initialised patch
+embedding mattered (0.28 -> 0.34 on Wall at 200 steps): with a 0.02 init a small agent's pixels barely register
+next to the position embedding; the fixed sine-cosine position embedding was adopted on the same argument (not
+measured alone).
 """
 
 from __future__ import annotations
@@ -245,6 +254,8 @@ class EncoderPretrainModule(L.LightningModule):
         return out["loss"]
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        # validation batches come in order, so their windows share few episodes: val/tc then scores a harder,
+        # within-episode discrimination than train/tc (compare val runs with each other, not with train)
         out = self.losses(batch)
         self.log_dict({f"val/{k}": v for k, v in out.items()}, batch_size=batch["visual"].shape[0])
 
