@@ -15,6 +15,10 @@
 defaults:
   - override /env: granular
   - override /encoder: random
+# One torch thread: on a shared 2-core machine two threads spin-wait for each other and a step takes ~50x
+# longer (measured: ~65 s per localizer step at 2 threads under load 11-19; 1 thread ran the localizer stage's
+# 3 epochs in 3.5 min). On an idle machine torch_threads=null may be faster.
+torch_threads: 1
 experiment_name: granular_cpu
 tags: [granular, cpu]
 encoder:
