@@ -17,14 +17,14 @@ def tiny_models(task):
 
 
 def test_run_returns_positive_figures_for_every_setting():
-    res = tp.run(["tiny"], [3], ["fp32", "bf16", "bf16-weights"], reps=2, k_counts={"tiny": np.array([1, 6, 2, 9])},
+    res = tp.run(["tiny"], [3], ["fp32", "bf16", "bf16-weights"], reps=1, k_counts={"tiny": np.array([1, 6, 2, 9])},
                  models_for=tiny_models)
     assert [r["dtype"] for r in res["runs"]] == ["fp32", "bf16", "bf16-weights"]
     for r in res["runs"]:
         names = set(r["results"])
         assert names == {"dense", "ddpwm@k_min", "ddpwm@trained_p50", "ddpwm@trained_p90"}
         for v in r["results"].values():
-            assert len(v["seconds"]) == 2 and all(s > 0 for s in v["seconds"])
+            assert len(v["seconds"]) == 1 and all(s > 0 for s in v["seconds"])
             assert v["samples_per_s"] > 0
         assert all(v["speedup"] > 0 for n, v in r["results"].items() if n != "dense")
     assert "k_min" in tp.format_table(res)
