@@ -127,6 +127,7 @@ def main(argv: list[str] | None = None) -> str:
     ap.add_argument("--train-steps", type=int, default=3)
     ap.add_argument("--train-json", default=None, help="reuse a `ddpwm.training.bench --json` file")
     ap.add_argument("--skip", nargs="*", default=[], choices=["flops", "throughput", "mpc", "train"])
+    ap.add_argument("--attach", nargs="*", default=[], help="text files (e.g. `throughput --profile` output) to include")
     args = ap.parse_args(argv)
     command = "python -m ddpwm.bench.report " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
@@ -182,6 +183,8 @@ def main(argv: list[str] | None = None) -> str:
                 f"{f' (reused from `{args.train_json}`)' if args.train_json else ''}: {tr['config']}, batch {tr['batch']}, "
                 f"median of timed steps.\n\n| stage | samples/s |\n|---|---|\n{rows}\n\n(localizer + primary) / dense "
                 f"cost per sample: {json.dumps(tr.get('cost_ratio_localizer_plus_primary_over_dense'))}")
+    for path in args.attach:
+        sections[f"Attached: `{path}`"] = "```\n" + Path(path).read_text().rstrip() + "\n```"
     finished = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
     sections["Raw figures"] = "```json\n" + json.dumps(raw, indent=1, default=float) + "\n```"
     text = render(sections, command, info, (load0, os.getloadavg()[0]), started, finished)

@@ -14,7 +14,11 @@ def test_report_from_throughput_json(tmp_path):
     src = tmp_path / "tp.json"
     src.write_text(json.dumps(runs))
     out = tmp_path / "docs" / "benchmarks.md"
-    text = report.main(["--out", str(out), "--throughput-json", str(src), "--skip", "flops", "mpc", "train"])
+    note = tmp_path / "profile.txt"
+    note.write_text("localizer 42 %")
+    text = report.main(["--out", str(out), "--throughput-json", str(src), "--skip", "flops", "mpc", "train",
+                        "--attach", str(note)])
+    assert "localizer 42 %" in text
     assert out.read_text() == text
     assert "# Efficiency benchmarks (20" in text and "Load average" in text and "cores" in text
     assert "python -m ddpwm.bench.report --out" in text
