@@ -36,9 +36,11 @@ PointMaze: what an even spread would give). 2 CPU cores shared with other jobs t
                tc + idm, 200 steps          0.34 / 0.43 / 0.91
                tc + idm, 600 steps          0.90 / 0.19 / 0.39   (the idm readout alone: 0.95)
                tc + idm + sparse, 600 steps 0.93 / 0.14 / 0.85
+               the default, train.py, 800   0.94 / 0.15 / 0.87   (14 min wall-clock, shared)
     PointMaze  pixels 0.26 / 0.45 / 1.00    random DINOv2 stand-in (196 px) 0.27 / 0.46 / 1.00
                tc + idm, frameskip 5, 800   0.83 / 0.50 / 0.10
                tc + idm, frameskip 1, 500   0.89 / 0.24 / 0.26
+               the default, frameskip 1, 600 (train.py, 11 min)  0.63 / 0.47 / 0.99
 
 tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
 beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
@@ -46,7 +48,10 @@ far-field order in principle but learns nothing until something finds the agent.
 appears after ~400-600 steps (a sudden drop of the idm loss). The sparse term then costs no Spearman and
 brings the change back into the moved patches, so the default is tc + idm + sparse, weight 1 each,
 ``idm_scale`` 0.25. On PointMaze the ball moves fast (the data's velocities): windows one env step apart
-(``data.frameskip=1`` for this stage) gave the contrastive term learnable positives. The xavier-initialised patch
+(``data.frameskip=1`` for this stage) gave the contrastive term learnable positives. There the idm target
+(summed actions) is not the displacement of a ball with inertia, the idm loss never drops, the far-field order
+comes from tc alone, and the sparse term trades it away (0.89 -> 0.63): the two targets conflict on PointMaze
+and ``module.sparse_weight`` sets the trade-off. The xavier-initialised patch
 embedding mattered (0.28 -> 0.34 on Wall at 200 steps): with a 0.02 init a small agent's pixels barely register
 next to the position embedding; the fixed sine-cosine position embedding was adopted on the same argument (not
 measured alone).
