@@ -58,7 +58,9 @@ class SSLEncoderConfig:
         if self.pos_embed not in ("sincos", "learned"):
             raise ValueError(f"SSLEncoderConfig: pos_embed must be 'sincos' or 'learned', got {self.pos_embed!r}")
         if self.pos_embed == "sincos" and self.embed_dim % 4:
-            raise ValueError(f"SSLEncoderConfig: sincos position embedding needs embed_dim % 4 == 0, got {self.embed_dim}")
+            raise ValueError(
+                f"SSLEncoderConfig: a sincos position embedding needs embed_dim % 4 == 0, got {self.embed_dim}"
+            )
         if self.embed_dim % self.num_heads != 0:
             raise ValueError(
                 f"SSLEncoderConfig: embed_dim {self.embed_dim} must be a multiple of num_heads {self.num_heads}"
