@@ -53,7 +53,7 @@ def load_throughput(paths: list[str]) -> dict:
         d = json.loads(Path(p).read_text())
         if "runs" not in d:
             raise ValueError(f"{p}: not a ddpwm.bench.throughput JSON (no 'runs')")
-        merged["runs"] += d["runs"]
+        merged["runs"] += [dict(r, source=Path(p).stem) for r in d["runs"]]
         merged["sources"].append({"path": str(p), "machine": d.get("machine"), "reps": d.get("reps")})
         merged.setdefault("machine", d.get("machine"))
     return merged
@@ -83,7 +83,7 @@ def speedup_summary(tp: dict) -> list[str]:
         v = r["results"].get("ddpwm@k_min")
         if v and "speedup" in v:
             paired = throughput.paired_speedup(r["results"]["dense"]["seconds"], v["seconds"])
-            line = (f"{r['task']} batch {r['batch']} {r['dtype']}: {v['speedup']:.2f}x at k = k_min (ratio of medians), "
+            line = (f"{r['task']} batch {r['batch']} {r['dtype']}{' [' + r['source'] + ']' if 'source' in r else ''}: {v['speedup']:.2f}x at k = k_min (ratio of medians), "
                     f"{paired:.2f}x paired")
             if r["task"] in PAPER_SPEEDUP:
                 ref = PAPER_SPEEDUP[r["task"]]

@@ -223,7 +223,8 @@ def format_table(results: dict) -> str:
                 continue
             k = max(v["changed"], r["k_min"])
             raw = f"{', '.join(f'{s:.2f}' for s in d['seconds'])}; {', '.join(f'{s:.2f}' for s in v['seconds'])}" if d else ""
-            lines.append(f"| {r['task']} | {r['batch']} | {r['dtype']} | {d['samples_per_s']:.2f} | "
+            task = r["task"] + (f" [{r['source']}]" if "source" in r else "")
+            lines.append(f"| {task} | {r['batch']} | {r['dtype']} | {d['samples_per_s']:.2f} | "
                          f"{v['samples_per_s']:.2f} ({name.split('@')[1]}: k={k}) | {v.get('speedup', float('nan')):.2f}x | "
                          f"{paired_speedup(d['seconds'], v['seconds']) if d else float('nan'):.2f}x | {raw} |")
     missing = sorted({r["task"] for r in runs if r["k_trained"] is None})

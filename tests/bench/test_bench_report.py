@@ -22,7 +22,7 @@ def test_report_from_throughput_json(tmp_path):
     assert out.read_text() == text
     assert "# Efficiency benchmarks (20" in text and "Load average" in text and "cores" in text
     assert "python -m ddpwm.bench.report --out" in text
-    assert "| tiny | 2 | fp32 |" in text and "trained_p50" in text
+    assert "| tiny [tp] | 2 | fp32 |" in text and "trained_p50" in text
     assert not list(out.parent.glob(".*.tmp"))
 
 
