@@ -5,7 +5,7 @@
 # writes ${paths.output_dir}/encoder.pt after every epoch; use it as encoder=pretrained encoder.ckpt=THAT_FILE.
 # Objective (ddpwm/training/encoder_module.py, measured comparison in its docstring): temporal-distance InfoNCE
 # on the token-MSE cost (tc) + linear inverse dynamics (idm) + the sparse-change term. PointMaze (fast ball): add
-# data.frameskip=1. Then measure: python -m ddpwm.analysis.landscape env=wall encoder=pretrained ckpt=THAT_FILE
+# data.frameskip=1 module.sparse_weight=0.2. Then measure: python -m ddpwm.analysis.landscape env=wall encoder=pretrained ckpt=THAT_FILE
 defaults:
   - override /encoder: pretrained   # image_size / patch_size of the ViT trained here
 stage:

@@ -41,6 +41,7 @@ PointMaze: what an even spread would give). 2 CPU cores shared with other jobs t
                tc + idm, frameskip 5, 800   0.83 / 0.50 / 0.10
                tc + idm, frameskip 1, 500   0.89 / 0.24 / 0.26
                the default, frameskip 1, 600 (train.py, 11 min)  0.63 / 0.47 / 0.99
+               sparse 0.2, frameskip 1, 500 (train.py, 7 min)    0.86 / 0.35 / 0.28
 
 tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
 beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
@@ -51,7 +52,7 @@ brings the change back into the moved patches, so the default is tc + idm + spar
 (``data.frameskip=1`` for this stage) gave the contrastive term learnable positives. There the idm target
 (summed actions) is not the displacement of a ball with inertia, the idm loss never drops, the far-field order
 comes from tc alone, and the sparse term trades it away (0.89 -> 0.63): the two targets conflict on PointMaze
-and ``module.sparse_weight`` sets the trade-off. The xavier-initialised patch
+and ``module.sparse_weight`` sets the trade-off (0.2 for PointMaze). The xavier-initialised patch
 embedding mattered (0.28 -> 0.34 on Wall at 200 steps): with a 0.02 init a small agent's pixels barely register
 next to the position embedding; the fixed sine-cosine position embedding was adopted on the same argument (not
 measured alone).
