@@ -96,15 +96,18 @@ class DDPWM(WorldModel):
         idx, is_fg = self.select(mask, generator)
         return self.primary(fused, idx, is_fg), idx, is_fg
 
-    def correct_background(self, fused: torch.Tensor, fg: torch.Tensor, idx: torch.Tensor, is_fg: torch.Tensor):
-        """Eq. 3 + assembly: the next frame (B, N, D), foreground from fg, background corrected by the LRM."""
-        return assemble(self.lrm(fused, fg, is_fg), fg, idx, is_fg)
+    def correct_background(
+        self, fused: torch.Tensor, fg: torch.Tensor, idx: torch.Tensor, is_fg: torch.Tensor, current: torch.Tensor
+    ) -> torch.Tensor:
+        """Eq. 3 + assembly: the next frame (B, N, D), foreground from fg, background corrected by the LRM
+        (queries from ``fused``; residual base ``current`` (B, N, D), the current frame, or ``fused``: lrm.residual)."""
+        return assemble(self.lrm(fused, fg, is_fg, current), fg, idx, is_fg)
 
     def complete_frame(self, tokens, fused, fg, idx, is_fg) -> torch.Tensor:
         """Next frame (B, N, D): LRM-corrected background, or (naive sparse) the current frame's tokens copied."""
         if self.lrm is None:
             return assemble(tokens[:, -1], fg, idx, is_fg)
-        return self.correct_background(fused, fg, idx, is_fg)
+        return self.correct_background(fused, fg, idx, is_fg, tokens[:, -1])
 
     def foreground_proprio(self, fg: torch.Tensor, is_fg: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
         """Next proprio embedding (B, Dp): mean of the primary's proprio outputs over the changed slots; a sample

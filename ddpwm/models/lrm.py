@@ -2,6 +2,14 @@
 
     z'_{t+1,bg} = z'_{t,bg} + CA(Q = z'_{t,bg} + e_pos, K = V = z'_{t+1,fg})
 
+Residual base (``residual``): ``"current"`` (default) adds the update to the current frame's own tokens z_t, the
+queries staying the history-fused z'_t; ``"fused"`` is Eq. 3 to the letter. Why the default differs: the
+fusion is trained in stage 1 through the localizer's BCE only, so with a history of 2 or more frames z'_t drifts
+away from z_t, and a background built on z'_t was measured worse than copying z_t (smoke Wall chain, history 3:
+background MSE 0.0087 vs 0.0001 for the copy). One cross-attention over the foreground cannot undo a per-token
+drift; on the z_t base the LRM starts from the naive-sparse copy and only has to learn the context-driven update.
+With history 1 the fusion is the identity and both bases are the same.
+
 One cross-attention layer (4 heads, no dropout). Keys are the primary predictor's outputs at *changed* patches
 only: its static padding slots are masked out. A sample without any changed patch gets no update. The queries
 are computed for all N patches (one dense op, cheaper than a ragged gather); ``assemble`` keeps the result only
@@ -25,6 +33,11 @@ class LRMConfig:
     heads: int = 4
     dropout: float = 0.0
     head_dim: int | None = None  # None: token dim / heads (404 / 4 = 101, the reference); 64 suits fused kernels
+    residual: str = "current"  # "current": z_t + CA(z'_t, fg); "fused": Eq. 3 literally, z'_t + CA(z'_t, fg)
+
+    def __post_init__(self):
+        if self.residual not in ("current", "fused"):
+            raise ValueError(f"lrm.residual must be 'current' or 'fused', got {self.residual!r}")
 
 
 def assemble(background: torch.Tensor, fg: torch.Tensor, idx: torch.Tensor, is_fg: torch.Tensor) -> torch.Tensor:
@@ -41,9 +54,15 @@ class LowRankCorrection(nn.Module):
         nn.init.trunc_normal_(self.pos, std=0.02)
         self.ca = CrossAttention(dim, cfg.heads, cfg.dropout, cfg.head_dim)
 
-    def forward(self, fused: torch.Tensor, fg: torch.Tensor, is_fg: torch.Tensor) -> torch.Tensor:
-        """fused (B, N, D), fg (B, k, D), is_fg (B, k) -> corrected tokens (B, N, D) (use at background only)."""
+    def forward(
+        self, fused: torch.Tensor, fg: torch.Tensor, is_fg: torch.Tensor, current: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """fused (B, N, D) queries, fg (B, k, D), is_fg (B, k), current (B, N, D) the current frame's tokens (the
+        residual base with ``residual="current"``) -> corrected tokens (B, N, D) (use at background only)."""
+        if self.cfg.residual == "current" and current is None:
+            raise ValueError("LowRankCorrection(residual='current') needs the current frame's tokens")
+        base = current if self.cfg.residual == "current" else fused  # (B, N, D)
         has_fg = is_fg.any(dim=1)  # (B,)
         keys = is_fg | ~has_fg[:, None]  # rows without foreground attend to all (then zeroed) instead of NaN
         upd = self.ca.update(fused, fg, q_pos=self.pos, attn_mask=keys[:, None, None, :])  # (B, N, D)
-        return fused + upd * has_fg[:, None, None]
+        return base + upd * has_fg[:, None, None]

@@ -196,7 +196,7 @@ class LRMModule(DDPWMStageModule):
             w = self.windows(batch)
             mask, idx, is_fg = self.foreground(w["fused"])
             fg = self.model.primary(w["fused"], idx, is_fg)  # (M, k, D)
-        nxt = self.model.correct_background(w["fused"], fg, idx, is_fg)  # (M, N, D)
+        nxt = self.model.correct_background(w["fused"], fg, idx, is_fg, w["current"])  # (M, N, D)
         d = w["target"].shape[-1]
         loss = masked_mse(nxt[..., :d], w["target"], ~mask)
         with torch.no_grad():

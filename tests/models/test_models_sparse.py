@@ -67,16 +67,17 @@ def test_lrm_changes_only_background_and_ignores_padding():
     with torch.no_grad():
         fused = wm.fuse(tokens)
         fg, idx, is_fg = wm.predict_foreground(fused, mask, torch.Generator().manual_seed(0))
-        nxt = wm.correct_background(fused, fg, idx, is_fg)
+        current = tokens[:, -1]  # (B, N, D): the residual base (lrm.residual="current")
+        nxt = wm.correct_background(fused, fg, idx, is_fg, current)
         fg_full = scatter_tokens(torch.zeros_like(fused), idx, fg)
         assert torch.equal(nxt[mask], fg_full[mask])  # foreground = the primary predictions
         bg = ~mask
         bg[1] = False  # sample 1 has no foreground: nothing drives a background update
-        assert (nxt[bg] - fused[bg]).abs().amax(-1).min() > 0  # every background token corrected
-        assert torch.equal(nxt[1], fused[1])
+        assert (nxt[bg] - current[bg]).abs().amax(-1).min() > 0  # every background token corrected
+        assert torch.equal(nxt[1], current[1])
         # the primary outputs at padding slots (static patches) are not foreground: the LRM must ignore them
         fg_perturbed = torch.where(is_fg[..., None], fg, fg + 10.0)
-        assert torch.equal(wm.correct_background(fused, fg_perturbed, idx, is_fg), nxt)
+        assert torch.equal(wm.correct_background(fused, fg_perturbed, idx, is_fg, current), nxt)
 
 
 def test_naive_sparse_copies_background():
@@ -99,7 +100,7 @@ def test_batch_independence_of_predictions():
     with torch.no_grad():
         fused = wm.fuse(tokens)
         fg_b, idx_b, is_b = wm.predict_foreground(fused, mask, torch.Generator().manual_seed(0))
-        next_b = wm.correct_background(fused, fg_b, idx_b, is_b)
+        next_b = wm.correct_background(fused, fg_b, idx_b, is_b, tokens[:, -1])
         assert idx_b.shape[1] == 11
         for b in range(3):
             fg_a, idx_a, is_a = wm.predict_foreground(fused[b : b + 1], mask[b : b + 1], torch.Generator().manual_seed(5))
@@ -107,7 +108,7 @@ def test_batch_independence_of_predictions():
             pa = scatter_tokens(torch.zeros_like(fused[b : b + 1]), idx_a, fg_a)[0, mask[b]]
             pb = scatter_tokens(torch.zeros_like(fused), idx_b, fg_b)[b, mask[b]]
             torch.testing.assert_close(pa, pb, atol=1e-5, rtol=1e-5)
-            next_a = wm.correct_background(fused[b : b + 1], fg_a, idx_a, is_a)
+            next_a = wm.correct_background(fused[b : b + 1], fg_a, idx_a, is_a, tokens[b : b + 1, -1])
             torch.testing.assert_close(next_a[0], next_b[b], atol=1e-5, rtol=1e-5)
         # the whole model step, masks from the localizer (p(change) ~ 0.2 per sub-patch: k varies)
         spread_localizer(wm)
@@ -152,3 +153,25 @@ def test_training_mode_gradients_reach_each_stage():
     for stage in DDPWM.STAGES:
         for m in wm.stage_modules(stage):
             assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters()), (stage, m)
+
+
+def test_lrm_residual_base_is_the_current_frame_or_literally_the_fused_tokens():
+    """residual="current" updates z_t (history 3: z'_t != z_t); residual="fused" is Eq. 3 to the letter."""
+    torch.manual_seed(0)
+    cfg = tiny_ddpwm()
+    tokens = _inputs(cfg, 2)
+    mask = masks_with_counts([3, 0])
+    for residual in ("current", "fused"):
+        d = cfg.to_dict()
+        d["lrm"]["residual"] = residual
+        torch.manual_seed(0)
+        wm = DDPWM(type(cfg)(**d)).eval()
+        with torch.no_grad():
+            fused = wm.fuse(tokens)
+            assert not torch.allclose(fused, tokens[:, -1])  # the fusion moved the tokens
+            fg, idx, is_fg = wm.predict_foreground(fused, mask, torch.Generator().manual_seed(0))
+            nxt = wm.correct_background(fused, fg, idx, is_fg, tokens[:, -1])
+        base = tokens[:, -1] if residual == "current" else fused
+        assert torch.equal(nxt[1], base[1])  # no foreground: the background is its base, unchanged
+    with pytest.raises(ValueError, match="residual"):
+        type(cfg)(**{**cfg.to_dict(), "lrm": {**cfg.to_dict()["lrm"], "residual": "raw"}})
