@@ -30,6 +30,8 @@ train: true
 ckpt_path: null
 # previous-stage checkpoint to load and freeze; null = best checkpoint of that stage in this experiment
 init_from: null
+# encoder checkpoint for encoder=pretrained (python train.py stage=encoder writes <output_dir>/encoder.pt)
+ckpt: null
 
 optimizer:
   _target_: torch.optim.AdamW
