@@ -102,8 +102,9 @@ def render(sections: dict, command: str, info: dict, loads: tuple[float, float],
         "",
         f"Machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} ({info['torch_threads']} threads), "
         f"Python {info['python']}, GPU: {info['gpu']}. Load average (1 min) {loads[0]:.1f} at the start, "
-        f"{loads[1]:.1f} at the end: when it exceeds the core count the cores were shared with other jobs and "
-        "every time below is slower than on an idle machine (the ratios suffer less; medians are reported).",
+        f"{loads[1]:.1f} at the end of this command (reused runs were measured earlier, under their own load): "
+        "when it exceeds the core count the cores were shared with other jobs and every time below is slower "
+        "than on an idle machine (the ratios suffer less; medians are reported).",
         "",
         "Models are the paper-scale configs (`paper_config`) with random weights: the cost does not depend on the "
         "weights, only on the number of patches DDP-WM's localizer flags, which is pinned "
