@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> str:
     for path in args.attach:
         sections[f"Attached: `{path}`"] = "```\n" + Path(path).read_text().rstrip() + "\n```"
     finished = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
-    sections["Raw figures"] = "```json\n" + json.dumps(raw, indent=1, default=float) + "\n```"
+    sections["Raw figures"] = "```json\n" + json.dumps(raw, default=float) + "\n```"
     text = render(sections, command, info, (load0, os.getloadavg()[0]), started, finished)
     atomic_write_text(args.out, text)
     print(text)
