@@ -50,6 +50,24 @@ class TaskEnv(gym.Env):
     def data_policy(self, rng: np.random.Generator) -> Callable[[dict[str, np.ndarray]], np.ndarray]:
         """The policy that collects this task's offline dataset: ``obs -> action`` (may keep its own state)."""
 
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Seeded reset into ``options["state"]`` or, without it, a state drawn by ``initial_state``."""
+        super().reset(seed=seed)
+        options = dict(options or {})
+        state = options.pop("state", None)
+        if options:
+            raise ValueError(f"{self.name}: unknown reset options {sorted(options)}; expected only 'state'")
+        self.set_state(self.initial_state(self.np_random) if state is None else state)
+        return self.observation(), self.info()
+
+    @abstractmethod
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """The state a reset without ``options["state"]`` starts from, drawn with ``rng``."""
+
+    def info(self) -> dict[str, Any]:
+        """The ``info`` dict of reset and step: at least the full state."""
+        return {"state": self.get_state()}
+
     def observation(self) -> dict[str, np.ndarray]:
         """The observation of the current state (what ``reset``/``step`` return)."""
         return {"visual": self.render(), "proprio": self.proprio()}

@@ -222,17 +222,8 @@ class PointMazeEnv(TaskEnv):
         return img
 
     # ---------------------------------------------------------------- gymnasium API
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        options = dict(options or {})
-        state = options.pop("state", None)
-        if options:
-            raise ValueError(f"pointmaze: unknown reset options {sorted(options)}; expected only 'state'")
-        if state is None:
-            xy = self._sample_xy(self.np_random)
-            state = np.concatenate([xy, self.np_random.normal(0.0, 0.1, size=2)])
-        self.set_state(state)
-        return self.observation(), {"state": self.get_state()}
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        return np.concatenate([self._sample_xy(rng), rng.normal(0.0, 0.1, size=2)])
 
     def step(self, action):
         a = np.clip(self.check_action(action), -1.0, 1.0)

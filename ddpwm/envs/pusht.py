@@ -244,16 +244,8 @@ class PushTEnv(TaskEnv):
         return img
 
     # ---------------------------------------------------------------- gymnasium API
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        options = dict(options or {})
-        state = options.pop("state", None)
-        if options:
-            raise ValueError(f"pusht: unknown reset options {sorted(options)}; expected only 'state'")
-        if state is None:
-            state = self._sample_state(self.np_random)
-        self.set_state(state)
-        return self.observation(), self._info()
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        return self._sample_state(rng)
 
     def step(self, action):
         a = np.clip(self.check_action(action), -1.0, 1.0)
@@ -272,11 +264,11 @@ class PushTEnv(TaskEnv):
             # to reading agent.position, which costs more than the physics step itself)
             px += vx * dt
             py += vy * dt
-        info = self._info()
+        info = self.info()
         reward = min(max(info["coverage"] / COVERAGE_SUCCESS, 0.0), 1.0)
         return self.observation(), reward, False, False, info
 
-    def _info(self) -> dict[str, Any]:
+    def info(self) -> dict[str, Any]:
         parts = self._block_vertices()[:8].astype(np.float32)
         coverage = _coverage_area(parts, self._goal_parts, self._goal_boxes) / T_AREA
         return {"state": self.get_state(), "coverage": coverage}

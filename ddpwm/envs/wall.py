@@ -127,16 +127,8 @@ class WallEnv(TaskEnv):
         return self._layout
 
     # ---------------------------------------------------------------- gymnasium API
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        options = dict(options or {})
-        state = options.pop("state", None)
-        if options:
-            raise ValueError(f"wall: unknown reset options {sorted(options)}; expected only 'state'")
-        if state is None:
-            state, _ = self.sample_start_goal(self.np_random)
-        self.set_state(state)
-        return self.observation(), {"state": self.get_state()}
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        return self.sample_start_goal(rng)[0]
 
     def step(self, action):
         a = np.clip(self.check_action(action), -1.0, 1.0)

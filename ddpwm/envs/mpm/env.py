@@ -81,18 +81,12 @@ class MPMTaskEnv(TaskEnv):
 
     # ------------------------------------------------------------------------------------- gymnasium
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        options = options or {}
-        unknown = set(options) - {"state"}
-        if unknown:
-            raise ValueError(f"{self.name}: unknown reset options {sorted(unknown)}; only 'state' is accepted")
-        if "state" in options:
-            self.set_state(options["state"])
-        else:
-            self.sim.set_positions(self._initial_positions(self.np_random))
         self._proprio = np.array(PUSHER_HOME, np.float32)
         self._steps = 0
-        return self.observation(), {"state": self.get_state()}
+        return super().reset(seed=seed, options=options)
+
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        return self._initial_positions(rng).reshape(-1)
 
     def step(self, action):
         """One push: lower the pusher at (x_s, y_s), push straight to (x_e, y_e), lift, let the material settle."""
