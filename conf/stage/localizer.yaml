@@ -7,7 +7,8 @@ stage:
 module:
   _target_: ddpwm.training.LocalizerModule
   history: all            # all: h = 1..num_hist per window (reference); last: h = num_hist only
-  labels: {mode: pixel, threshold: null}   # pixel (0.1) from the frames, or feature (45) from the tokens
+  labels: {mode: pixel, threshold: null, granularity: subpatch}   # pixel (0.1) from the frames, or feature (45) from the tokens;
+  # granularity=patch trains the patch-level localizer of Table 7 (the baseline of python -m ddpwm.analysis.mask_quality)
   pos_weight: 10.0
 data:
   num_pred: 1

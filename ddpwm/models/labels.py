@@ -45,6 +45,14 @@ def subpatch_change_magnitude(prev: torch.Tensor, nxt: torch.Tensor, grid: int, 
     return blocks.reshape(*lead, grid * grid, 4)
 
 
+def patch_change_magnitude(prev: torch.Tensor, nxt: torch.Tensor, grid: int, image_size: int | None = None):
+    """Pixel change per whole patch: (*, 3, H, W) images -> (*, grid*grid) float, sqrt(mean over the patch of
+    sum_ch (nxt - prev)^2). The patch-level baseline of Table 7: one value averaged over a patch, so a change
+    that covers a small part of it is diluted below the threshold."""
+    mag = subpatch_change_magnitude(prev, nxt, grid, image_size)  # (*, N, 4) square roots of cell means
+    return mag.pow(2).mean(dim=-1).sqrt()  # the 4 cells are equal-sized: their mean is the patch mean
+
+
 def subpatch_change_labels(
     prev: torch.Tensor,
     nxt: torch.Tensor,
@@ -52,16 +60,25 @@ def subpatch_change_labels(
     mode: str = "pixel",
     threshold: float | None = None,
     image_size: int | None = None,
+    granularity: str = "subpatch",
 ) -> torch.Tensor:
     """Binary change labels (*, N, 4) float in {0, 1}, N = grid * grid.
 
     mode="pixel": prev/nxt are (*, 3, H, W) images (see ``subpatch_change_magnitude``), threshold default 0.1.
     mode="feature": prev/nxt are visual tokens (*, N, Dv); a patch is changed where ||nxt - prev||_2 exceeds the
     threshold (default 45), and all four of its sub-patches carry that label.
+    granularity="patch" (pixel mode): the patch-level baseline of Table 7 — the change is averaged over the whole
+    patch (``patch_change_magnitude``) and all four sub-patch labels carry the patch's label.
     """
+    if granularity not in ("subpatch", "patch"):
+        raise ValueError(f"labels granularity must be 'subpatch' or 'patch', got {granularity!r}")
     if mode == "pixel":
+        thr = 0.1 if threshold is None else threshold
+        if granularity == "patch":
+            changed = patch_change_magnitude(prev, nxt, grid, image_size) > thr  # (*, N)
+            return changed.unsqueeze(-1).expand(*changed.shape, 4).float()
         mag = subpatch_change_magnitude(prev, nxt, grid, image_size)
-        return (mag > (0.1 if threshold is None else threshold)).float()
+        return (mag > thr).float()
     if mode == "feature":
         if prev.shape != nxt.shape or prev.shape[-2] != grid * grid:
             raise ValueError(

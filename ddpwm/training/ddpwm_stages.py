@@ -36,7 +36,8 @@ class DDPWMStageModule(StageModule):
 
     Args (beyond ``StageModule``'s):
         history: "all" (every history length 1..num_hist, as the reference) or "last" (num_hist only).
-        labels: ``{"mode": "pixel" | "feature", "threshold": float | None}`` for ``subpatch_change_labels``.
+        labels: ``{"mode": "pixel" | "feature", "threshold": float | None, "granularity": "subpatch" | "patch"}``
+            for ``subpatch_change_labels`` ("patch": the patch-level localizer of Table 7).
     """
 
     #: model parameters (prefixes) and model-config keys loaded from the previous stage
@@ -48,7 +49,7 @@ class DDPWMStageModule(StageModule):
                  labels: dict | None = None, **stage_args: Any):
         if history not in HISTORY_MODES:
             raise ValueError(f"module.history must be one of {HISTORY_MODES}, got {history!r}")
-        labels = dict({"mode": "pixel", "threshold": None}, **(labels or {}))
+        labels = dict({"mode": "pixel", "threshold": None, "granularity": "subpatch"}, **(labels or {}))
         super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir,
                          history=history, labels=labels, **stage_args)
         cfg = dict(self.hparams.model)
@@ -105,7 +106,8 @@ class DDPWMStageModule(StageModule):
             images = batch["visual"]
             prev = torch.cat([images[:, h - 1] for h in hs])
             nxt = torch.cat([images[:, h] for h in hs])
-            return subpatch_change_labels(prev, nxt, grid, "pixel", thr, image_size=self.settings["image_size"])
+            return subpatch_change_labels(prev, nxt, grid, "pixel", thr, image_size=self.settings["image_size"],
+                                          granularity=self.hparams.labels.get("granularity", "subpatch"))
         prev = torch.cat([visual[:, h - 1] for h in hs])
         nxt = torch.cat([visual[:, h] for h in hs])
         return subpatch_change_labels(prev, nxt, grid, "feature", thr)

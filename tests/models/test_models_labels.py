@@ -61,3 +61,20 @@ def test_feature_mode():
     assert subpatch_change_labels(prev, nxt, 4, mode="feature", threshold=1000).sum() == 0
     with pytest.raises(ValueError, match="mode"):
         subpatch_change_labels(prev, nxt, 4, mode="nope")
+
+
+def test_patch_granularity_dilutes_a_small_change_that_subpatch_labels_catch():
+    """Table 7's patch-level baseline: the change is averaged over the whole patch, so a faint change filling a
+    small corner is lost where the 2x2 sub-patch labels flag exactly its sub-patch."""
+    prev = torch.zeros(1, 3, 28, 28)  # grid 2: patches of 14 px, sub-patches of 7 px
+    nxt = prev.clone()
+    nxt[0, :, 0:4, 0:4] = 0.0758  # sub-patch cell value ~0.150 > 0.1; whole-patch value ~0.075 < 0.1
+    sub = subpatch_change_labels(prev, nxt, 2, "pixel", 0.1)
+    patch = subpatch_change_labels(prev, nxt, 2, "pixel", 0.1, granularity="patch")
+    assert sub[0, 0].tolist() == [1.0, 0.0, 0.0, 0.0] and sub[0, 1:].sum() == 0
+    assert patch.sum() == 0
+    nxt[0, :, 14:28, 0:14] = 1.0  # all of patch 2 (row 1, col 0) changes strongly
+    patch = subpatch_change_labels(prev, nxt, 2, "pixel", 0.1, granularity="patch")
+    assert patch[0].tolist() == [[0.0] * 4, [0.0] * 4, [1.0] * 4, [0.0] * 4]
+    with pytest.raises(ValueError, match="granularity"):
+        subpatch_change_labels(prev, nxt, 2, "pixel", 0.1, granularity="pixel")
