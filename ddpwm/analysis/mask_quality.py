@@ -8,7 +8,8 @@ Both localizers (any DDP-WM checkpoint of stage localizer or later) run on the s
 patch changed between the last history frame and the next frame when any of its 2x2 sub-patch pixel labels
 is set (``subpatch_change_labels`` with the high-precision checkpoint's label settings). IoU, precision and
 recall are accumulated over every patch of every window (torchmetrics). The "patch-level" variant of the paper
-is a localizer trained with per-patch labels; which labels each checkpoint was trained with is read from its
+is a localizer trained with per-patch labels (``python train.py stage=localizer module.labels.granularity=patch
+experiment_name=pusht_patchlabels ...``: the pixel change averaged over the whole patch); which labels each checkpoint was trained with is read from its
 ``labels`` hyperparameter and printed. Writes ``mask_quality.json`` and ``mask_quality.md`` into ``--out``.
 """
 
