@@ -1,18 +1,27 @@
-"""The main job at laptop scale: collect Wall data, train DDP-WM (localizer -> primary -> lrm), plan with CEM.
+"""The main job at laptop scale: collect Wall data, pretrain the encoder, train DDP-WM, plan with CEM.
 
-    python -m ddpwm.demo                 # about 10 minutes on a laptop-class CPU
-    python -m ddpwm.demo --quick         # a minute: the same pipeline, shrunk (what the slow test runs)
+    python -m ddpwm.demo                 # about 7 minutes on a 2-core CPU
+    python -m ddpwm.demo --quick         # a minute and a half: the same pipeline, shrunk (what the slow test runs)
 
 Steps, each the command a user would run:
   1. ``ddpwm.data.collect``: random-policy Wall episodes (DINO-WM's Wall data, fewer of them) -> MCAP shards;
-  2. ``train.py stage=all``: the three DDP-WM stages in turn, each loading and freezing the previous one;
-  3. ``ddpwm.planning.evaluate_checkpoint`` (what plan.py runs): seeded closed-loop CEM episodes, results.json
+  2. ``train.py stage=encoder``: the project's self-supervised ViT patch encoder (conf/stage/encoder.yaml) on the
+     collected frames and actions only, written as ``encoder.pt``;
+  3. ``train.py stage=<s> encoder=pretrained ckpt=encoder.pt`` for localizer -> primary -> lrm, each loading and
+     freezing the previous one;
+  4. ``ddpwm.planning.evaluate_checkpoint`` (what plan.py runs): seeded closed-loop CEM episodes, results.json
      and videos.
 
-Scale, so that it finishes on a CPU: the encoder is a small DINOv2-architecture ViT with seeded random weights
-("dinov2-random-init": the pretrained DINOv2 cannot be downloaded here) at 56 px (4 x 4 patches of 14 px), the
-world model is shrunk (2-layer localizer and primary), the planner uses 100 samples x 5 iterations instead of
-300 x 10. The printed success rate is for these settings and its step budget; it is not the paper's number.
+Scale, so that it finishes on a CPU: the pretrained DINOv2 cannot be downloaded here, so the encoder is the
+self-supervised ViT (96-dim, 3 layers) at 64 px (8 x 8 patches of 8 px), pretrained for 800 steps
+(``--quick``: 10); the world model is shrunk (2-layer localizer and primary); the planner uses 100 samples x 5
+iterations instead of 300 x 10. Measured with ``OMP_NUM_THREADS=1 python -m ddpwm.demo`` (seed 0, 2-core
+CPU, one other job on it): 0/10 successes in 7.1 min (encoder 289 s); with 400 encoder steps also 0/10, in
+6.3 min (encoder 236 s); re-planning either checkpoint with a 100-step budget: 0/10. The earlier demo on a
+seeded random-weight DINOv2-architecture encoder at 56 px also measured 0/10 (its cost landscape is nearly
+flat: Spearman 0.23 on Wall, against 0.935 for this encoder after 800 steps), so the better cost landscape
+alone does not yet make the shrunk world model and planner reach Wall goals on the other side of the wall.
+The printed success rate is for these settings and its step budget; it is not the paper's number.
 """
 
 from __future__ import annotations
@@ -36,7 +45,8 @@ class DemoScale:
 
     train_episodes: int = 300
     episode_length: int = 50
-    img_size: int = 56
+    img_size: int = 64  # the pretrained encoder's input (8 x 8 patches of 8 px)
+    encoder_steps: int = 800  # self-supervised encoder pretraining (stage=encoder)
     epochs: tuple[int, int, int] = (3, 4, 3)  # localizer, primary, lrm
     train_batches: int = 60  # per epoch
     plan_episodes: int = 10
@@ -46,13 +56,11 @@ class DemoScale:
     step_budget: int = 50  # env steps (2 decisions of 5 x frameskip 5)
 
 
-QUICK = DemoScale(train_episodes=16, episode_length=30, epochs=(1, 1, 1), train_batches=3, plan_episodes=2,
-                  num_samples=16, num_elites=4, iterations=2, step_budget=25)
+QUICK = DemoScale(train_episodes=16, episode_length=30, encoder_steps=10, epochs=(1, 1, 1), train_batches=3,
+                  plan_episodes=2, num_samples=16, num_elites=4, iterations=2, step_budget=25)
 
-#: train.py overrides of the demo (model and encoder shrunk to CPU size; see the module docstring)
+#: train.py overrides of the demo (world model shrunk to CPU size; see the module docstring)
 MODEL_OVERRIDES = [
-    "encoder=random",
-    "++encoder.arch={hidden_size:64,num_hidden_layers:2,num_attention_heads:4,intermediate_size:128}",
     "model.fusion.heads=2",
     "model.localizer.proj_dim=32",
     "model.localizer.depth=2",
@@ -67,27 +75,45 @@ MODEL_OVERRIDES = [
 ]
 
 
-def run_stage_chain(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> Path:
-    """``train.py stage=<s>`` for localizer, primary, lrm (separate processes, as a user runs them);
-    returns the best lrm checkpoint."""
-    from ddpwm.training.checkpoints import best_checkpoint, stage_checkpoint_dir
+def _train(stage: str, args: list[str], label: str) -> None:
+    """One ``train.py stage=<stage>`` process, as a user runs it; its output is shown only if it fails."""
+    t0 = time.perf_counter()
+    print(f"[demo] train {stage} ({label}) ...", flush=True)
+    cmd = [sys.executable, str(REPO / "train.py"), f"stage={stage}", *args]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    if proc.returncode != 0:
+        sys.stderr.write(proc.stdout[-4000:] + proc.stderr[-8000:])
+        raise RuntimeError(f"train.py stage={stage} failed (exit {proc.returncode}); command: {' '.join(cmd)}")
+    print(f"[demo]   done in {time.perf_counter() - t0:.0f} s", flush=True)
 
-    common = [
+
+def _common(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> list[str]:
+    return [
         "env=wall", f"data.data_dir={data_dir}", f"encoder.image_size={scale.img_size}",
         "experiment_name=demo_wall", f"paths.output_root={out / 'train'}", "logger=csv", f"seed={seed}",
-        "trainer=cpu", f"++trainer.limit_train_batches={scale.train_batches}", "++trainer.limit_val_batches=10",
-        "trainer.log_every_n_steps=10", "++trainer.enable_model_summary=false", "callbacks.progress_bar.refresh_rate=0",
-        "data.use_cache=true", "data.progress=false", "data.batch_size=32", *MODEL_OVERRIDES,
+        "trainer=cpu", "trainer.log_every_n_steps=10", "++trainer.enable_model_summary=false",
+        "callbacks.progress_bar.refresh_rate=0", "data.progress=false",
     ]
+
+
+def pretrain_encoder(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> Path:
+    """``train.py stage=encoder``: the self-supervised ViT patch encoder on the collected frames and actions
+    (conf/stage/encoder.yaml); returns its ``encoder.pt``."""
+    _train("encoder", [f"trainer.max_steps={scale.encoder_steps}", "++trainer.limit_val_batches=5",
+                       *_common(out, data_dir, scale, seed)], f"{scale.encoder_steps} steps")
+    return out / "train" / "demo_wall" / "encoder" / "encoder.pt"
+
+
+def run_stage_chain(out: Path, data_dir: Path, scale: DemoScale, seed: int, encoder_ckpt: Path) -> Path:
+    """``train.py stage=<s>`` for localizer, primary, lrm on the frozen pretrained encoder; returns the best lrm
+    checkpoint."""
+    from ddpwm.training.checkpoints import best_checkpoint, stage_checkpoint_dir
+
+    common = [*_common(out, data_dir, scale, seed), "encoder=pretrained", f"ckpt={encoder_ckpt}",
+              f"++trainer.limit_train_batches={scale.train_batches}", "++trainer.limit_val_batches=10",
+              "data.use_cache=true", "data.batch_size=32", *MODEL_OVERRIDES]
     for stage, epochs in zip(("localizer", "primary", "lrm"), scale.epochs):
-        t0 = time.perf_counter()
-        print(f"[demo] train {stage} ({epochs} epochs x {scale.train_batches} batches) ...", flush=True)
-        cmd = [sys.executable, str(REPO / "train.py"), f"stage={stage}", f"trainer.max_epochs={epochs}", *common]
-        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
-        if proc.returncode != 0:
-            sys.stderr.write(proc.stdout[-4000:] + proc.stderr[-8000:])
-            raise RuntimeError(f"train.py stage={stage} failed (exit {proc.returncode}); command: {' '.join(cmd)}")
-        print(f"[demo]   done in {time.perf_counter() - t0:.0f} s", flush=True)
+        _train(stage, [f"trainer.max_epochs={epochs}", *common], f"{epochs} epochs x {scale.train_batches} batches")
     return best_checkpoint(stage_checkpoint_dir(out / "train" / "demo_wall", "lrm"))
 
 
@@ -110,15 +136,18 @@ def main(argv: list[str] | None = None) -> dict:
     t_start = time.perf_counter()
 
     data_dir = out / "data" / f"wall-{scale.train_episodes}x{scale.episode_length}-{scale.img_size}px-seed{args.seed}"
-    print(f"[demo] 1/3 collect {scale.train_episodes} Wall episodes of {scale.episode_length} steps -> {data_dir}",
+    print(f"[demo] 1/4 collect {scale.train_episodes} Wall episodes of {scale.episode_length} steps -> {data_dir}",
           flush=True)
     collect(env="wall", episodes=scale.train_episodes, output_dir=data_dir, episode_length=scale.episode_length,
             env_kwargs={"img_size": scale.img_size}, workers=0, seed=args.seed, progress=False)
 
-    print("[demo] 2/3 train DDP-WM: localizer -> primary -> lrm", flush=True)
-    ckpt = run_stage_chain(out, data_dir, scale, args.seed)
+    print("[demo] 2/4 pretrain the self-supervised encoder on the collected data", flush=True)
+    encoder_ckpt = pretrain_encoder(out, data_dir, scale, args.seed)
 
-    print(f"[demo] 3/3 plan {scale.plan_episodes} Wall episodes with CEM ({scale.num_samples} samples, "
+    print("[demo] 3/4 train DDP-WM on the frozen encoder: localizer -> primary -> lrm", flush=True)
+    ckpt = run_stage_chain(out, data_dir, scale, args.seed, encoder_ckpt)
+
+    print(f"[demo] 4/4 plan {scale.plan_episodes} Wall episodes with CEM ({scale.num_samples} samples, "
           f"{scale.iterations} iterations, horizon 5, step budget {scale.step_budget} env steps)", flush=True)
     env = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / "env" / "wall.yaml"), resolve=True)
     env["kwargs"]["img_size"] = scale.img_size
