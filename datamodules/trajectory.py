@@ -29,6 +29,7 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, S
 
 from ddpwm.data.cache import dataset_fingerprint, feature_cache, frame_offsets, image_cache, resize_frames
 from ddpwm.data.reader import TrajectoryDataset
+from ddpwm.data.split import split_episodes
 
 log = logging.getLogger(__name__)
 
@@ -45,18 +46,6 @@ def _free_refs() -> int:
 
 
 _FREE_REFS = _free_refs()
-
-
-def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded train/val split of n episode positions (sorted); val gets round(n * val_fraction), at least one
-    when ``val_fraction > 0`` and n >= 2, and never all of them."""
-    if not 0.0 <= val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-    perm = np.random.default_rng(seed).permutation(n)
-    n_val = int(round(n * val_fraction))
-    if val_fraction > 0 and n >= 2:
-        n_val = min(max(n_val, 1), n - 1)
-    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 def window_index(offsets: np.ndarray, lengths: np.ndarray, episodes: np.ndarray, num_frames: int, frameskip: int,

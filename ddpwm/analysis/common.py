@@ -17,6 +17,7 @@ import torch
 
 from ddpwm.bench.common import atomic_write_text
 from ddpwm.data import TrajectoryDataset
+from ddpwm.data.split import split_episodes
 from ddpwm.models import build_world_model
 from ddpwm.models.encoders import build_encoder
 from ddpwm.training.checkpoints import CheckpointError, read_checkpoint
@@ -69,17 +70,6 @@ def load_ddpwm_checkpoint(path: str | Path, need: str = "localizer", attach_enco
     model.eval().requires_grad_(False)
     meta.update(path=str(path))
     return model, meta
-
-
-def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """The DataModule's seeded train/val split of n episodes (same rule as ``datamodules.split_episodes``)."""
-    if not 0.0 <= val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-    perm = np.random.default_rng(seed).permutation(n)
-    n_val = int(round(n * val_fraction))
-    if val_fraction > 0 and n >= 2:
-        n_val = min(max(n_val, 1), n - 1)
-    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
 def validation_windows(
