@@ -1,14 +1,13 @@
 """Granular env (Taichi MPM sand): gymnasium checks, a push moves and spreads the pile, conservation, goals."""
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import ddpwm.envs  # noqa: F401  (registers the ids)
 from ddpwm.envs.granular import GranularEnv
-from ddpwm.envs.mpm import ti_init
 from ddpwm.envs.mpm.env import BACKGROUND_RGB, world_to_pixel
+from env_helpers import deterministic_mpm_env
 
 IMG = 64
 
@@ -16,10 +15,7 @@ IMG = 64
 @pytest.fixture(scope="module")
 def env(request):
     """One deterministic Granular env for the module (its kernels compile once); cache in pytest's cache folder."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DDPWM_CACHE_DIR", str(request.config.cache.mkdir("ddpwm")))
-        ti_init("cpu", deterministic=True)
-        yield gym.make("ddpwm/Granular-v0", img_size=IMG, deterministic=True).unwrapped
+    yield from deterministic_mpm_env(request, "ddpwm/Granular-v0", IMG)
 
 
 def test_registered_and_passes_check_env(env):

@@ -2,15 +2,15 @@
 
 import dataclasses
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import ddpwm.envs  # noqa: F401  (registers the ids)
-from ddpwm.envs.mpm import MPMSimulator, SimulationError, ti_init
+from ddpwm.envs.mpm import MPMSimulator, SimulationError
 from ddpwm.envs.mpm.env import BACKGROUND_RGB, world_to_pixel
 from ddpwm.envs.rope import RopeEnv
+from env_helpers import deterministic_mpm_env
 
 IMG = 64
 
@@ -18,10 +18,7 @@ IMG = 64
 @pytest.fixture(scope="module")
 def env(request):
     """One deterministic Rope env for the module (its kernels compile once); cache in pytest's cache folder."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DDPWM_CACHE_DIR", str(request.config.cache.mkdir("ddpwm")))
-        ti_init("cpu", deterministic=True)
-        yield gym.make("ddpwm/Rope-v0", img_size=IMG, deterministic=True).unwrapped
+    yield from deterministic_mpm_env(request, "ddpwm/Rope-v0", IMG)
 
 
 def straight_rope(env: RopeEnv) -> np.ndarray:

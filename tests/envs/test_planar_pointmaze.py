@@ -7,6 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import ddpwm.envs  # noqa: F401  (registers the ids)
 from ddpwm.envs import pointmaze as pm
+from env_helpers import policy_rollout
 
 IMG = 64
 
@@ -38,14 +39,7 @@ def test_same_seed_and_actions_give_same_states_and_frames():
     runs = []
     for _ in range(2):
         env = make()
-        obs, info = env.reset(seed=11)
-        policy = env.data_policy(np.random.default_rng(5))
-        states, frames = [info["state"]], [obs["visual"]]
-        for _ in range(40):
-            obs, _, _, _, info = env.step(policy(obs))
-            states.append(info["state"])
-            frames.append(obs["visual"])
-        runs.append((np.stack(states), np.stack(frames)))
+        runs.append(policy_rollout(env, seed=11, policy_seed=5, steps=40))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     assert np.abs(np.diff(runs[0][0][:, :2], axis=0)).sum() > 0.1

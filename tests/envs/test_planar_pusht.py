@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 import ddpwm.envs  # noqa: F401  (registers the ids)
 from ddpwm.envs import pusht as pt
+from env_helpers import policy_rollout
 
 IMG = 96
 
@@ -40,14 +41,7 @@ def test_same_seed_and_actions_give_same_states_and_frames():
     runs = []
     for _ in range(2):
         env = make()
-        obs, info = env.reset(seed=3)
-        policy = env.data_policy(np.random.default_rng(4))
-        states, frames = [info["state"]], [obs["visual"]]
-        for _ in range(60):
-            obs, _, _, _, info = env.step(policy(obs))
-            states.append(info["state"])
-            frames.append(obs["visual"])
-        runs.append((np.stack(states), np.stack(frames)))
+        runs.append(policy_rollout(env, seed=3, policy_seed=4, steps=60))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
 

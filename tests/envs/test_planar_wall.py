@@ -7,6 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import ddpwm.envs  # noqa: F401  (registers the ids)
 from ddpwm.envs.wall import WallEnv
+from env_helpers import policy_rollout
 
 IMG = 64
 
@@ -31,14 +32,7 @@ def test_same_seed_and_actions_give_same_states_and_frames():
     runs = []
     for _ in range(2):
         env = make(random_wall=True)
-        obs, info = env.reset(seed=7)
-        policy = env.data_policy(np.random.default_rng(3))
-        states, frames = [info["state"]], [obs["visual"]]
-        for _ in range(30):
-            obs, _, _, _, info = env.step(policy(obs))
-            states.append(info["state"])
-            frames.append(obs["visual"])
-        runs.append((np.stack(states), np.stack(frames)))
+        runs.append(policy_rollout(env, seed=7, policy_seed=3, steps=30))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     assert np.ptp(runs[0][0][:, 0]) > 1.0  # the dot did move
