@@ -14,7 +14,10 @@ defaults:
   - trainer: default
   - logger: tensorboard
   - callbacks: default
+  - scale: null             # scale=cpu: what every *_cpu experiment shares (conf/scale/cpu.yaml)
   - experiment: null
+  # a scale sizes the model of each kind: conf/model_scale/<scale>_<model>.yaml (e.g. cpu_dense)
+  - optional model_scale@model: ${scale}_${model}
   - debug: null
   # debug=smoke also shrinks the model of whatever kind the stage uses: conf/debug_model/<debug>_<model>.yaml
   - optional debug_model@model: ${debug}_${model}

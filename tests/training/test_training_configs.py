@@ -33,7 +33,9 @@ def check_composed(cfg, experiment, stage):
     hydra.utils.get_class(cfg.module._target_)  # importable
     assert cfg.model.kind == {"dense": "dense", "decoder": "decoder"}.get(stage, "ddpwm")
     if experiment.endswith("_cpu"):
-        assert cfg.data.use_cache and cfg.encoder.image_size <= 112 and cfg.encoder.pretrained is False
+        # no DINOv2 weights on a CPU machine: the random stand-in or our self-supervised encoder
+        assert cfg.data.use_cache and cfg.encoder.image_size <= 112
+        assert cfg.encoder.kind in ("random", "pretrained") and not cfg.encoder.get("pretrained", False)
     else:
         assert cfg.data.batch_size == 64 and cfg.trainer.max_epochs == 100
         assert cfg.encoder.image_size == 196 and cfg.encoder.pretrained is True
@@ -52,6 +54,16 @@ def test_every_stage_composes_with_an_experiment(stage, compose_train):
 
 def test_cpu_experiment_composes_with_the_dense_baseline(compose_train):
     check_composed(compose_train(["experiment=pusht_cpu", "stage=dense"]), "pusht_cpu", "dense")
+
+
+def test_experiment_model_scale_sizes_each_model_kind(compose_train):
+    # conf/model_scale/<experiment>_<model>.yaml: one experiment, a size per model kind
+    ddpwm = compose_train(["experiment=wall_cpu", "stage=primary"])
+    assert (ddpwm.model.primary.depth, ddpwm.model.primary.k_min, ddpwm.model.localizer.proj_dim) == (3, 8, 64)
+    assert ddpwm.encoder.kind == "pretrained" and ddpwm.encoder.ckpt.endswith("wall_cpu/encoder/encoder.pt")
+    dense = compose_train(["experiment=wall_cpu", "stage=dense"]).model
+    assert (dense.kind, dense.depth, dense.heads, dense.mlp_dim) == ("dense", 3, 4, 512)
+    assert compose_train(["experiment=wall", "stage=dense"]).model.depth == 6  # no scale file: paper size
 
 
 def test_paper_model_dims(compose_train):

@@ -1,0 +1,230 @@
+"""Planning with the true dynamics and an encoder's cost: the success a perfect world model would reach.
+
+    python -m ddpwm.analysis.oracle_plan --env wall --encoder '{"kind": "pretrained", "ckpt": "encoder.pt", "image_size": 64}' \
+        --data DATASET --episodes 10 --samples 100 --iterations 5 --step-budget 50 --out outputs/oracle_plan
+
+A learned world model that fails to plan fails for one of two reasons: its predictions are wrong, or the
+planning cost -- MSE between the encoder's patch tokens of the predicted last frame and of the goal -- does not
+lead the planner to the goal even when the predictions are exact. This command isolates the second: it runs the
+same closed-loop CEM MPC (``MPCEvaluator``, same seeds, cost mask, step budget) with a "world model" whose
+rollout steps copies of the simulator and encodes the frames it renders. Its success rate is the ceiling of any
+world model trained on that encoder with that planner budget; ``--cost state`` replaces the encoder cost by the
+true state MSE (the ceiling of the planner budget alone).
+
+Supported where the proprio fixes the state: Wall with its fixed layout (proprio = dot xy) and PointMaze
+(proprio = qpos, qvel). Writes ``<out>/<name>/results.json`` per setting and ``<out>/summary.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ddpwm.bench.common import atomic_write_text
+from ddpwm.models.encoders import build_encoder
+from ddpwm.planning.cem import CEMPlanner
+from ddpwm.planning.mpc import MPCEvaluator, Normalizer, make_env
+
+
+def state_from_proprio(env_name: str, env: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """The function raw proprio -> full simulator state for the tasks where one exists, else a clear error."""
+    name = env.name
+    if name == "wall":
+        if getattr(env, "random_wall", False):
+            raise ValueError("oracle_plan: Wall with random_wall=True has a layout the proprio does not carry")
+        layout = tuple(float(v) for v in env.layout)
+        return lambda p: np.array([p[0], p[1], *layout], dtype=np.float64)
+    if name == "pointmaze":
+        return lambda p: np.asarray(p, dtype=np.float64)
+    raise ValueError(f"oracle_plan: env {env_name!r} ({name}) is not supported: its proprio does not fix the "
+                     "simulator state (supported: wall, pointmaze)")
+
+
+class SimulatorWorldModel:
+    """The ``WorldModel`` interface over the true simulator, scored in an encoder's token space.
+
+    ``encode`` keeps the state recovered from proprio beside the tokens; ``rollout`` sets an env copy to each
+    row's state, executes the de-normalised, clipped actions and encodes the rendered frame of every model step
+    (``cost="state"``: a single token holding the position, so the goal cost is the state MSE).
+    """
+
+    kind = "simulator"
+
+    def __init__(self, env_id: str, env_kwargs: dict, stats: dict, frameskip: int, encoder: torch.nn.Module | None,
+                 cost: str = "encoder", batch: int = 256) -> None:
+        if cost not in ("encoder", "state"):
+            raise ValueError(f"cost must be 'encoder' or 'state', got {cost!r}")
+        if cost == "encoder" and encoder is None:
+            raise ValueError("cost='encoder' needs an encoder")
+        self.env = make_env(env_id, env_kwargs)
+        self.state_of = state_from_proprio(env_id, self.env)
+        if cost == "state":  # no images needed: skip rendering (dynamics are untouched)
+            self.env.observation = lambda: None
+        self.norm = Normalizer.from_stats(stats)
+        self.frameskip, self.encoder, self.cost, self.batch = frameskip, encoder, cost, batch
+        self.action_dim = frameskip * self.env.action_dim
+        self.proprio_dim = self.env.proprio_dim
+        self.num_hist = 1
+        self.sim_seconds = 0.0
+        self.encode_seconds = 0.0
+
+    @torch.no_grad()
+    def _tokens(self, images: np.ndarray) -> torch.Tensor:
+        """(M, S, S, 3) uint8 -> (M, N, D) encoder tokens, in chunks."""
+        t0 = time.perf_counter()
+        x = torch.as_tensor(images).permute(0, 3, 1, 2)  # (M, 3, S, S)
+        out = torch.cat([self.encoder(x[i : i + self.batch]).float() for i in range(0, len(x), self.batch)])
+        self.encode_seconds += time.perf_counter() - t0
+        return out
+
+    def _pos_token(self, states: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(states[..., None, :2], dtype=torch.float32)  # (..., 1, 2)
+
+    def encode(self, visual: torch.Tensor, proprio: torch.Tensor) -> dict[str, torch.Tensor]:
+        B, T = visual.shape[:2]
+        raw = proprio.double().numpy() * self.norm.proprio_std + self.norm.proprio_mean  # (B, T, P)
+        states = np.apply_along_axis(self.state_of, -1, raw)  # (B, T, state_dim)
+        if self.cost == "state":
+            vis = self._pos_token(states)
+        else:
+            imgs = visual.permute(0, 1, 3, 4, 2).reshape(B * T, *visual.shape[3:], 3).numpy()  # (B*T, S, S, 3)
+            vis = self._tokens(imgs).unflatten(0, (B, T))
+        return {"visual": vis, "proprio": proprio.float(), "state": torch.as_tensor(states)}
+
+    def rollout(self, z0: dict, actions: torch.Tensor, hist_actions: torch.Tensor | None = None) -> dict:
+        t0 = time.perf_counter()
+        M, H, _ = actions.shape
+        env_actions = np.clip(self.norm.env_actions(actions, self.frameskip), self.env.action_space.low,
+                              self.env.action_space.high)  # (M, H, frameskip, A)
+        start = z0["state"][:, -1].numpy()  # (M, state_dim)
+        states = np.empty((M, H, start.shape[1]), np.float64)
+        pro = np.empty((M, H, self.proprio_dim), np.float32)
+        imgs = None
+        for m in range(M):
+            self.env.set_state(start[m])
+            for t in range(H):
+                for a in env_actions[m, t]:
+                    self.env.step(a)
+                states[m, t] = self.env.get_state()
+                pro[m, t] = self.norm.proprio(self.env.proprio())
+                if self.cost == "encoder":
+                    img = self.env.render()
+                    if imgs is None:
+                        imgs = np.empty((M, H, *img.shape), np.uint8)
+                    imgs[m, t] = img
+        self.sim_seconds += time.perf_counter() - t0
+        if self.cost == "state":
+            vis = self._pos_token(states)
+        else:
+            vis = self._tokens(imgs.reshape(M * H, *imgs.shape[2:])).unflatten(0, (M, H))
+        return {"visual": vis, "proprio": torch.from_numpy(pro), "state": torch.from_numpy(states)}
+
+
+def dataset_stats(data_dir: str | Path) -> dict[str, list[float]]:
+    """The action/proprio scaling a world model trained on ``data_dir`` plans with: the training split's entry
+    of its ``stats.json`` (written by the DataModule) when there is one, else the mean/std over all episodes."""
+    path = Path(data_dir) / "stats.json"
+    keys = ("action_mean", "action_std", "proprio_mean", "proprio_std")
+    if path.is_file():
+        entries = json.loads(path.read_text())
+        entry = entries[sorted(entries)[0]]
+        return {k: entry[k] for k in keys}
+    from ddpwm.data import TrajectoryDataset
+
+    ds = TrajectoryDataset(data_dir)
+    if len(ds) == 0:
+        raise ValueError(f"{data_dir}: no episodes to compute action/proprio statistics from")
+    eps = [ds.episode(i, images=False) for i in range(len(ds))]
+    a = np.concatenate([e.actions for e in eps]).astype(np.float64)
+    p = np.concatenate([e.proprio for e in eps]).astype(np.float64)
+    return {"action_mean": a.mean(0).tolist(), "action_std": (a.std(0, ddof=1) + 1e-6).tolist(),
+            "proprio_mean": p.mean(0).tolist(), "proprio_std": (p.std(0, ddof=1) + 1e-6).tolist()}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.oracle_plan", description=__doc__.split("\n")[0])
+    p.add_argument("--env", default="wall", help="wall or pointmaze")
+    p.add_argument("--env-kwargs", default="{}", help="JSON, e.g. '{\"img_size\": 64}'")
+    p.add_argument("--encoder", default=None, help="JSON encoder config (conf/encoder/*), required for --cost encoder")
+    p.add_argument("--cost", nargs="+", default=["encoder"], choices=["encoder", "state"])
+    p.add_argument("--data", required=True, help="training dataset folder: the action/proprio scaling (dataset_stats)")
+    p.add_argument("--frameskip", type=int, default=None, help="default: the env config's")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=99)
+    p.add_argument("--samples", type=int, default=100)
+    p.add_argument("--elites", type=int, default=10)
+    p.add_argument("--iterations", type=int, default=5)
+    p.add_argument("--step-budget", type=int, nargs="+", default=[50])
+    p.add_argument("--alpha", type=float, default=None, help="proprio weight (default: the env config's)")
+    p.add_argument("--no-mask", action="store_true", help="plan with the dense cost (no Eq. 4 mask)")
+    p.add_argument("--goal-data", default=None,
+                   help="held-out dataset: goals are the states reached by replaying --goal-horizon model steps of "
+                        "its trajectories (DINO-WM's Push-T protocol) instead of env.sample_start_goal")
+    p.add_argument("--goal-horizon", type=int, default=5, help="model steps of a goal segment (with --goal-data)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="outputs/oracle_plan")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from omegaconf import OmegaConf
+
+    conf = Path(__file__).resolve().parents[2] / "conf" / "env" / f"{args.env}.yaml"
+    if not conf.is_file():
+        raise SystemExit(f"--env {args.env!r}: no config {conf}")
+    env_cfg = OmegaConf.to_container(OmegaConf.load(conf), resolve=True)
+    env_kwargs = {**env_cfg.get("kwargs", {}), **json.loads(args.env_kwargs)}
+    frameskip = args.frameskip or int(env_cfg["frameskip"])
+    alpha = float(env_cfg["planner"]["alpha"]) if args.alpha is None else args.alpha
+
+    stats = dataset_stats(args.data)
+    encoder = None
+    if "encoder" in args.cost:
+        if not args.encoder:
+            raise SystemExit("--cost encoder needs --encoder JSON")
+        encoder = build_encoder(json.loads(args.encoder)).eval()
+
+    goal_ds = None
+    if args.goal_data:
+        from ddpwm.data import TrajectoryDataset
+
+        goal_ds = TrajectoryDataset(args.goal_data)
+    out = Path(args.out)
+    rows = []
+    for cost in args.cost:
+        for budget in args.step_budget:
+            name = f"{cost}-budget{budget}"
+            model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=cost)
+            planner = CEMPlanner(horizon=5, num_samples=args.samples, num_elites=args.elites,
+                                 iterations=args.iterations, seed=args.seed)
+            ev = MPCEvaluator(args.env, planner, stats, frameskip, episodes=args.episodes, seed=args.seed,
+                              step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
+                              use_cost_mask=(cost == "encoder" and not args.no_mask),
+                              batch_episodes=args.episodes, record_videos=0, env_kwargs=env_kwargs, progress=False,
+                              dataset=goal_ds, goal_steps=frameskip * args.goal_horizon if goal_ds else None)
+            t0 = time.perf_counter()
+            res = ev.run(model, out_dir=out / name)
+            atomic_write_text(out / name / "results.json", json.dumps(
+                {k: res[k] for k in ("metrics", "settings", "episodes", "decision_times")}, indent=1, default=float))
+            row = {"name": name, "cost": cost, "step_budget": budget, **res["metrics"],
+                   "wall_s": round(time.perf_counter() - t0, 1), "sim_s": round(model.sim_seconds, 1),
+                   "encode_s": round(model.encode_seconds, 1),
+                   "encoder": None if encoder is None else getattr(encoder, "name", type(encoder).__name__)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
+               "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
+                                                          "iterations": args.iterations, "horizon": 5},
+               "episodes": args.episodes, "seed": args.seed, "rows": rows,
+               "goals": (f"{args.goal_horizon} model steps along {args.goal_data}" if goal_ds else "env.sample_start_goal")}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
