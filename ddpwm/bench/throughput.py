@@ -4,6 +4,8 @@
     python -m ddpwm.bench.throughput --tasks pusht --batches 128 --reps 5 --json tp.json
     python -m ddpwm.bench.throughput --localizer-ckpt outputs/wall/lrm/checkpoints/last.ckpt --data data/wall
     python -m ddpwm.bench.throughput --profile --tasks pusht --batches 128
+    python -m ddpwm.bench.throughput --model dense=E/dense/checkpoints/last.ckpt --model ddpwm=E/lrm/checkpoints/last.ckpt \
+        --localizer-ckpt E/lrm/checkpoints/last.ckpt --data DATA      # trained models of one experiment instead
 
 One step = ``wm.predict(z, action)`` from a full history window (Push-T 3 x 196 tokens, Wall 1 x 196) on
 paper-scale, randomly initialised models (the cost does not depend on the weights, only on k). Both models run
@@ -15,7 +17,9 @@ DDP-WM's cost depends on k = max(k_min, max changed count over the batch): it is
 sample has k_min changed patches) and, given a trained localizer checkpoint and a dataset, at the k a trained
 localizer actually produces: its per-sample changed counts on the validation split give, for random batches
 of the benchmark size, the distribution of k; the throughput is measured at its median and 90th percentile.
-Without a checkpoint that row says "not measured".
+Without a checkpoint that row says "not measured". ``--model dense=CKPT --model ddpwm=CKPT`` times the trained
+models of one experiment (e.g. the CPU-scale ones, whose localizer then gives k at its own patch count) instead
+of the paper-scale ones; the task is the checkpoints' env.
 
 ``--profile`` prints, for DDP-WM, the wall time of each part (module hooks) and the ops that dominate
 (``torch.profiler``), to say where the time goes when the speedup falls short of the FLOP ratio.
@@ -248,6 +252,29 @@ def localizer_counts(ckpt: str, data: str, samples: int, seed: int) -> np.ndarra
     return np.concatenate(counts)
 
 
+def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[Callable[[str], dict], str]:
+    """``["dense=CKPT", "ddpwm=CKPT"]`` -> (models_for, task): the trained models of one experiment."""
+    from ddpwm.training.checkpoints import load_world_model
+
+    models, envs = {}, set()
+    for spec in specs:
+        kind, sep, path = spec.partition("=")
+        if not sep or kind not in ("dense", "ddpwm"):
+            error(f"--model {spec!r}: expected dense=CKPT or ddpwm=CKPT")
+        wm, meta = load_world_model(path, attach_encoder=False)
+        if meta["kind"] != kind:
+            error(f"--model {spec!r}: {path} holds a {meta['kind']!r} model (stage {meta['stage']!r}), not {kind!r}")
+        models[kind] = wm
+        envs.add(meta["data"]["env_id"])
+    if set(models) != {"dense", "ddpwm"}:
+        error(f"--model needs both dense=CKPT and ddpwm=CKPT, got {sorted(models)}")
+    if len(envs) != 1:
+        error(f"--model checkpoints come from different envs: {sorted(envs)}")
+    env = envs.pop().lower()
+    task = next((t for t in ("pusht", "pointmaze", "wall", "rope", "granular") if t in env), env)
+    return (lambda _task: models), task
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", nargs="+", default=["pusht", "wall"])
@@ -261,7 +288,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--k-samples", type=int, default=512, help="validation windows for the k distribution")
     ap.add_argument("--profile", action="store_true", help="profile DDP-WM at k_min instead of timing")
     ap.add_argument("--json", default=None, help="write the raw figures here (atomically, after every run)")
+    ap.add_argument("--model", action="append", default=[], metavar="KIND=CKPT",
+                    help="time trained checkpoints instead of paper-scale models: dense=... and ddpwm=... (stage lrm)")
     args = ap.parse_args(argv)
+    models_for = paper_models
+    if args.model:
+        models_for, task = checkpoint_models(args.model, ap.error)
+        args.tasks = [task]
     if args.profile:
         for task in args.tasks:
             wm = paper_models(task, kinds=("ddpwm",))["ddpwm"]
@@ -280,13 +313,16 @@ def main(argv: list[str] | None = None) -> dict:
         task = next((t for t in args.tasks if t in env), None)
         if task is None:
             ap.error(f"--localizer-ckpt is a {meta['data']['env_id']} checkpoint; none of --tasks {args.tasks}")
-        n_ckpt, n_bench = meta["model"]["num_patches"], paper_models(task, kinds=("ddpwm",))["ddpwm"].cfg.num_patches
+        n_ckpt, n_bench = meta["model"]["num_patches"], models_for(task)["ddpwm"].cfg.num_patches
         if n_ckpt != n_bench:
             ap.error(f"--localizer-ckpt has {n_ckpt} patches, the paper-scale benchmark model {n_bench}: its changed "
                      f"counts do not transfer (print them with ddpwm.bench.throughput.localizer_counts instead)")
         k_counts = {task: localizer_counts(args.localizer_ckpt, args.data, args.k_samples, seed=0)}
     save = (lambda res: atomic_write_text(args.json, json.dumps(res, indent=2))) if args.json else None
-    results = run(args.tasks, args.batches, args.dtypes, args.reps, args.warmup_batch or None, k_counts, args.device, on_result=save)
+    results = run(args.tasks, args.batches, args.dtypes, args.reps, args.warmup_batch or None, k_counts, args.device,
+                  models_for=models_for, on_result=save)
+    if args.model:
+        results["models"] = dict(m.split("=", 1) for m in args.model)
     if args.localizer_ckpt:
         results["localizer_ckpt"] = str(Path(args.localizer_ckpt))
     if save:

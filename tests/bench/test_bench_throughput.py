@@ -62,3 +62,25 @@ def test_paired_speedup_follows_a_drifting_load():
     dense, ddpwm = [80.0, 40.0, 20.0], [10.0, 5.0, 2.5]
     assert tp.paired_speedup(dense, ddpwm) == 8.0
     assert tp.paired_speedup([10.0, 40.0, 20.0], [1.0, 10.0, 1.0]) == 10.0
+
+
+def test_main_times_trained_checkpoints_with_their_own_localizer_k(tiny_world, tmp_path):
+    ck = tiny_world["ckpt"]
+    out = tmp_path / "tp.json"
+    res = tp.main(["--model", f"dense={ck['dense']}", "--model", f"ddpwm={ck['lrm']}", "--localizer-ckpt", ck["lrm"],
+                   "--data", tiny_world["data"], "--k-samples", "8", "--batches", "4", "--dtypes", "fp32",
+                   "--reps", "1", "--json", str(out)])
+    (run,) = res["runs"]
+    assert run["task"] == "wall" and run["k_trained"]["samples"] > 0
+    assert {"dense", "ddpwm@k_min", "ddpwm@trained_p50"} <= set(run["results"])
+    assert res["models"] == {"dense": ck["dense"], "ddpwm": ck["lrm"]}
+    import json
+
+    assert json.loads(out.read_text())["runs"][0]["batch"] == 4
+
+
+def test_main_refuses_a_model_of_the_wrong_kind(tiny_world):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        tp.main(["--model", f"dense={tiny_world['ckpt']['lrm']}", "--model", f"ddpwm={tiny_world['ckpt']['lrm']}"])
