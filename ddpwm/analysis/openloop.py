@@ -11,7 +11,9 @@ ground-truth frame resized to the decoder's output size, and a pixel counts as a
 difference, max over RGB in [0, 1] units, exceeds ``--threshold`` (task-agnostic, 0.1 by default). The score is
 the mean error-pixel count per window. Every model gets the same windows; a model with a shorter history uses
 the last ``num_hist`` observed frames. ``decoder_floor`` is the same count for the decoded *true* features of
-that frame: what the decoder alone contributes. Writes ``openloop.json`` and ``openloop.md`` into ``--out``.
+that frame: what the decoder alone contributes. Beside it, ``latent_mse`` gives each model's mean squared error
+of the predicted visual tokens against the encoder's tokens of the true frames, per open-loop step (1..steps):
+where pixel counts are dominated by the decoder, it says at which step a model's predictions drift. Writes ``openloop.json`` and ``openloop.md`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -46,12 +48,14 @@ def evaluate(ckpts: dict[str, str], decoder_path: str, data: str, samples: int =
                              f"{m['data']['frameskip']}, the first of {ref['data']['env_id']} / {ref['data']['frameskip']}")
     h = max(int(m["data"]["num_hist"]) for m in metas)
     counts = {name: [] for name in models}
+    latent = {name: [] for name in models}  # per window batch: (B, steps) token MSE
     floor = []
     for win in validation_windows(data, ref, h + steps, samples, seed, batch_size):
         vis, pro, act = win["visual"], win["proprio"], win["action"]  # (B, h+steps, ...), act (B, h+steps-1, Da)
         any_wm = next(iter(models.values()))[0]
         with torch.no_grad():
-            true_last = any_wm.encoder(vis[:, -1])  # (B, N, Dv)
+            true_future = any_wm.encoder(vis[:, h:].flatten(0, 1)).unflatten(0, (vis.shape[0], steps))  # (B, steps, N, Dv)
+            true_last = true_future[:, -1]  # (B, N, Dv)
             size = decoder(true_last[:1]).shape[-1]
             target = images_to_target(vis[:, -1], size)  # (B, 3, S, S)
             floor.append(error_pixels(decoder(true_last), target, threshold))
@@ -61,8 +65,10 @@ def evaluate(ckpts: dict[str, str], decoder_path: str, data: str, samples: int =
                 hist = act[:, h - hw : h - 1] if hw > 1 else None
                 pred = wm.rollout(z0, act[:, h - 1 : h - 1 + steps], hist_actions=hist)
                 counts[name].append(error_pixels(decoder(pred["visual"][:, -1]), target, threshold))
+                latent[name].append((pred["visual"].float() - true_future.float()).pow(2).mean(dim=(2, 3)))
     res = {name: {"error_pixels_mean": float(torch.cat(c).float().mean()),
                   "error_pixels_std": float(torch.cat(c).float().std()),
+                  "latent_mse": [float(v) for v in torch.cat(latent[name]).mean(0)],
                   "kind": models[name][1]["kind"], "checkpoint": models[name][1]["path"]} for name, c in counts.items()}
     return {
         "results": res,
@@ -94,9 +100,11 @@ def main(argv: list[str] | None = None) -> dict:
         ckpts[name] = path
     res = evaluate(ckpts, args.decoder, args.data, args.samples, args.steps, args.threshold, args.seed,
                    args.batch_size)
-    rows = [[n, r["kind"], r["error_pixels_mean"], r["error_pixels_std"]] for n, r in res["results"].items()]
-    rows.append(["decoder floor (true features)", "-", res["decoder_floor"], ""])
-    table = markdown_table(["model", "kind", f"error pixels (step {args.steps}), mean", "std"], rows)
+    rows = [[n, r["kind"], r["error_pixels_mean"], r["error_pixels_std"], " / ".join(f"{v:.4f}" for v in r["latent_mse"])]
+            for n, r in res["results"].items()]
+    rows.append(["decoder floor (true features)", "-", res["decoder_floor"], "", ""])
+    table = markdown_table(["model", "kind", f"error pixels (step {args.steps}), mean", "std",
+                            f"token MSE, steps 1..{args.steps}"], rows)
     out = run_dir(args.out)
     write_json(out / "openloop.json", res)
     atomic_write_text(out / "openloop.md", f"# {args.steps}-step open-loop pixel error\n\n{table}\n\n"

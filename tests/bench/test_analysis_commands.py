@@ -52,6 +52,9 @@ def test_openloop(tiny_world, tmp_path):
     assert kinds == {"dense": "dense", "naive_sparse": "naive_sparse", "ddpwm": "ddpwm"}
     for r in res["results"].values():
         assert 0 <= r["error_pixels_mean"] <= 64 * 64
+        assert len(r["latent_mse"]) == 3 and all(v > 0 for v in r["latent_mse"])
+    # naive sparse copies the background, DDP-WM corrects it: same foreground, so their token errors differ
+    assert res["results"]["naive_sparse"]["latent_mse"] != res["results"]["ddpwm"]["latent_mse"]
     assert res["decoder_output_px"] == 64
     assert (tmp_path / "openloop.md").is_file()
 
