@@ -10,14 +10,17 @@ defaults:
   - data: default
   - encoder: dinov2
   - model: ddpwm
+  # scale=cpu: what every *_cpu experiment shares (conf/scale/cpu.yaml); before the stage, whose own settings win
+  - scale: null
   - stage: localizer
   - trainer: default
   - logger: tensorboard
   - callbacks: default
-  - scale: null             # scale=cpu: what every *_cpu experiment shares (conf/scale/cpu.yaml)
   - experiment: null
   # a scale sizes the model of each kind: conf/model_scale/<scale>_<model>.yaml (e.g. cpu_dense)
   - optional model_scale@model: ${scale}_${model}
+  # a stage's settings for one task: conf/stage_env/<stage>_<env>.yaml (e.g. encoder_pointmaze)
+  - optional stage_env@_global_: ${stage}_${env}
   - debug: null
   # debug=smoke also shrinks the model of whatever kind the stage uses: conf/debug_model/<debug>_<model>.yaml
   - optional debug_model@model: ${debug}_${model}

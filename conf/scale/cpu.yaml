@@ -24,5 +24,3 @@ data:
   batch_size: 32
   use_cache: true
   num_workers: 0
-trainer:
-  accelerator: cpu

@@ -64,6 +64,9 @@ def test_experiment_model_scale_sizes_each_model_kind(compose_train):
     dense = compose_train(["experiment=wall_cpu", "stage=dense"]).model
     assert (dense.kind, dense.depth, dense.heads, dense.mlp_dim) == ("dense", 3, 4, 512)
     assert compose_train(["experiment=wall", "stage=dense"]).model.depth == 6  # no scale file: paper size
+    # the encoder stage's own settings win over the scale's: no feature cache of the encoder it is training
+    enc = compose_train(["experiment=wall_cpu", "stage=encoder"])
+    assert enc.data.use_cache is False and enc.data.batch_size == 16 and enc.encoder.image_size == 64
 
 
 def test_paper_model_dims(compose_train):
