@@ -41,38 +41,25 @@ REPO = Path(__file__).resolve().parents[1]
 
 @dataclass
 class DemoScale:
-    """Sizes of one demo run."""
+    """Sizes of one demo run (the model itself is experiment=wall_cpu's: conf/scale/cpu.yaml)."""
 
     train_episodes: int = 300
+    heldout_episodes: int = 20  # goals come from these (never trained on)
     episode_length: int = 50
     img_size: int = 64  # the pretrained encoder's input (8 x 8 patches of 8 px)
     encoder_steps: int = 800  # self-supervised encoder pretraining (stage=encoder)
-    epochs: tuple[int, int, int] = (3, 4, 3)  # localizer, primary, lrm
-    train_batches: int = 60  # per epoch
+    epochs: tuple[int, int, int] = (2, 3, 2)  # localizer, primary, lrm (experiment=wall_cpu: 8 each)
+    train_batches: int | None = None  # per epoch; None: the whole training split (~190 batches of 32)
     plan_episodes: int = 10
     num_samples: int = 100
     num_elites: int = 10
     iterations: int = 5
     step_budget: int = 50  # env steps (2 decisions of 5 x frameskip 5)
+    goal_horizon: int = 5  # goals: the state 5 model steps (25 env steps) along a held-out trajectory
 
 
-QUICK = DemoScale(train_episodes=16, episode_length=30, encoder_steps=10, epochs=(1, 1, 1), train_batches=3,
-                  plan_episodes=2, num_samples=16, num_elites=4, iterations=2, step_budget=25)
-
-#: train.py overrides of the demo (world model shrunk to CPU size; see the module docstring)
-MODEL_OVERRIDES = [
-    "model.fusion.heads=2",
-    "model.localizer.proj_dim=32",
-    "model.localizer.depth=2",
-    "model.localizer.heads=2",
-    "model.localizer.head_dim=16",
-    "model.primary.depth=2",
-    "model.primary.heads=4",
-    "model.primary.head_dim=16",
-    "model.primary.mlp_dim=256",
-    "model.primary.k_min=4",
-    "model.lrm.heads=2",
-]
+QUICK = DemoScale(train_episodes=16, heldout_episodes=4, episode_length=30, encoder_steps=10, epochs=(1, 1, 1),
+                  train_batches=3, plan_episodes=2, num_samples=16, num_elites=4, iterations=2, step_budget=25)
 
 
 def _train(stage: str, args: list[str], label: str) -> None:
@@ -89,31 +76,32 @@ def _train(stage: str, args: list[str], label: str) -> None:
 
 def _common(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> list[str]:
     return [
-        "env=wall", f"data.data_dir={data_dir}", f"encoder.image_size={scale.img_size}",
-        "experiment_name=demo_wall", f"paths.output_root={out / 'train'}", "logger=csv", f"seed={seed}",
-        "trainer=cpu", "trainer.log_every_n_steps=10", "++trainer.enable_model_summary=false",
+        "experiment=wall_cpu", f"data.data_dir={data_dir}", f"encoder.image_size={scale.img_size}",
+        f"env.kwargs.img_size={scale.img_size}", "experiment_name=demo_wall", f"paths.output_root={out / 'train'}",
+        "logger=csv", f"seed={seed}", "trainer.log_every_n_steps=10", "++trainer.enable_model_summary=false",
         "callbacks.progress_bar.refresh_rate=0", "data.progress=false",
     ]
 
 
 def pretrain_encoder(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> Path:
-    """``train.py stage=encoder``: the self-supervised ViT patch encoder on the collected frames and actions
-    (conf/stage/encoder.yaml); returns its ``encoder.pt``."""
-    _train("encoder", [f"trainer.max_steps={scale.encoder_steps}", "++trainer.limit_val_batches=5",
-                       *_common(out, data_dir, scale, seed)], f"{scale.encoder_steps} steps")
+    """``train.py experiment=wall_cpu stage=encoder``: the self-supervised ViT patch encoder on the collected
+    frames and actions (conf/stage/encoder.yaml); returns its ``encoder.pt``."""
+    _train("encoder", [*_common(out, data_dir, scale, seed), f"trainer.max_steps={scale.encoder_steps}",
+                       "++trainer.limit_val_batches=5"], f"{scale.encoder_steps} steps")
     return out / "train" / "demo_wall" / "encoder" / "encoder.pt"
 
 
-def run_stage_chain(out: Path, data_dir: Path, scale: DemoScale, seed: int, encoder_ckpt: Path) -> Path:
-    """``train.py stage=<s>`` for localizer, primary, lrm on the frozen pretrained encoder; returns the best lrm
-    checkpoint."""
+def run_stage_chain(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> Path:
+    """``train.py experiment=wall_cpu stage=<s>`` for localizer, primary, lrm on the frozen pretrained encoder
+    (found in the experiment's encoder folder); returns the best lrm checkpoint."""
     from ddpwm.training.checkpoints import best_checkpoint, stage_checkpoint_dir
 
-    common = [*_common(out, data_dir, scale, seed), "encoder=pretrained", f"ckpt={encoder_ckpt}",
-              f"++trainer.limit_train_batches={scale.train_batches}", "++trainer.limit_val_batches=10",
-              "data.use_cache=true", "data.batch_size=32", *MODEL_OVERRIDES]
+    common = [*_common(out, data_dir, scale, seed), "++trainer.limit_val_batches=10"]
+    if scale.train_batches is not None:
+        common.append(f"++trainer.limit_train_batches={scale.train_batches}")
     for stage, epochs in zip(("localizer", "primary", "lrm"), scale.epochs):
-        _train(stage, [f"trainer.max_epochs={epochs}", *common], f"{epochs} epochs x {scale.train_batches} batches")
+        batches = "all" if scale.train_batches is None else scale.train_batches
+        _train(stage, [*common, f"trainer.max_epochs={epochs}"], f"{epochs} epochs x {batches} batches")
     return best_checkpoint(stage_checkpoint_dir(out / "train" / "demo_wall", "lrm"))
 
 
@@ -140,29 +128,35 @@ def main(argv: list[str] | None = None) -> dict:
           flush=True)
     collect(env="wall", episodes=scale.train_episodes, output_dir=data_dir, episode_length=scale.episode_length,
             env_kwargs={"img_size": scale.img_size}, workers=0, seed=args.seed, progress=False)
+    heldout_dir = data_dir.with_name(data_dir.name + "-heldout")
+    collect(env="wall", episodes=scale.heldout_episodes, output_dir=heldout_dir, episode_length=scale.episode_length,
+            env_kwargs={"img_size": scale.img_size}, workers=0, seed=args.seed + 1, progress=False)
 
     print("[demo] 2/4 pretrain the self-supervised encoder on the collected data", flush=True)
-    encoder_ckpt = pretrain_encoder(out, data_dir, scale, args.seed)
+    pretrain_encoder(out, data_dir, scale, args.seed)
 
     print("[demo] 3/4 train DDP-WM on the frozen encoder: localizer -> primary -> lrm", flush=True)
-    ckpt = run_stage_chain(out, data_dir, scale, args.seed, encoder_ckpt)
+    ckpt = run_stage_chain(out, data_dir, scale, args.seed)
 
     print(f"[demo] 4/4 plan {scale.plan_episodes} Wall episodes with CEM ({scale.num_samples} samples, "
-          f"{scale.iterations} iterations, horizon 5, step budget {scale.step_budget} env steps)", flush=True)
+          f"{scale.iterations} iterations, horizon 5, step budget {scale.step_budget} env steps; goals "
+          f"{scale.goal_horizon} model steps along held-out trajectories)", flush=True)
     env = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / "env" / "wall.yaml"), resolve=True)
     env["kwargs"]["img_size"] = scale.img_size
+    env["goal_horizon"] = scale.goal_horizon
     planner = CEMPlanner(horizon=5, num_samples=scale.num_samples, num_elites=scale.num_elites,
                          iterations=scale.iterations, seed=99)
     plan_dir = out / "plan"
     results = evaluate_checkpoint(ckpt, env, planner, plan_dir, episodes=scale.plan_episodes, seed=99,
                                   step_budget=scale.step_budget, batch_episodes=scale.plan_episodes,
-                                  record_videos=3, progress=True)
+                                  record_videos=3, dataset=heldout_dir, progress=True)
     minutes = (time.perf_counter() - t_start) / 60
     print(f"\n[demo] Wall, DDP-WM ({results['encoder']} encoder, CPU demo scale): {summary(results)}")
     print(f"[demo] results: {plan_dir / 'results.json'}")
     print(f"[demo] videos:  {plan_dir / 'videos'}  (real | goal, side by side)")
     print(f"[demo] checkpoints: {out / 'train' / 'demo_wall'}  -- plan again with:")
-    print(f"         python plan.py ckpt={ckpt} env=wall env.kwargs.img_size={scale.img_size}")
+    print(f"         python plan.py ckpt={ckpt} env=wall env.kwargs.img_size={scale.img_size} "
+          f"env.goal_horizon={scale.goal_horizon} dataset={heldout_dir}")
     print(f"[demo] total {minutes:.1f} min")
     return results
 
