@@ -164,3 +164,41 @@ def test_objective_loss_falls_on_a_tiny_dataset(tmp_path, weights):
     assert meta["objective"]["tc"] == weights.get("tc_weight", 0.0)
     with torch.no_grad():
         torch.testing.assert_close(enc(visual[:2, 0]), module.encoder.eval()(visual[:2, 0]))
+
+
+def test_sparse_warm_up_weights_the_term_by_step():
+    # sparse_start_step / sparse_ramp_steps: weight 0 before the start, a linear ramp, then sparse_weight
+    kw = dict(encoder={"image_size": 32, "patch_size": 8}, vit=dict(embed_dim=32, depth=1, num_heads=2),
+              settings={"frameskip": 1, "action_dim": 2}, optimizer=OPTIMIZER, tc_weight=1.0, sparse_weight=0.5)
+    module = EncoderPretrainModule(**kw, sparse_start_step=10, sparse_ramp_steps=4)
+    weights = [module.sparse_weight_at(s) for s in (0, 9, 10, 11, 13, 100)]
+    assert weights == pytest.approx([0.0, 0.0, 0.125, 0.25, 0.5, 0.5])
+    assert EncoderPretrainModule(**kw).sparse_weight_at(0) == 0.5  # default: from the first step
+    assert EncoderPretrainModule(**kw, sparse_start_step=3).sparse_weight_at(3) == 0.5  # no ramp: at once
+    torch.manual_seed(0)
+    batch = {"visual": torch.rand(2, 3, 3, 32, 32)}
+    before, after = module.losses(batch, step=0), module.losses(batch, step=100)
+    assert float(before["sparse_w"]) == 0.0 and float(after["sparse_w"]) == 0.5
+    torch.testing.assert_close(before["loss"], before["tc"])  # the term is computed, logged, not applied
+    torch.testing.assert_close(after["loss"], after["tc"] + 0.5 * after["sparse"])
+    with pytest.raises(ValueError, match="sparse_start_step"):
+        EncoderPretrainModule(**kw, sparse_start_step=-1)
+
+
+def test_sparse_max_offset_scores_changes_over_several_frames():
+    # a blob steps from patch 0 to 1 to 2 (32 px, 8 px patches); tokens (D=1) follow it, plus a drift at patch 5
+    # that is small over one frame and large over two: shares 1/9 per consecutive pair, 1/3 over two frames
+    kw = dict(encoder={"image_size": 32, "patch_size": 8}, vit=dict(embed_dim=32, depth=1, num_heads=2),
+              settings={"frameskip": 1, "action_dim": 2}, optimizer=OPTIMIZER, sparse_weight=1.0)
+    visual = torch.zeros(1, 3, 3, 32, 32)
+    z = torch.zeros(1, 3, 16, 1)
+    for t in range(3):
+        visual[0, t, :, :8, 8 * t : 8 * t + 8] = 1.0
+        z[0, t, t] = 1.0
+        z[0, t, 5] = 0.5 * t
+    one = EncoderPretrainModule(**kw).sparse_loss(z, visual)
+    two = EncoderPretrainModule(**kw, sparse_max_offset=2).sparse_loss(z, visual)
+    assert float(one) == pytest.approx(1 / 9, rel=1e-4)
+    assert float(two) == pytest.approx((1 / 9 + 1 / 9 + 1 / 3) / 3, rel=1e-4)
+    with pytest.raises(ValueError, match="sparse_max_offset"):
+        EncoderPretrainModule(**kw, sparse_max_offset=0)

@@ -4,8 +4,9 @@
 #   python train.py stage=encoder env=wall data.data_dir=DATASET
 # writes ${paths.output_dir}/encoder.pt after every epoch; use it as encoder=pretrained encoder.ckpt=THAT_FILE.
 # Objective (ddpwm/training/encoder_module.py, measured comparison in its docstring): temporal-distance InfoNCE
-# on the token-MSE cost (tc) + linear inverse dynamics (idm) + the sparse-change term. PointMaze (fast ball): add
-# data.frameskip=1 module.sparse_weight=0.2. Then measure: python -m ddpwm.analysis.landscape env=wall encoder=pretrained ckpt=THAT_FILE
+# on the token-MSE cost (tc) + linear inverse dynamics (idm) + the sparse-change term. PointMaze (fast ball) has
+# its own settings in conf/stage_env/encoder_pointmaze.yaml (frameskip 1, sparse term warmed up). Then measure:
+#   python -m ddpwm.analysis.landscape env=wall encoder=pretrained ckpt=THAT_FILE
 defaults:
   - override /encoder: pretrained   # image_size / patch_size of the ViT trained here
 stage:
@@ -18,6 +19,9 @@ module:
   idm_weight: 1.0
   idm_scale: 0.25
   sparse_weight: 1.0
+  sparse_start_step: 0     # sparse warm-up: weight 0 before this optimizer step,
+  sparse_ramp_steps: 0     # then a linear ramp to sparse_weight over this many steps (0 / 0: from the start)
+  sparse_max_offset: 1     # sparse term over frame pairs 1..this many frames apart (1: consecutive frames)
   init_tau: 0.1
   change_threshold: 0.02
   warmup_steps: 50

@@ -21,7 +21,9 @@ T frames of one episode each (the datamodule's ``num_hist + num_pred`` frames, `
   distance is at least the predicted displacement. The regression target cannot collapse.
 * ``sparse`` (added to either, weight ``sparse_weight``) -- keeps the paper's premise (Fig. 1b): the share of
   the token change between consecutive frames that falls in patches whose pixels did not change is penalised.
-  The mask comes from the images themselves, so this stays self-supervised.
+  The mask comes from the images themselves, so this stays self-supervised. Options: a warm-up
+  (``sparse_start_step``, ``sparse_ramp_steps``: no sparse term until then, then a linear ramp) and frame pairs
+  up to ``sparse_max_offset`` frames apart instead of consecutive frames only.
 
 Which one, by measurement. ViT 64 px / 8 px patches (64 tokens), dim 96 x 3 layers, 16 windows of 6 frames per
 step, AdamW 2e-3; datasets of random-policy episodes at 64 px (Wall 400 x 50 steps, PointMaze 300 x 100). Numbers
@@ -42,6 +44,14 @@ PointMaze: what an even spread would give). 2 CPU cores shared with other jobs t
                tc + idm, frameskip 1, 500   0.89 / 0.24 / 0.26
                the default, frameskip 1, 600 (train.py, 11 min)  0.63 / 0.47 / 0.99
                sparse 0.2, frameskip 1, 500 (train.py, 7 min)    0.86 / 0.35 / 0.28
+               sparse 0.5, frameskip 1, 500, seed 0 (5.6 min)    0.86 / 0.39 / 0.82
+               the same, seed 1 (4.6 min)                        0.59 / 0.45 / 0.99   (no coordinate formed)
+      frameskip 1, 800 steps, seed 1, the sparse term off until step 400, then ramped up over 200 steps to
+               weight 0.5                                        0.85 / 0.32 / 0.26   (5.3 min)
+               0.5, over frame pairs 1..5 apart                  0.96 / 0.19 / 0.36   (5.1 min)
+               2.0, over frame pairs 1..5 apart                  0.92 / 0.42 / 0.93   (5.7 min)
+               the same, seed 0                                  0.89 / 0.41 / 0.91   (5.3 min)
+               the default (conf/stage_env), train.py, seed 42   0.94 / 0.30 / 0.94   (4.3 min)
 
 tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
 beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
@@ -51,8 +61,15 @@ brings the change back into the moved patches, so the default is tc + idm + spar
 ``idm_scale`` 0.25. On PointMaze the ball moves fast (the data's velocities): windows one env step apart
 (``data.frameskip=1`` for this stage) gave the contrastive term learnable positives. There the idm target
 (summed actions) is not the displacement of a ball with inertia, the idm loss never drops, the far-field order
-comes from tc alone, and the sparse term trades it away (0.89 -> 0.63): the two targets conflict on PointMaze
-and ``module.sparse_weight`` sets the trade-off (0.2 for PointMaze). The xavier-initialised patch
+comes from tc alone, and the sparse term applied from the start keeps tc from forming the coordinate at all
+(0.63, and 0.59 at weight 0.5 with seed 1; seed 0 formed it: 0.86 / 0.82, so luck). So on PointMaze
+(conf/stage_env/encoder_pointmaze.yaml) the sparse term waits until step 400, when tc has spread the coordinate
+over the tokens (the static share of the one-frame change is then ~0.6), and ramps up to weight 2 by step 600.
+Sparsity over one frame did not carry over to the landscape's model step of 5 env steps (training static share
+0.33, measured change_share 0.26): the ball's own patch saturates while the coordinate in the other patches
+keeps growing, so the term covers frame pairs up to 5 apart (``sparse_max_offset=5``), which is what the
+landscape measures; weight 2 then concentrates the change without losing the far-field order (flat pairs rise
+to ~0.4 though, from 0.19 at weight 0.5). The xavier-initialised patch
 embedding mattered (0.28 -> 0.34 on Wall at 200 steps): with a 0.02 init a small agent's pixels barely register
 next to the position embedding; the fixed sine-cosine position embedding was adopted on the same argument (not
 measured alone).
@@ -110,6 +127,12 @@ class EncoderPretrainModule(L.LightningModule):
         optimizer: a ``_partial_`` optimizer node; scheduler: an optional ``_partial_`` LR-scheduler node
             (null = linear warm-up over ``warmup_steps``, then constant).
         tc_weight / idm_weight / sparse_weight: weights of the three terms (0 switches a term off).
+        sparse_start_step / sparse_ramp_steps: warm-up of the sparse term: its weight is 0 before optimizer step
+            ``sparse_start_step``, then rises linearly to ``sparse_weight`` over ``sparse_ramp_steps`` steps
+            (0 = at once). 0 / 0 (the default) applies it from the first step.
+        sparse_max_offset: the sparse term covers frame pairs 1 .. this many frames apart (1: consecutive
+            frames only). A cost landscape's one model step may span several training frames
+            (``data.frameskip`` below the task's): a change that is local over one frame need not be over five.
         idm_scale: length in token space of one summed z-scored action unit (the idm target's scale): larger
             makes the agent's coordinate a larger share of the token distance.
         init_tau: initial temperature of the contrastive critic (learned, in log space).
@@ -130,6 +153,9 @@ class EncoderPretrainModule(L.LightningModule):
         idm_weight: float = 0.0,
         idm_scale: float = 1.0,
         sparse_weight: float = 0.0,
+        sparse_start_step: int = 0,
+        sparse_ramp_steps: int = 0,
+        sparse_max_offset: int = 1,
         init_tau: float = 0.1,
         change_threshold: float = 0.02,
         warmup_steps: int = 50,
@@ -152,6 +178,9 @@ class EncoderPretrainModule(L.LightningModule):
                 "idm_weight": float(idm_weight),
                 "idm_scale": float(idm_scale),
                 "sparse_weight": float(sparse_weight),
+                "sparse_start_step": int(sparse_start_step),
+                "sparse_ramp_steps": int(sparse_ramp_steps),
+                "sparse_max_offset": int(sparse_max_offset),
                 "init_tau": float(init_tau),
                 "change_threshold": float(change_threshold),
                 "warmup_steps": int(warmup_steps),
@@ -163,6 +192,13 @@ class EncoderPretrainModule(L.LightningModule):
                 f"EncoderPretrainModule: tc_weight ({tc_weight}) or idm_weight ({idm_weight}) must be > 0; the "
                 "sparse term alone is minimised by a constant encoder"
             )
+        if sparse_start_step < 0 or sparse_ramp_steps < 0:
+            raise ValueError(
+                f"EncoderPretrainModule: sparse_start_step ({sparse_start_step}) and sparse_ramp_steps "
+                f"({sparse_ramp_steps}) must be >= 0"
+            )
+        if sparse_max_offset < 1:
+            raise ValueError(f"EncoderPretrainModule: sparse_max_offset must be >= 1, got {sparse_max_offset}")
         shape = {"image_size": encoder.get("image_size"), "patch_size": encoder.get("patch_size")}
         missing = [k for k, v in shape.items() if v is None]
         if missing:
@@ -225,16 +261,37 @@ class EncoderPretrainModule(L.LightningModule):
         return (err.pow(2).sum(-1) / norm).mean()
 
     def sparse_loss(self, z: torch.Tensor, visual: torch.Tensor) -> torch.Tensor:
-        """Share of consecutive-frame token-change energy outside the pixel-changed patches: -> scalar."""
-        moved = changed_patches(
-            visual[:, :-1].flatten(0, 1), visual[:, 1:].flatten(0, 1),
-            self.enc_cfg.image_size, self.enc_cfg.patch_size, self.hparams.change_threshold,
-        )  # (M, N)
-        energy = (z[:, 1:] - z[:, :-1]).pow(2).sum(-1).flatten(0, 1)  # (M, N)
-        static = (energy * (~moved)).sum(1)
-        return (static / (energy.sum(1) + 1e-6)).mean()
+        """Share of the token-change energy outside the pixel-changed patches, between frames k = 1 ..
+        ``sparse_max_offset`` apart (1: consecutive frames), averaged over all such pairs: -> scalar."""
+        T = z.shape[1]
+        shares = []
+        for k in range(1, min(self.hparams.sparse_max_offset, T - 1) + 1):
+            moved = changed_patches(
+                visual[:, :-k].flatten(0, 1), visual[:, k:].flatten(0, 1),
+                self.enc_cfg.image_size, self.enc_cfg.patch_size, self.hparams.change_threshold,
+            )  # (M, N), M = B * (T - k)
+            energy = (z[:, k:] - z[:, :-k]).pow(2).sum(-1).flatten(0, 1)  # (M, N)
+            static = (energy * (~moved)).sum(1)
+            shares.append(static / (energy.sum(1) + 1e-6))  # (M,)
+        return torch.cat(shares).mean()
 
-    def losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def sparse_weight_at(self, step: int) -> float:
+        """Weight of the sparse term at optimizer step ``step`` (the warm-up of ``sparse_start_step`` /
+        ``sparse_ramp_steps``): 0 before the start, then a linear ramp up to ``sparse_weight``."""
+        hp = self.hparams
+        since = step - hp.sparse_start_step
+        if since < 0:
+            return 0.0
+        ramp = hp.sparse_ramp_steps
+        return hp.sparse_weight * (1.0 if ramp == 0 else min(1.0, (since + 1) / ramp))
+
+    def current_step(self) -> int:
+        """The trainer's optimizer step, or 0 outside a trainer (a module used on its own)."""
+        return int(self.trainer.global_step) if self._trainer is not None else 0
+
+    def losses(self, batch: dict[str, torch.Tensor], step: int | None = None) -> dict[str, torch.Tensor]:
+        """All terms of the objective and their weighted sum ``loss``; ``step`` (default: the trainer's
+        optimizer step) sets the sparse term's warm-up weight."""
         visual = batch["visual"]  # (B, T, 3, S, S)
         z = self.encode_windows(visual)  # (B, T, N, D)
         hp = self.hparams
@@ -248,8 +305,10 @@ class EncoderPretrainModule(L.LightningModule):
             out["idm"] = self.idm_loss(z, batch["action"])
             total = total + hp.idm_weight * out["idm"]
         if hp.sparse_weight > 0:
+            weight = self.sparse_weight_at(self.current_step() if step is None else step)
             out["sparse"] = self.sparse_loss(z, visual)
-            total = total + hp.sparse_weight * out["sparse"]
+            out["sparse_w"] = out["sparse"].new_tensor(weight)
+            total = total + weight * out["sparse"]
         out["loss"] = total
         return out
 
@@ -284,7 +343,9 @@ class EncoderPretrainModule(L.LightningModule):
         """Write the current encoder as a frozen-encoder checkpoint (``encoder=pretrained ckpt=...``)."""
         hp = self.hparams
         meta = {
-            "objective": {"tc": hp.tc_weight, "idm": hp.idm_weight, "sparse": hp.sparse_weight},
+            "objective": {"tc": hp.tc_weight, "idm": hp.idm_weight, "sparse": hp.sparse_weight,
+                          "sparse_start_step": hp.sparse_start_step, "sparse_ramp_steps": hp.sparse_ramp_steps,
+                          "sparse_max_offset": hp.sparse_max_offset},
             "global_step": int(self.global_step) if self._trainer is not None else 0,
             "settings": dict(hp.settings),
         }

@@ -111,3 +111,19 @@ def test_callbacks_checkpoint_top_k_and_last(compose_train):
     ckpt = cfg.callbacks.model_checkpoint
     assert ckpt.save_top_k == 3 and ckpt.save_last and ckpt.monitor == "val/loss"
     assert not compose_train(["callbacks=none"]).get("callbacks")
+
+
+def test_stage_env_sets_the_pointmaze_encoder_stage_only(compose_train):
+    # conf/stage_env/encoder_pointmaze.yaml: frames one env step apart and the warmed-up multi-frame sparse term
+    # for stage=encoder on PointMaze (also via its CPU experiment); other stages and tasks keep their settings
+    for overrides in (["stage=encoder", "env=pointmaze"], ["experiment=pointmaze_cpu", "stage=encoder"]):
+        cfg = compose_train(overrides)
+        m = cfg.module
+        assert cfg.data.frameskip == 1 and cfg.module.settings.frameskip == 1 and cfg.trainer.max_steps == 800
+        assert (m.sparse_weight, m.sparse_start_step, m.sparse_ramp_steps, m.sparse_max_offset) == (2.0, 400, 200, 5)
+    wall = compose_train(["stage=encoder", "env=wall"])
+    assert wall.data.frameskip == wall.env.frameskip == 5
+    assert (wall.module.sparse_weight, wall.module.sparse_start_step, wall.module.sparse_max_offset) == (1.0, 0, 1)
+    localizer = compose_train(["stage=localizer", "env=pointmaze"])
+    assert localizer.data.frameskip == 5 and "sparse_weight" not in localizer.module
+    assert compose_train(["stage=encoder", "env=pointmaze", "data.frameskip=2"]).data.frameskip == 2  # CLI wins
