@@ -7,7 +7,8 @@
 # up to 5 apart: one model step of the landscape (env frameskip 5), where one-frame sparsity did not carry over.
 # Measured (ddpwm/training/encoder_module.py docstring; python -m ddpwm.analysis.landscape env=pointmaze, 64 px,
 # 300 x 100-step episodes, 800 steps, ~5.5 min on 2 shared cores): Spearman / flat / change_share
-# 0.888 / 0.41 / 0.907 (seed 0), 0.921 / 0.42 / 0.929 (seed 1), 0.940 / 0.30 / 0.941 (train.py as is: seed 42, 4.3 min).
+# 0.888 / 0.41 / 0.907 (seed 0), 0.921 / 0.42 / 0.929 (seed 1), 0.868 / 0.43 / 0.972 (seed 2),
+# 0.940 / 0.30 / 0.941 (train.py as is: seed 42, 4.3 min). Without the warm-up: 0.62 / 0.45 / 1.00.
 data:
   frameskip: 1
 module:

@@ -51,7 +51,10 @@ PointMaze: what an even spread would give). 2 CPU cores shared with other jobs t
                0.5, over frame pairs 1..5 apart                  0.96 / 0.19 / 0.36   (5.1 min)
                2.0, over frame pairs 1..5 apart                  0.92 / 0.42 / 0.93   (5.7 min)
                the same, seed 0                                  0.89 / 0.41 / 0.91   (5.3 min)
+               2.0, consecutive frames only                      0.82 / 0.41 / 0.95   (4.5 min)
+               2.0, frame pairs 1..5 apart, no warm-up           0.62 / 0.45 / 1.00   (5.6 min)
                the default (conf/stage_env), train.py, seed 42   0.94 / 0.30 / 0.94   (4.3 min)
+               the same, seed 2 (data and init)                  0.87 / 0.43 / 0.97   (5.4 min)
 
 tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
 beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
@@ -65,14 +68,14 @@ comes from tc alone, and the sparse term applied from the start keeps tc from fo
 (0.63, and 0.59 at weight 0.5 with seed 1; seed 0 formed it: 0.86 / 0.82, so luck). So on PointMaze
 (conf/stage_env/encoder_pointmaze.yaml) the sparse term waits until step 400, when tc has spread the coordinate
 over the tokens (the static share of the one-frame change is then ~0.6), and ramps up to weight 2 by step 600.
-Sparsity over one frame did not carry over to the landscape's model step of 5 env steps (training static share
-0.33, measured change_share 0.26): the ball's own patch saturates while the coordinate in the other patches
-keeps growing, so the term covers frame pairs up to 5 apart (``sparse_max_offset=5``), which is what the
-landscape measures; weight 2 then concentrates the change without losing the far-field order (flat pairs rise
-to ~0.4 though, from 0.19 at weight 0.5). The xavier-initialised patch
-embedding mattered (0.28 -> 0.34 on Wall at 200 steps): with a 0.02 init a small agent's pixels barely register
-next to the position embedding; the fixed sine-cosine position embedding was adopted on the same argument (not
-measured alone).
+Without the warm-up the same objective gives 0.62 again. Sparsity over one frame did not carry over to the
+landscape's model step of 5 env steps (at weight 0.5: training static share 0.33, measured change_share 0.26),
+so the term covers frame pairs up to 5 apart (``sparse_max_offset=5``), what the landscape measures; that also
+kept more of the far-field order (0.96 vs 0.85 at weight 0.5, 0.92 vs 0.82 at weight 2). Weight 2 then
+concentrates the change (0.36 -> 0.93), but flat far pairs rise to ~0.3-0.4 (0.19 at weight 0.5). The
+xavier-initialised patch embedding mattered (0.28 -> 0.34 on Wall at 200 steps): with a 0.02 init a small
+agent's pixels barely register next to the position embedding; the fixed sine-cosine position embedding was
+adopted on the same argument (not measured alone).
 """
 
 from __future__ import annotations
