@@ -1,27 +1,28 @@
 """The main job at laptop scale: collect Wall data, pretrain the encoder, train DDP-WM, plan with CEM.
 
-    python -m ddpwm.demo                 # about 7 minutes on a 2-core CPU
+    python -m ddpwm.demo                 # about 25 minutes on a 2-core CPU shared with other jobs
     python -m ddpwm.demo --quick         # a minute and a half: the same pipeline, shrunk (what the slow test runs)
 
-Steps, each the command a user would run:
-  1. ``ddpwm.data.collect``: random-policy Wall episodes (DINO-WM's Wall data, fewer of them) -> MCAP shards;
-  2. ``train.py stage=encoder``: the project's self-supervised ViT patch encoder (conf/stage/encoder.yaml) on the
-     collected frames and actions only, written as ``encoder.pt``;
-  3. ``train.py stage=<s> encoder=pretrained ckpt=encoder.pt`` for localizer -> primary -> lrm, each loading and
-     freezing the previous one;
-  4. ``ddpwm.planning.evaluate_checkpoint`` (what plan.py runs): seeded closed-loop CEM episodes, results.json
+Steps, each the command a user would run (``experiment=wall_cpu``, docs/reproduction.md):
+  1. ``ddpwm.data.collect``: random-policy Wall episodes (DINO-WM's Wall data, fewer of them) -> MCAP shards,
+     and a few held-out episodes the goals come from;
+  2. ``train.py experiment=wall_cpu stage=encoder``: the project's self-supervised ViT patch encoder on the
+     collected frames and actions only, written as ``encoder.pt`` (DINOv2's weights cannot be downloaded here);
+  3. ``train.py experiment=wall_cpu stage=<s>`` for localizer -> primary -> lrm, each loading and freezing the
+     previous one, on the frozen encoder;
+  4. ``ddpwm.planning.evaluate_checkpoint`` (what plan.py runs): seeded closed-loop CEM episodes whose goal is
+     the state 5 model steps (25 env steps) along a held-out trajectory (DINO-WM's Push-T protocol), results.json
      and videos.
 
-Scale, so that it finishes on a CPU: the pretrained DINOv2 cannot be downloaded here, so the encoder is the
-self-supervised ViT (96-dim, 3 layers) at 64 px (8 x 8 patches of 8 px), pretrained for 800 steps
-(``--quick``: 10); the world model is shrunk (2-layer localizer and primary); the planner uses 100 samples x 5
-iterations instead of 300 x 10. Measured with ``OMP_NUM_THREADS=1 python -m ddpwm.demo`` (seed 0, 2-core
-CPU, one other job on it): 0/10 successes in 7.1 min (encoder 289 s); with 400 encoder steps also 0/10, in
-6.3 min (encoder 236 s); re-planning either checkpoint with a 100-step budget: 0/10. The earlier demo on a
-seeded random-weight DINOv2-architecture encoder at 56 px also measured 0/10 (its cost landscape is nearly
-flat: Spearman 0.23 on Wall, against 0.935 for this encoder after 800 steps), so the better cost landscape
-alone does not yet make the shrunk world model and planner reach Wall goals on the other side of the wall.
-The printed success rate is for these settings and its step budget; it is not the paper's number.
+Scale, so that it finishes on a CPU: the encoder at 64 px (8 x 8 patches), 800 steps; the world model of
+``conf/scale/cpu.yaml`` trained 2 / 3 / 2 epochs (the reproduction: 8 each); CEM 100 samples x 5 iterations
+instead of 300 x 10; a 50-env-step budget (2 decisions). Measured with ``OMP_NUM_THREADS=1 python -m ddpwm.demo``
+(seed 0, 2-core CPU carrying three other jobs, load 4): **1/10** successes in 25.8 min (encoder 738 s, localizer
+190 s, primary 242 s, lrm 131 s, 2 decisions of ~109 s); the failed episodes ended 4.0-18.7 px from their goals
+(radius 4.5 px). The same planner with the true dynamics and this encoder's cost solves 10/10 of such goals
+(``ddpwm.analysis.oracle_plan``), and the reproduction's model, trained 8 epochs per stage, 19/30: the demo's
+short training is what limits it. Its encoder measured Spearman 0.970 on Wall (``ddpwm.analysis.landscape``).
+The printed success rate is for these settings; it is not the paper's number.
 """
 
 from __future__ import annotations
