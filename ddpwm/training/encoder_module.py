@@ -39,6 +39,13 @@ PointMaze: what an even spread would give). 2 CPU cores shared with other jobs t
                tc + idm, 600 steps          0.90 / 0.19 / 0.39   (the idm readout alone: 0.95)
                tc + idm + sparse, 600 steps 0.93 / 0.14 / 0.85
                the default, train.py, 800   0.94 / 0.15 / 0.87   (14 min wall-clock, shared)
+      the default again on 300 x 50 episodes (2026-12-13, 2 shared cores; same objective and 800 steps):
+               experiment=wall_cpu, seed 0 (the demo)            0.97 / 0.17 / 0.89   (12.3 min, load 4)
+               experiment=wall_cpu, seed 42, at step 657         0.93 / 0.23 / 0.90   (idm loss dropped ~300)
+               stage=encoder env=wall, seed 0, window_stride 1   0.42 / 0.50 / 0.97   (5.0 min; the idm loss
+                                                                   never dropped: no coordinate formed)
+               the same, 1600 steps                              0.85 / 0.32 / 0.92   (19.3 min, load 4; the idm
+                                                                   loss dropped between steps 1400 and 1500)
     PointMaze  pixels 0.26 / 0.45 / 1.00    random DINOv2 stand-in (196 px) 0.27 / 0.46 / 1.00
                tc + idm, frameskip 5, 800   0.83 / 0.50 / 0.10
                tc + idm, frameskip 1, 500   0.89 / 0.24 / 0.26
@@ -59,7 +66,9 @@ PointMaze: what an even spread would give). 2 CPU cores shared with other jobs t
 tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
 beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
 far-field order in principle but learns nothing until something finds the agent. Together the coordinate
-appears after ~400-600 steps (a sudden drop of the idm loss). The sparse term then costs no Spearman and
+appears after ~300-600 steps (a sudden drop of the idm loss) -- in 4 of the 5 Wall runs above; in one it had
+not by step 800, and the cost then has far less long-range order (0.42): check that ``train/idm`` fell (to ~0.5
+from ~2) before using an encoder, and train longer (that run formed it by step 1500: 0.85) or reseed if not. The sparse term then costs no Spearman and
 brings the change back into the moved patches, so the default is tc + idm + sparse, weight 1 each,
 ``idm_scale`` 0.25. On PointMaze the ball moves fast (the data's velocities): windows one env step apart
 (``data.frameskip=1`` for this stage) gave the contrastive term learnable positives. There the idm target
