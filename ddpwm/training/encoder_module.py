@@ -62,6 +62,9 @@ PointMaze: what an even spread would give). 2 CPU cores shared with other jobs t
                2.0, frame pairs 1..5 apart, no warm-up           0.62 / 0.45 / 1.00   (5.6 min)
                the default (conf/stage_env), train.py, seed 42   0.94 / 0.30 / 0.94   (4.3 min)
                the same, seed 2 (data and init)                  0.87 / 0.43 / 0.97   (5.4 min)
+    Push-T     pixels 0.27 / 0.47 / 1.00 (distance over agent xy + block xy, 300 x 100 episodes)
+               the default, experiment=pusht_cpu, 800 steps      0.49 / 0.35 / 0.76   (9.5 min; not good enough
+                                                                   yet: untuned for Push-T)
 
 tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
 beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
