@@ -29,7 +29,7 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, S
 
 from ddpwm.data.cache import dataset_fingerprint, feature_cache, frame_offsets, image_cache, resize_frames
 from ddpwm.data.reader import TrajectoryDataset
-from ddpwm.data.split import split_episodes
+from ddpwm.data.split import normalisation_stats, split_episodes
 
 log = logging.getLogger(__name__)
 
@@ -325,15 +325,7 @@ class TrajectoryDataModule(L.LightningDataModule):
         """Per-dimension mean/std (unbiased, + 1e-6 as DINO-WM) of the training episodes' actions and proprio."""
         a_rows = np.concatenate([np.arange(offsets[e], offsets[e] + lengths[e] - 1) for e in train_eps])
         p_rows = np.concatenate([np.arange(offsets[e], offsets[e] + lengths[e]) for e in train_eps])
-
-        def mean_std(x):
-            x = x.astype(np.float64)
-            std = x.std(axis=0, ddof=1) if len(x) > 1 else np.zeros(x.shape[1])
-            return x.mean(axis=0).tolist(), (std + 1e-6).tolist()
-
-        am, asd = mean_std(action[a_rows])
-        pm, psd = mean_std(proprio[p_rows])
-        stats = {"action_mean": am, "action_std": asd, "proprio_mean": pm, "proprio_std": psd}
+        stats = normalisation_stats(action[a_rows], proprio[p_rows])
         self._store_stats(ds, train_eps, stats)
         return stats
 

@@ -126,9 +126,10 @@ class SimulatorWorldModel:
         return {"visual": vis, "proprio": torch.from_numpy(pro), "state": torch.from_numpy(states)}
 
 
-def dataset_stats(data_dir: str | Path) -> dict[str, list[float]]:
+def dataset_stats(data_dir: str | Path, val_fraction: float = 0.1, split_seed: int = 42) -> dict[str, list[float]]:
     """The action/proprio scaling a world model trained on ``data_dir`` plans with: the training split's entry
-    of its ``stats.json`` (written by the DataModule) when there is one, else the mean/std over all episodes."""
+    of its ``stats.json`` (written by the DataModule) when there is one, else the same statistics computed here
+    (the DataModule's seeded split, ``conf/data/default.yaml``'s ``val_fraction`` / ``split_seed``)."""
     path = Path(data_dir) / "stats.json"
     keys = ("action_mean", "action_std", "proprio_mean", "proprio_std")
     if path.is_file():
@@ -136,15 +137,14 @@ def dataset_stats(data_dir: str | Path) -> dict[str, list[float]]:
         entry = entries[sorted(entries)[0]]
         return {k: entry[k] for k in keys}
     from ddpwm.data import TrajectoryDataset
+    from ddpwm.data.split import normalisation_stats, split_episodes
 
     ds = TrajectoryDataset(data_dir)
     if len(ds) == 0:
         raise ValueError(f"{data_dir}: no episodes to compute action/proprio statistics from")
-    eps = [ds.episode(i, images=False) for i in range(len(ds))]
-    a = np.concatenate([e.actions for e in eps]).astype(np.float64)
-    p = np.concatenate([e.proprio for e in eps]).astype(np.float64)
-    return {"action_mean": a.mean(0).tolist(), "action_std": (a.std(0, ddof=1) + 1e-6).tolist(),
-            "proprio_mean": p.mean(0).tolist(), "proprio_std": (p.std(0, ddof=1) + 1e-6).tolist()}
+    train, _ = split_episodes(len(ds), val_fraction, split_seed)
+    eps = [ds.episode(int(i), images=False) for i in train]
+    return normalisation_stats(np.concatenate([e.actions for e in eps]), np.concatenate([e.proprio for e in eps]))
 
 
 def main(argv: list[str] | None = None) -> dict:

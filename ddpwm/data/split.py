@@ -1,4 +1,5 @@
-"""The seeded train/val split of a dataset's episodes, shared by the DataModule and the analyses."""
+"""The seeded train/val split of a dataset's episodes and the normalisation statistics of its training part,
+shared by the DataModule and the analyses."""
 
 from __future__ import annotations
 
@@ -15,3 +16,17 @@ def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, 
     if val_fraction > 0 and n >= 2:
         n_val = min(max(n_val, 1), n - 1)
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def normalisation_stats(actions: np.ndarray, proprio: np.ndarray) -> dict[str, list[float]]:
+    """Per-dimension mean/std (unbiased, + 1e-6 as DINO-WM) of action rows (M, A) and proprio rows (M', P):
+    the z-scoring a world model is trained and planned with."""
+
+    def mean_std(x: np.ndarray) -> tuple[list[float], list[float]]:
+        x = np.asarray(x, dtype=np.float64)
+        std = x.std(axis=0, ddof=1) if len(x) > 1 else np.zeros(x.shape[1])
+        return x.mean(axis=0).tolist(), (std + 1e-6).tolist()
+
+    am, asd = mean_std(actions)
+    pm, psd = mean_std(proprio)
+    return {"action_mean": am, "action_std": asd, "proprio_mean": pm, "proprio_std": psd}

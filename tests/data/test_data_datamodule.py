@@ -62,6 +62,16 @@ def test_windows_frameskip_and_normalisation(tmp_path, meta):
     np.testing.assert_allclose(dm.stats["action_mean"], acts.mean(0), rtol=1e-6)
     np.testing.assert_allclose(dm.stats["action_std"], acts.std(0, ddof=1) + 1e-6, rtol=1e-6)
     np.testing.assert_allclose(dm.stats["proprio_mean"], prop.mean(0), rtol=1e-6)
+    # the analyses' fallback without stats.json (ddpwm.analysis.oracle_plan) gives the same statistics
+    from ddpwm.analysis.oracle_plan import dataset_stats
+
+    stored_file = d / "stats.json"
+    saved = stored_file.read_text()
+    stored_file.unlink()
+    fallback = dataset_stats(d, val_fraction=0.25, split_seed=3)
+    stored_file.write_text(saved)
+    for k in ("action_mean", "action_std", "proprio_mean", "proprio_std"):
+        np.testing.assert_allclose(fallback[k], dm.stats[k], rtol=1e-9)
     stored = json.loads((d / "stats.json").read_text())
     (entry,) = stored.values()
     assert entry["action_mean"] == dm.stats["action_mean"] and entry["train_episodes"] == train
