@@ -11,8 +11,11 @@ rollout steps copies of the simulator and encodes the frames it renders. Its suc
 world model trained on that encoder with that planner budget; ``--cost state`` replaces the encoder cost by the
 true state MSE (the ceiling of the planner budget alone).
 
-Supported where the proprio fixes the state: Wall with its fixed layout (proprio = dot xy) and PointMaze
-(proprio = qpos, qvel). Writes ``<out>/<name>/results.json`` per setting and ``<out>/summary.json``.
+The model is privileged (``uses_true_state``): ``MPCEvaluator`` hands it the simulator state of each observed
+frame, so it works on every task whose env has ``set_state`` (Push-T's block pose is not in its proprio). Called
+without states (by hand), it rebuilds them from proprio where that fixes the state (Wall with its fixed layout,
+PointMaze). ``--cost state`` scores ``state_features`` (positions; Push-T adds the T's angle). Writes
+``<out>/<name>/results.json`` per setting and ``<out>/summary.json``.
 """
 
 from __future__ import annotations
@@ -42,19 +45,39 @@ def state_from_proprio(env_name: str, env: Any) -> Callable[[np.ndarray], np.nda
         return lambda p: np.array([p[0], p[1], *layout], dtype=np.float64)
     if name == "pointmaze":
         return lambda p: np.asarray(p, dtype=np.float64)
-    raise ValueError(f"oracle_plan: env {env_name!r} ({name}) is not supported: its proprio does not fix the "
-                     "simulator state (supported: wall, pointmaze)")
+    raise ValueError(f"oracle_plan: env {env_name!r} ({name}): its proprio does not fix the simulator state "
+                     "(rebuilt only for wall, pointmaze); pass state= (MPCEvaluator does)")
+
+
+def state_features(env_name: str, states: np.ndarray) -> np.ndarray:
+    """(..., state_dim) simulator states -> (..., F) the features ``--cost state`` compares by MSE.
+
+    Wall, PointMaze: the agent's position. Push-T: agent and T positions plus the T's angle as a point on a circle
+    of radius SUCCESS_POS / SUCCESS_ANGLE (world units per radian), so the success thresholds (20 units, pi/9)
+    weigh alike and the angle does not jump at 2 pi.
+    """
+    if env_name in ("wall", "pointmaze"):
+        return states[..., :2]
+    if env_name == "pusht":
+        from ddpwm.envs.pusht import SUCCESS_ANGLE, SUCCESS_POS
+
+        r = SUCCESS_POS / SUCCESS_ANGLE
+        ang = states[..., 4:5]
+        return np.concatenate([states[..., :4], r * np.cos(ang), r * np.sin(ang)], axis=-1)
+    raise ValueError(f"oracle_plan: no state cost for env {env_name!r} (wall, pointmaze, pusht)")
 
 
 class SimulatorWorldModel:
     """The ``WorldModel`` interface over the true simulator, scored in an encoder's token space.
 
-    ``encode`` keeps the state recovered from proprio beside the tokens; ``rollout`` sets an env copy to each
+    ``encode`` keeps the frames' simulator states beside the tokens (given by ``MPCEvaluator``, which sees
+    ``uses_true_state``; rebuilt from proprio when called without them); ``rollout`` sets an env copy to each
     row's state, executes the de-normalised, clipped actions and encodes the rendered frame of every model step
-    (``cost="state"``: a single token holding the position, so the goal cost is the state MSE).
+    (``cost="state"``: a single token holding ``state_features``, so the goal cost is their MSE).
     """
 
     kind = "simulator"
+    uses_true_state = True
 
     def __init__(self, env_id: str, env_kwargs: dict, stats: dict, frameskip: int, encoder: torch.nn.Module | None,
                  cost: str = "encoder", batch: int = 256) -> None:
@@ -63,7 +86,13 @@ class SimulatorWorldModel:
         if cost == "encoder" and encoder is None:
             raise ValueError("cost='encoder' needs an encoder")
         self.env = make_env(env_id, env_kwargs)
-        self.state_of = state_from_proprio(env_id, self.env)
+        self.env_name = self.env.name
+        if cost == "state":
+            state_features(self.env_name, np.zeros(self.env.state_dim))  # fails early on a task without one
+        try:
+            self.state_of: Callable[[np.ndarray], np.ndarray] | None = state_from_proprio(env_id, self.env)
+        except ValueError:
+            self.state_of = None  # states must come with encode(..., state=)
         if cost == "state":  # no images needed: skip rendering (dynamics are untouched)
             self.env.observation = lambda: None
         self.norm = Normalizer.from_stats(stats)
@@ -84,12 +113,19 @@ class SimulatorWorldModel:
         return out
 
     def _pos_token(self, states: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(states[..., None, :2], dtype=torch.float32)  # (..., 1, 2)
+        return torch.as_tensor(state_features(self.env_name, states)[..., None, :], dtype=torch.float32)  # (..., 1, F)
 
-    def encode(self, visual: torch.Tensor, proprio: torch.Tensor) -> dict[str, torch.Tensor]:
+    def encode(self, visual: torch.Tensor, proprio: torch.Tensor,
+               state: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """(B, T, 3, S, S) frames, (B, T, P) normalised proprio, optional (B, T, state_dim) states -> z."""
         B, T = visual.shape[:2]
-        raw = proprio.double().numpy() * self.norm.proprio_std + self.norm.proprio_mean  # (B, T, P)
-        states = np.apply_along_axis(self.state_of, -1, raw)  # (B, T, state_dim)
+        if state is not None:
+            states = np.asarray(state, dtype=np.float64).reshape(B, T, -1)  # (B, T, state_dim)
+        elif self.state_of is None:
+            state_from_proprio(self.env_name, self.env)  # raises the error that says why
+        else:
+            raw = proprio.double().numpy() * self.norm.proprio_std + self.norm.proprio_mean  # (B, T, P)
+            states = np.apply_along_axis(self.state_of, -1, raw)  # (B, T, state_dim)
         if self.cost == "state":
             vis = self._pos_token(states)
         else:
@@ -149,7 +185,7 @@ def dataset_stats(data_dir: str | Path, val_fraction: float = 0.1, split_seed: i
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.oracle_plan", description=__doc__.split("\n")[0])
-    p.add_argument("--env", default="wall", help="wall or pointmaze")
+    p.add_argument("--env", default="wall", help="wall, pointmaze, pusht (any task with set_state for --cost encoder)")
     p.add_argument("--env-kwargs", default="{}", help="JSON, e.g. '{\"img_size\": 64}'")
     p.add_argument("--encoder", default=None, help="JSON encoder config (conf/encoder/*), required for --cost encoder")
     p.add_argument("--cost", nargs="+", default=["encoder"], choices=["encoder", "state"])

@@ -219,6 +219,7 @@ class _Slot:
     z_goal: dict[str, torch.Tensor]
     generator: torch.Generator
     history: list[dict[str, np.ndarray]] = field(default_factory=list)  # observations at model-step boundaries
+    history_states: list[np.ndarray] = field(default_factory=list)  # their simulator states (uses_true_state models)
     hist_actions: list[np.ndarray] = field(default_factory=list)  # executed normalised model-step actions
     actions: list[list[float]] = field(default_factory=list)
     warm_start: torch.Tensor | None = None  # the planned actions not executed (n_exec < horizon), shifted
@@ -303,6 +304,7 @@ class MPCEvaluator:
         self.progress = progress
         self.video_fps = video_fps
         self._envs: list[TaskEnv] = []
+        self._track_states = False  # set per run: keep the history frames' states for uses_true_state models
 
     # ---------------------------------------------------------------- settings
     def settings(self) -> dict[str, Any]:
@@ -345,10 +347,19 @@ class MPCEvaluator:
                 f" proprio dims; {env.name} has {env.action_dim} / {env.proprio_dim}"
             )
 
-    def _encode(self, model: Any, visual: np.ndarray, proprio: np.ndarray) -> dict[str, torch.Tensor]:
-        """(B, h, S, S, 3) uint8 images + raw (B, h, P) proprio -> z (B, h, ...)."""
+    def _encode(self, model: Any, visual: np.ndarray, proprio: np.ndarray,
+                states: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+        """(B, h, S, S, 3) uint8 images + raw (B, h, P) proprio -> z (B, h, ...).
+
+        A model with ``uses_true_state = True`` (a privileged one: the simulator as a model in
+        ``ddpwm.analysis.oracle_plan``) also gets the frames' simulator states, (B, h, state_dim), as ``state=``.
+        """
         v = torch.as_tensor(np.ascontiguousarray(visual)).permute(0, 1, 4, 2, 3).to(self.device)  # (B, h, 3, S, S)
         p = torch.as_tensor(self.norm.proprio(proprio)).to(self.device)  # (B, h, P)
+        if getattr(model, "uses_true_state", False):
+            if states is None:
+                raise ValueError("a uses_true_state model needs the frames' simulator states")
+            return model.encode(v, p, state=torch.as_tensor(np.asarray(states, dtype=np.float64)))
         return model.encode(v, p)
 
     # ---------------------------------------------------------------- loop
@@ -356,10 +367,14 @@ class MPCEvaluator:
         """Plan for the active episodes; returns normalised actions (B, H, Da) and the imagined rollout."""
         h = min(self.history, *(len(s.history) for s in slots))
         frames = [s.history[-h:] for s in slots]
+        states = None
+        if self._track_states:
+            states = np.stack([np.stack(s.history_states[-h:]) for s in slots])  # (B, h, state_dim)
         z0 = self._encode(
             model,
             np.stack([[f["visual"] for f in fr] for fr in frames]),  # (B, h, S, S, 3)
             np.stack([[f["proprio"] for f in fr] for fr in frames]),  # (B, h, P)
+            states,
         )
         hist = None
         if h > 1:
@@ -428,6 +443,8 @@ class MPCEvaluator:
                     return
             # a completed model step: its end frame and the action actually executed join the history
             slot.history = (slot.history + [slot.obs])[-self.history :]
+            if self._track_states:
+                slot.history_states = (slot.history_states + [env.get_state()])[-self.history :]
             slot.hist_actions = (slot.hist_actions + [self.norm.model_action(clipped)])[-self.history :]
 
     def _envs_for(self, n: int) -> list[TaskEnv]:
@@ -447,6 +464,7 @@ class MPCEvaluator:
         was_training = getattr(model, "training", False)
         if hasattr(model, "eval"):
             model.eval()
+        self._track_states = bool(getattr(model, "uses_true_state", False))
         records: list[EpisodeRecord] = []
         decision_times: list[dict[str, float]] = []
         video_frames: dict[int, list[np.ndarray]] = {}
@@ -462,9 +480,11 @@ class MPCEvaluator:
                 for i, env in zip(idx, envs):
                     inst = sample_instance(env, i, self.seed, self.dataset, self.goal_steps)
                     obs, _ = env.reset(seed=inst.seed, options={"state": inst.start_state})
-                    z_goal = self._encode(model, inst.goal_visual[None, None], inst.goal_proprio[None, None])
+                    z_goal = self._encode(model, inst.goal_visual[None, None], inst.goal_proprio[None, None],
+                                          np.asarray(inst.goal_state)[None, None])
                     slot = _Slot(inst, env, obs, z_goal, torch.Generator().manual_seed(inst.seed), history=[obs],
-                                 record=i < self.record_videos)
+                                 record=i < self.record_videos,
+                                 history_states=[env.get_state()] if self._track_states else [])
                     if slot.record:
                         slot.frames.append(self._frame(slot, None if self.decoder is None else np.zeros_like(obs["visual"])))
                     slots.append(slot)

@@ -35,6 +35,70 @@ def test_state_from_proprio_rebuilds_wall_and_pointmaze_states():
         op.state_from_proprio("pusht", make_env("pusht", {"img_size": 16}))
 
 
+def test_pusht_state_features_weigh_the_angle_like_the_success_thresholds():
+    from ddpwm.envs.pusht import SUCCESS_ANGLE, SUCCESS_POS
+
+    a = np.array([100.0, 200.0, 250.0, 260.0, 0.01, 3.0, -1.0])
+    b = a.copy()
+    b[4] = 2 * np.pi - 0.01  # 0.02 rad apart across the wrap
+    fa, fb = op.state_features("pusht", a), op.state_features("pusht", b)
+    assert fa.shape == (6,)
+    np.testing.assert_allclose(fa[:4], a[:4])
+    assert np.linalg.norm(fa - fb) == pytest.approx(0.02 * SUCCESS_POS / SUCCESS_ANGLE, rel=1e-3)
+    c = a.copy()
+    c[4] += SUCCESS_ANGLE  # an angle error at the threshold costs about as much as a position error at its threshold
+    assert np.linalg.norm(op.state_features("pusht", c) - fa) == pytest.approx(SUCCESS_POS, rel=0.02)
+    with pytest.raises(ValueError, match="rope"):
+        op.state_features("rope", a)
+
+
+@pytest.fixture(scope="module")
+def pusht_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pusht16")
+    collect(env="pusht", episodes=3, output_dir=out, episode_length=30, env_kwargs={"img_size": 16}, workers=0,
+            seed=0, progress=False)
+    return out
+
+
+def test_mpc_hands_the_true_states_to_the_simulator_model_on_pusht(pusht_data):
+    # Push-T's proprio (agent position, velocity) does not fix the T's pose: the evaluator passes the states
+    from ddpwm.data import TrajectoryDataset
+    from ddpwm.planning.cem import CEMPlanner
+    from ddpwm.planning.mpc import MPCEvaluator, sample_instance
+
+    stats = op.dataset_stats(pusht_data)
+    seen = []
+
+    class Spy(op.SimulatorWorldModel):
+        def encode(self, visual, proprio, state=None):
+            seen.append(None if state is None else state.clone())
+            return super().encode(visual, proprio, state)
+
+    model = Spy("pusht", {"img_size": 16}, stats, frameskip=5, encoder=None, cost="state")
+    with pytest.raises(ValueError, match="pass state="):  # by hand, without states: a clear error
+        model.encode(torch.zeros(1, 1, 3, 16, 16, dtype=torch.uint8), torch.zeros(1, 1, 4))
+    seen.clear()
+    ds = TrajectoryDataset(pusht_data)
+    planner = CEMPlanner(horizon=2, num_samples=6, num_elites=2, iterations=1, seed=0)
+    ev = MPCEvaluator("pusht", planner, stats, 5, episodes=1, seed=3, step_budget=10, n_exec=1,
+                      env_kwargs={"img_size": 16}, dataset=ds, goal_steps=10, record_videos=0, progress=False)
+    res = ev.run(model)
+    inst = sample_instance(make_env("pusht", {"img_size": 16}), 0, 3, ds, 10)
+    assert all(s is not None and s.shape[-1] == 7 for s in seen)
+    np.testing.assert_allclose(seen[0][0, 0].numpy(), inst.goal_state)  # the goal, encoded first
+    np.testing.assert_allclose(seen[1][0, 0].numpy(), inst.start_state)  # the first decision sees the start
+    assert len(seen) == 1 + 2  # budget 10 env steps, 5 per decision
+    assert not np.allclose(seen[2][0, 0].numpy(), inst.start_state)  # the second sees the state after executing
+    assert res["metrics"]["episodes"] == 1
+
+
+def test_oracle_plan_command_runs_on_pusht(pusht_data, tmp_path):
+    out = op.main(["--env", "pusht", "--env-kwargs", '{"img_size": 16}', "--cost", "state", "--data", str(pusht_data),
+                   "--goal-data", str(pusht_data), "--goal-horizon", "1", "--episodes", "1", "--samples", "6",
+                   "--elites", "2", "--iterations", "1", "--step-budget", "5", "--out", str(tmp_path)])
+    assert out["env"] == "pusht" and out["rows"][0]["episodes"] == 1
+
+
 def test_simulator_rollout_matches_stepping_the_env_and_encodes_rendered_frames(wall_data):
     stats = op.dataset_stats(wall_data)  # no stats.json yet: mean/std over all episodes
     assert len(stats["action_std"]) == 2 and min(stats["action_std"]) > 0
