@@ -13,7 +13,9 @@ the mean error-pixel count per window. Every model gets the same windows; a mode
 the last ``num_hist`` observed frames. ``decoder_floor`` is the same count for the decoded *true* features of
 that frame: what the decoder alone contributes. Beside it, ``latent_mse`` gives each model's mean squared error
 of the predicted visual tokens against the encoder's tokens of the true frames, per open-loop step (1..steps):
-where pixel counts are dominated by the decoder, it says at which step a model's predictions drift. Writes ``openloop.json`` and ``openloop.md`` into ``--out``.
+where pixel counts are dominated by the decoder, it says at which step a model's predictions drift. Without
+``--decoder`` only ``latent_mse`` is measured (no pixel counts). Writes ``openloop.json`` and ``openloop.md``
+into ``--out``.
 """
 
 from __future__ import annotations
@@ -35,11 +37,12 @@ def error_pixels(decoded: torch.Tensor, target: torch.Tensor, threshold: float) 
     return (err > threshold).flatten(1).sum(1)
 
 
-def evaluate(ckpts: dict[str, str], decoder_path: str, data: str, samples: int = 400, steps: int = 5,
+def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples: int = 400, steps: int = 5,
              threshold: float = 0.1, seed: int = 0, batch_size: int = 16) -> dict:
-    """Mean error-pixel count of each named world-model checkpoint (and of the decoder alone)."""
+    """Mean error-pixel count of each named world-model checkpoint (and of the decoder alone) and the token MSE
+    per open-loop step; with ``decoder_path=None`` the token MSE only (pixel figures are None)."""
     models = {name: load_world_model(path) for name, path in ckpts.items()}
-    decoder, dec_meta = load_decoder(decoder_path)
+    decoder = load_decoder(decoder_path)[0] if decoder_path is not None else None
     metas = [m for _, m in models.values()]
     ref = metas[0]
     for name, (_, m) in models.items():
@@ -56,25 +59,29 @@ def evaluate(ckpts: dict[str, str], decoder_path: str, data: str, samples: int =
         with torch.no_grad():
             true_future = any_wm.encoder(vis[:, h:].flatten(0, 1)).unflatten(0, (vis.shape[0], steps))  # (B, steps, N, Dv)
             true_last = true_future[:, -1]  # (B, N, Dv)
-            size = decoder(true_last[:1]).shape[-1]
-            target = images_to_target(vis[:, -1], size)  # (B, 3, S, S)
-            floor.append(error_pixels(decoder(true_last), target, threshold))
+            if decoder is not None:
+                size = decoder(true_last[:1]).shape[-1]
+                target = images_to_target(vis[:, -1], size)  # (B, 3, S, S)
+                floor.append(error_pixels(decoder(true_last), target, threshold))
             for name, (wm, meta) in models.items():
                 hw = int(meta["data"]["num_hist"])
                 z0 = wm.encode(vis[:, h - hw : h], pro[:, h - hw : h])
                 hist = act[:, h - hw : h - 1] if hw > 1 else None
                 pred = wm.rollout(z0, act[:, h - 1 : h - 1 + steps], hist_actions=hist)
-                counts[name].append(error_pixels(decoder(pred["visual"][:, -1]), target, threshold))
+                if decoder is not None:
+                    counts[name].append(error_pixels(decoder(pred["visual"][:, -1]), target, threshold))
                 latent[name].append((pred["visual"].float() - true_future.float()).pow(2).mean(dim=(2, 3)))
-    res = {name: {"error_pixels_mean": float(torch.cat(c).float().mean()),
-                  "error_pixels_std": float(torch.cat(c).float().std()),
+    def stat(c: list[torch.Tensor], fn: str) -> float | None:
+        return float(getattr(torch.cat(c).float(), fn)()) if c else None
+
+    res = {name: {"error_pixels_mean": stat(c, "mean"), "error_pixels_std": stat(c, "std"),
                   "latent_mse": [float(v) for v in torch.cat(latent[name]).mean(0)],
                   "kind": models[name][1]["kind"], "checkpoint": models[name][1]["path"]} for name, c in counts.items()}
     return {
         "results": res,
-        "decoder_floor": float(torch.cat(floor).float().mean()),
-        "decoder": str(decoder_path),
-        "decoder_output_px": int(size),
+        "decoder_floor": stat(floor, "mean"),
+        "decoder": None if decoder_path is None else str(decoder_path),
+        "decoder_output_px": None if decoder is None else int(size),
         "samples": samples, "steps": steps, "threshold": threshold, "seed": seed,
     }
 
@@ -83,7 +90,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", action="append", required=True, metavar="NAME=PATH",
                     help="a world-model checkpoint (stage dense, primary = naive sparse, or lrm = DDP-WM); repeat")
-    ap.add_argument("--decoder", required=True, help="the frozen pixel decoder's checkpoint (stage decoder)")
+    ap.add_argument("--decoder", default=None,
+                    help="the frozen pixel decoder's checkpoint (stage decoder); without it, token MSE only")
     ap.add_argument("--data", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--samples", type=int, default=400)
@@ -100,16 +108,19 @@ def main(argv: list[str] | None = None) -> dict:
         ckpts[name] = path
     res = evaluate(ckpts, args.decoder, args.data, args.samples, args.steps, args.threshold, args.seed,
                    args.batch_size)
-    rows = [[n, r["kind"], r["error_pixels_mean"], r["error_pixels_std"], " / ".join(f"{v:.4f}" for v in r["latent_mse"])]
-            for n, r in res["results"].items()]
-    rows.append(["decoder floor (true features)", "-", res["decoder_floor"], "", ""])
+    na = "n/a (no --decoder)"
+    rows = [[n, r["kind"], na if r["error_pixels_mean"] is None else r["error_pixels_mean"],
+             "" if r["error_pixels_std"] is None else r["error_pixels_std"],
+             " / ".join(f"{v:.4f}" for v in r["latent_mse"])] for n, r in res["results"].items()]
+    rows.append(["decoder floor (true features)", "-", na if res["decoder_floor"] is None else res["decoder_floor"], "", ""])
     table = markdown_table(["model", "kind", f"error pixels (step {args.steps}), mean", "std",
                             f"token MSE, steps 1..{args.steps}"], rows)
     out = run_dir(args.out)
     write_json(out / "openloop.json", res)
     atomic_write_text(out / "openloop.md", f"# {args.steps}-step open-loop pixel error\n\n{table}\n\n"
                       f"{args.samples} validation windows, seed {args.seed}, |error| > {args.threshold} (max over RGB, "
-                      f"[0, 1] units) on {res['decoder_output_px']} px decoded frames\n")
+                      + (f"[0, 1] units) on {res['decoder_output_px']} px decoded frames\n" if res["decoder"] is not None
+                         else "[0, 1] units); no decoder: token MSE only\n"))
     print(table)
     return res
 

@@ -57,6 +57,14 @@ def test_openloop(tiny_world, tmp_path):
     assert res["results"]["naive_sparse"]["latent_mse"] != res["results"]["ddpwm"]["latent_mse"]
     assert res["decoder_output_px"] == 64
     assert (tmp_path / "openloop.md").is_file()
+    # without a decoder: the same windows, the same token errors, no pixel figures
+    tok = openloop.main(["--ckpt", f"naive_sparse={c['primary']}", "--ckpt", f"ddpwm={c['lrm']}",
+                         "--data", tiny_world["data"], "--out", str(tmp_path / "tokens"), "--samples", "6", "--steps", "3"])
+    for name in ("naive_sparse", "ddpwm"):
+        assert tok["results"][name]["error_pixels_mean"] is None
+        assert tok["results"][name]["latent_mse"] == pytest.approx(res["results"][name]["latent_mse"], rel=1e-5)
+    assert tok["decoder"] is None and tok["decoder_floor"] is None
+    assert "token MSE only" in (tmp_path / "tokens" / "openloop.md").read_text()
 
 
 def test_error_pixels_counts_threshold_exceedances():
