@@ -17,6 +17,8 @@ defaults:
   - logger: tensorboard
   - callbacks: default
   - experiment: null
+  # a stage's settings at one scale, over the experiment's: conf/stage_scale/<stage>_<scale>.yaml (encoder_cpu)
+  - optional stage_scale@_global_: ${stage}_${scale}
   # a scale sizes the model of each kind: conf/model_scale/<scale>_<model>.yaml (e.g. cpu_dense)
   - optional model_scale@model: ${scale}_${model}
   # a stage's settings for one task: conf/stage_env/<stage>_<env>.yaml (e.g. encoder_pointmaze)

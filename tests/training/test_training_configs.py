@@ -113,6 +113,18 @@ def test_callbacks_checkpoint_top_k_and_last(compose_train):
     assert not compose_train(["callbacks=none"]).get("callbacks")
 
 
+def test_cpu_experiments_bound_the_encoder_stage_by_steps_not_their_epochs(compose_train):
+    # conf/stage_scale/encoder_cpu.yaml: an experiment's max_epochs is for the world-model stages; the encoder's
+    # budget is max_steps (Rope's small dataset would otherwise stop it after 3 epochs = 36 steps)
+    for task in ("rope", "pusht", "wall"):
+        enc = compose_train([f"experiment={task}_cpu", "stage=encoder"])
+        assert enc.trainer.max_epochs == -1 and enc.trainer.max_steps == 800
+        loc = compose_train([f"experiment={task}_cpu", "stage=localizer"])
+        assert loc.trainer.max_epochs == compose_train([f"experiment={task}_cpu", "stage=dense"]).trainer.max_epochs > 0
+    assert compose_train(["experiment=rope_cpu", "stage=encoder", "trainer.max_epochs=2"]).trainer.max_epochs == 2
+    assert compose_train(["stage=encoder", "env=rope"]).trainer.max_epochs == 100  # no scale: the stage's own
+
+
 def test_stage_env_sets_the_pointmaze_encoder_stage_only(compose_train):
     # conf/stage_env/encoder_pointmaze.yaml: frames one env step apart and the warmed-up multi-frame sparse term
     # for stage=encoder on PointMaze (also via its CPU experiment); other stages and tasks keep their settings
