@@ -23,9 +23,13 @@ pixels: {kind: pixels, image_size: 64, patch_size: 8}
 output: ${abspath:outputs}/landscape/${env.name}.json
 
 # per task: the state dims whose Euclidean distance is the "true distance", a far pair's minimum distance and
-# the probe step towards the goal (one model step of the data policy, roughly), in state units
+# the probe step towards the goal (one model step of the data policy, roughly), in state units. Deformable
+# tasks: `distance` names the env.eval_state metric instead, and probe_step is the fraction of the way from the
+# state's particles to the goal's
 tasks:
   wall: {position_dims: [0, 1], far: 12.0, probe_step: 2.0}
   pointmaze: {position_dims: [0, 1], far: 1.0, probe_step: 0.1}
   pusht: {position_dims: [0, 1, 2, 3], far: 100.0, probe_step: 10.0}
+  rope: {distance: chamfer, far: 0.5, probe_step: 0.2}
+  granular: {distance: chamfer, far: 0.5, probe_step: 0.2}
 task: ${tasks.${env.name}}

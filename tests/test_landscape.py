@@ -90,3 +90,20 @@ def test_landscape_command_end_to_end(tmp_path, capsys):
     # raw pixels change only where the pixels changed (up to changes below the threshold)
     assert result["encoders"]["pixels"]["change_share"] > 0.95
     assert "spearman" in capsys.readouterr().out
+
+
+def test_landscape_on_rope_scores_against_the_chamfer_distance(tmp_path):
+    # the deformable tasks: the true distance is env.eval_state's Chamfer distance of the particle sets, and the
+    # probe one step closer moves the particles part of the way to the goal's
+    out = tmp_path / "rope.json"
+    result = ls.main([
+        "env=rope", "~encoder", "baselines=[pixels]", "pixels.image_size=32", "img_size=32",
+        "num_states=8", "num_pairs=24", "num_probes=6", "num_transitions=2", f"output={out}",
+    ])
+    assert result["settings"]["task"]["distance"] == "chamfer"
+    assert 0.0 < result["distance"]["min"] < result["distance"]["max"]
+    px = result["encoders"]["pixels"]
+    assert px["cost_identical"] == 0.0 and -1.0 <= px["spearman"] <= 1.0
+    # pixels of a moved rope against its goal: farther shapes overlap less, so the ranks agree
+    assert px["spearman"] > 0.3
+    assert 0.0 <= px["flat_share"] <= 1.0 or np.isnan(px["flat_share"])

@@ -4,8 +4,8 @@
 #   python train.py experiment=granular_cpu stage=encoder     # self-supervised encoder -> outputs/granular_cpu/encoder/encoder.pt
 #   python train.py experiment=granular_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=granular_cpu stage=dense       # the DINO-WM baseline, same data and encoder
-# Data: 200 episodes of 5 steps, a window every 1 env step(s); 3 epochs per stage. Not yet run end to end
-# here (experiment=wall_cpu was: docs/reproduction.md).
+# Data: 200 episodes of 5 steps, a window every env step; 30 epochs per stage, as experiment=rope_cpu (same
+# data size, where 3 epochs left the localizer untrained). Not yet run end to end here.
 defaults:
   - override /env: granular
   - override /scale: cpu
@@ -15,4 +15,4 @@ data:
   data_dir: data/granular_cpu
   window_stride: 1
 trainer:
-  max_epochs: 3
+  max_epochs: 30

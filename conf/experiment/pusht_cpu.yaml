@@ -1,11 +1,12 @@
 # @package _global_
 # Push-T at CPU scale; shared CPU settings (self-supervised encoder at 64 px, shrunk models) in conf/scale/cpu.yaml.
-#   python -m ddpwm.data.collect env=pusht episodes=40 episode_length=100 env.kwargs.img_size=64 output_dir=data/pusht_cpu
+#   python -m ddpwm.data.collect env=pusht episodes=300 episode_length=100 env.kwargs.img_size=64 output_dir=data/pusht_cpu
 #   python train.py experiment=pusht_cpu stage=encoder     # self-supervised encoder -> outputs/pusht_cpu/encoder/encoder.pt
 #   python train.py experiment=pusht_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=pusht_cpu stage=dense       # the DINO-WM baseline, same data and encoder
-# Data: 40 episodes of 100 steps, a window every 4 env step(s); 3 epochs per stage. Not yet run end to end
-# here (experiment=wall_cpu was: docs/reproduction.md).
+# Data: 300 episodes of 100 steps, a window every 4 env steps; 3 epochs per stage (trainer.max_epochs=8 for
+# primary, lrm and dense was the better run). Run here, with held-out goal data (plan.py dataset=...): results
+# in docs/reproduction.md (Push-T).
 defaults:
   - override /env: pusht
   - override /scale: cpu

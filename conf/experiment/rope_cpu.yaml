@@ -4,8 +4,8 @@
 #   python train.py experiment=rope_cpu stage=encoder     # self-supervised encoder -> outputs/rope_cpu/encoder/encoder.pt
 #   python train.py experiment=rope_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=rope_cpu stage=dense       # the DINO-WM baseline, same data and encoder
-# Data: 200 episodes of 5 steps, a window every 1 env step(s); 3 epochs per stage. Not yet run end to end
-# here (experiment=wall_cpu was: docs/reproduction.md).
+# Data: 200 episodes of 5 steps (1,000 transitions, 2.5 min to collect), a window every env step; 30 epochs per
+# stage (~28 steps each: 3 epochs left the localizer untrained). Run here: results in docs/reproduction.md (Rope).
 defaults:
   - override /env: rope
   - override /scale: cpu
@@ -15,4 +15,4 @@ data:
   data_dir: data/rope_cpu
   window_stride: 1
 trainer:
-  max_epochs: 3
+  max_epochs: 30

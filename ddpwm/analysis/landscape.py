@@ -8,7 +8,8 @@ For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, t
 
 * ``spearman``: over random (state, goal) pairs drawn from the task's own start/goal sampler, the Spearman rank
   correlation between the planning cost MSE(z(state), z(goal)) and the true distance of the states' position
-  dimensions (``scipy.stats.spearmanr``).
+  dimensions (``scipy.stats.spearmanr``) -- or, for the deformable tasks, the task's own metric (``distance:
+  chamfer`` in conf/landscape.yaml: ``env.eval_state``'s Chamfer distance of the particle sets).
 * ``flat_share``: among the pairs farther apart than ``far``, the share whose cost does not fall -- by more
   than ``eps`` relative -- when the state moves ``probe_step`` straight towards the goal: there the planner
   gets no signal (pixels, for instance, once the agent no longer overlaps its goal).
@@ -196,16 +197,23 @@ def probe_set(cfg: Any) -> tuple[dict[str, torch.Tensor], dict[str, np.ndarray]]
     """Render the pool of states, the pairs' 'one step closer' states and the transitions of the task."""
     rng = np.random.default_rng(int(cfg.seed))
     probe = TaskProbe(cfg.env, int(cfg.img_size), int(cfg.seed))
-    dims = list(cfg.task.position_dims)
     pool = probe.sample_states(rng, int(cfg.num_states))
     state = rng.integers(0, len(pool), int(cfg.num_pairs))
     goal = (state + rng.integers(1, len(pool), len(state))) % len(pool)  # never the state itself
-    delta = pool[goal][:, dims] - pool[state][:, dims]  # (P, d)
-    distance = np.linalg.norm(delta, axis=1)
     q = min(int(cfg.num_probes), len(state))
-    closer = pool[state[:q]].copy()
-    unit = delta[:q] / np.maximum(distance[:q, None], 1e-12)
-    closer[:, dims] += float(cfg.task.probe_step) * unit
+    metric = cfg.task.get("distance")
+    if metric:  # a metric of env.eval_state over whole states (Rope, Granular: Chamfer of the particle sets)
+        distance = np.array([float(probe.env.eval_state(pool[g], pool[s])[metric]) for s, g in zip(state, goal)])
+        # one step closer = the particles moved the fraction probe_step of the way to the goal's (index-matched;
+        # the particles of these tasks keep their order, so this is a morph of the shape, rendered as any state)
+        closer = pool[state[:q]] + float(cfg.task.probe_step) * (pool[goal[:q]] - pool[state[:q]])
+    else:  # Euclidean distance of the position dims; one step closer = probe_step state units straight to the goal
+        dims = list(cfg.task.position_dims)
+        delta = pool[goal][:, dims] - pool[state][:, dims]  # (P, d)
+        distance = np.linalg.norm(delta, axis=1)
+        closer = pool[state[:q]].copy()
+        unit = delta[:q] / np.maximum(distance[:q, None], 1e-12)
+        closer[:, dims] += float(cfg.task.probe_step) * unit
     starts = pool[rng.choice(len(pool), int(cfg.num_transitions), replace=len(pool) < int(cfg.num_transitions))]
     before, after = probe.transitions(rng, starts)
     frames = {"pool": probe.render_states(pool), "closer": probe.render_states(closer), "before": before,
