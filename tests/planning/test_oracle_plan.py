@@ -14,12 +14,17 @@ from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, save_encoder_chec
 from ddpwm.planning.mpc import make_env
 
 
-@pytest.fixture(scope="module")
-def wall_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("wall16")
-    collect(env="wall", episodes=4, output_dir=out, episode_length=30, env_kwargs={"img_size": 16}, workers=0,
+def _dataset(tmp_path_factory, env: str, episodes: int):
+    """``episodes`` data-policy episodes of 30 steps at 16 px (seed 0)."""
+    out = tmp_path_factory.mktemp(f"{env}16")
+    collect(env=env, episodes=episodes, output_dir=out, episode_length=30, env_kwargs={"img_size": 16}, workers=0,
             seed=0, progress=False)
     return out
+
+
+@pytest.fixture(scope="module")
+def wall_data(tmp_path_factory):
+    return _dataset(tmp_path_factory, "wall", 4)
 
 
 def test_state_from_proprio_rebuilds_wall_and_pointmaze_states():
@@ -54,10 +59,7 @@ def test_pusht_state_features_weigh_the_angle_like_the_success_thresholds():
 
 @pytest.fixture(scope="module")
 def pusht_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("pusht16")
-    collect(env="pusht", episodes=3, output_dir=out, episode_length=30, env_kwargs={"img_size": 16}, workers=0,
-            seed=0, progress=False)
-    return out
+    return _dataset(tmp_path_factory, "pusht", 3)
 
 
 def test_mpc_hands_the_true_states_to_the_simulator_model_on_pusht(pusht_data):
