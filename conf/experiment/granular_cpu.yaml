@@ -5,7 +5,7 @@
 #   python train.py experiment=granular_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=granular_cpu stage=dense       # the DINO-WM baseline, same data and encoder
 # Data: 200 episodes of 5 steps, a window every env step; 30 epochs per stage, as experiment=rope_cpu (same
-# data size, where 3 epochs left the localizer untrained). Not yet run end to end here.
+# data size, where 3 epochs left the localizer untrained). Run here: results in docs/reproduction.md (Granular).
 defaults:
   - override /env: granular
   - override /scale: cpu
