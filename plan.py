@@ -6,6 +6,10 @@
 
 Writes ``results.json`` (success rate or Chamfer distance with its spread, per-episode outcomes, decision times,
 every setting) and ``videos/`` to the run folder (``outputs/plan/<env>/<time>``).
+
+``episodes`` and ``step_budget`` are integers >= 1 or null (the task's default); ``dataset`` is read only by
+goal_horizon tasks (Push-T) and is an error elsewhere. Both are checked before the checkpoint is read
+(``ddpwm.planning.evaluate.resolve_run_settings``).
 """
 
 from __future__ import annotations

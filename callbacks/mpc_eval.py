@@ -24,7 +24,7 @@ import torch
 from lightning.pytorch.loggers import MLFlowLogger, TensorBoardLogger
 
 from ddpwm.planning.cem import CEMPlanner
-from ddpwm.planning.mpc import EncodedModel, MPCEvaluator
+from ddpwm.planning.mpc import EncodedModel, MPCEvaluator, check_count
 from ddpwm.planning.video import write_video
 from ddpwm.training.checkpoints import PLANNABLE
 
@@ -44,7 +44,8 @@ class MPCEvalCallback(L.Callback):
 
     Args:
         every_n_epochs: evaluation period (after the train epoch's validation).
-        episodes, seed, step_budget, n_exec, alpha: as plan.py (``step_budget`` in env steps, required).
+        episodes, seed, step_budget, n_exec, alpha: as plan.py (``step_budget`` in env steps), but required:
+            ``episodes`` and ``step_budget`` must be integers >= 1 (0 or null raise ``ValueError`` here).
         planner: a ``CEMPlanner``/``GradientPlanner`` (default: a small CEM, 100 samples, 10 elites, 5 iterations).
         cost_mask: ``{"enabled", "threshold", "dilation"}`` (Eq. 4).
         env_kwargs: passed to the task (e.g. ``img_size``); the task itself is the one the model was trained on.
@@ -76,8 +77,12 @@ class MPCEvalCallback(L.Callback):
         super().__init__()
         if worker not in WORKERS:
             raise ValueError(f"mpc_eval.worker must be one of {WORKERS}, got {worker!r}")
-        if every_n_epochs < 1 or episodes < 1:
-            raise ValueError(f"mpc_eval: every_n_epochs and episodes must be >= 1, got {every_n_epochs}, {episodes}")
+        # checked here, not at the first evaluation after an epoch of training; null has no meaning here
+        every_n_epochs, episodes, step_budget, batch_episodes = (
+            check_count(f"callbacks.mpc_eval.{name}", v)
+            for name, v in (("every_n_epochs", every_n_epochs), ("episodes", episodes),
+                            ("step_budget", step_budget), ("batch_episodes", batch_episodes)))
+        record_videos = check_count("callbacks.mpc_eval.record_videos", record_videos, minimum=0)
         self.every_n_epochs = every_n_epochs
         self.episodes = episodes
         self.seed = seed

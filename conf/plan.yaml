@@ -9,10 +9,13 @@ defaults:
 
 ckpt: ???                 # a stage checkpoint that can plan: lrm (DDP-WM), primary (naive sparse), dense (DINO-WM)
 decoder_ckpt: null        # a decoder-stage checkpoint: adds the decoded imagined rollout to the videos
-dataset: null             # held-out trajectories for goal_horizon tasks (Push-T); null = env.sample_start_goal
-episodes: null            # null = env.eval_episodes (50 planar, 10 rope/granular)
+# held-out trajectories (a folder of *.mcap shards) for goal_horizon tasks (Push-T): goals replay a segment of
+# them; null = env.sample_start_goal. A missing path, or a dataset given to a task that does not use one
+# (wall, pointmaze, rope, granular), is an error rather than silently ignored
+dataset: null
+episodes: null            # an integer >= 1; null = env.eval_episodes (50 planar, 10 rope/granular); 0 is an error
 seed: 99                  # DINO-WM: seed 99, episode n uses seed * n + 1
-step_budget: null         # env steps per episode; null = env.planner.step_budget
+step_budget: null         # env steps per episode, an integer >= 1; null = env.planner.step_budget; 0 is an error
 n_exec: 5                 # model steps executed per decision (DINO-WM executes all 5 planned)
 history: 1                # observed frames given to the model (DINO-WM: 1, the current frame)
 alpha: null               # proprio weight of the cost; null = env.planner.alpha

@@ -70,7 +70,7 @@ def test_checkpoint_round_trip_and_cache_key(tmp_path):
     assert bf16.cache_key() != loaded.cache_key()  # other dtype, other features
     with torch.no_grad():
         assert bf16(imgs).dtype == torch.float32
-    assert not list(tmp_path.glob("sub/*.tmp"))  # the atomic write left no temp file
+    assert [p.name for p in (tmp_path / "sub").iterdir()] == ["enc.pt"]  # the atomic write left no temp file
     # other weights -> other checkpoint content -> other cache key
     other = save_encoder_checkpoint(SSLViT(SSLEncoderConfig(**TINY, seed=4)), tmp_path / "other.pt")
     assert load_encoder_checkpoint(other)[0].cache_key() != loaded.cache_key()
@@ -90,7 +90,8 @@ def test_refuses_foreign_or_missing_checkpoint(tmp_path):
     torch.save({"state_dict": {}}, foreign)
     with pytest.raises(ValueError, match="not a ddpwm self-supervised encoder checkpoint"):
         load_encoder_checkpoint(foreign)
-    with pytest.raises(FileNotFoundError, match="stage=encoder"):
+    with pytest.raises(FileNotFoundError, match=r"encoder checkpoint \(encoder.ckpt=\) .*missing.pt does not exist: "
+                                                r"train one with `python train.py stage=encoder`"):
         load_encoder_checkpoint(tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="needs a checkpoint"):
         build_encoder({"kind": "pretrained", "ckpt": None})

@@ -1,6 +1,7 @@
 # Top-k and last checkpoints, learning-rate monitor, progress bar.
+# StageCheckpoint: Lightning's ModelCheckpoint with last.ckpt written every epoch and on SIGTERM/Ctrl-C.
 model_checkpoint:
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  _target_: ddpwm.training.checkpointing.StageCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
   filename: "epoch{epoch:03d}-step{step:06d}"
   monitor: ${stage.monitor}

@@ -9,3 +9,6 @@ check_val_every_n_epoch: 1
 log_every_n_steps: 10
 gradient_clip_val: null
 deterministic: false
+# checkpoints written atomically (temp file + fsync + rename): no truncated *.ckpt after a full disk or a kill
+plugins:
+  - _target_: ddpwm.training.checkpointing.AtomicCheckpointIO

@@ -15,10 +15,10 @@ import argparse
 import json
 
 from ddpwm.analysis.common import markdown_table, run_dir, write_json
-from ddpwm.bench.common import atomic_write_text
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.mpc import MPCEvaluator
 from ddpwm.training.checkpoints import load_world_model
+from ddpwm.utils.io import write_text_atomic
 
 VARIANTS = (("DDP-WM (Ours)", "ddpwm", True), ("", "ddpwm", False), ("", "naive", True), ("Naive Sparse", "naive", False))
 
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> dict:
     rows = [[r["variant"], tick(r["lrm"]), tick(r["cost_mask"]), r["metrics"]["success_rate"],
              r["metrics"]["decision_time_s"]] for r in res["rows"]]
     table = markdown_table(["variant", "LRM", "cost mask", "success rate", "decision time (s)"], rows)
-    atomic_write_text(out / "ablation.md", f"# LRM x cost-mask ablation (Table 6)\n\n{table}\n\n"
+    write_text_atomic(out / "ablation.md", f"# LRM x cost-mask ablation (Table 6)\n\n{table}\n\n"
                       f"{args.episodes} episodes, seed {args.seed}, step budget {args.step_budget} env steps, CEM "
                       f"{args.samples}/{args.elites}/{args.iterations}\n")
     print(table)

@@ -19,7 +19,7 @@ import torch
 
 from ddpwm.analysis.common import (load_ddpwm_checkpoint, markdown_table, run_dir, save_figure, validation_windows,
                                    write_json)
-from ddpwm.bench.common import atomic_write_text
+from ddpwm.utils.io import write_text_atomic
 
 LEVELS = (0.9, 0.95, 0.99)
 
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
     write_json(out / "bg_pca.json", res)
     rows = [[k, *(v[str(l)] for l in LEVELS)] for k, v in res["components_for"].items()]
     table = markdown_table(["updates", *(f"components for {int(l * 100)} %" for l in LEVELS)], rows)
-    atomic_write_text(out / "bg_pca.md", f"# PCA of background updates (Appendix A)\n\n{table}\n\n"
+    write_text_atomic(out / "bg_pca.md", f"# PCA of background updates (Appendix A)\n\n{table}\n\n"
                       f"{res['vectors']} background-patch update vectors from {args.samples} validation windows\n")
     print(table)
     return res

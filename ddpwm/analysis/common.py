@@ -15,12 +15,12 @@ from typing import Any, Iterator, Mapping
 import numpy as np
 import torch
 
-from ddpwm.bench.common import atomic_write_text
 from ddpwm.data import TrajectoryDataset
 from ddpwm.data.split import split_episodes
 from ddpwm.models import build_world_model
 from ddpwm.models.encoders import build_encoder
 from ddpwm.training.checkpoints import CheckpointError, read_checkpoint
+from ddpwm.utils.io import atomic_path, write_text_atomic
 
 #: DDP-WM stages in training order and the parameters each one adds
 STAGE_ORDER = ("localizer", "primary", "lrm")
@@ -138,24 +138,15 @@ def run_dir(path: str | Path) -> Path:
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, default=float))
+    """Write ``obj`` as indented JSON atomically (numpy scalars as floats)."""
+    write_text_atomic(path, json.dumps(obj, indent=2, default=float))
 
 
 def save_figure(fig, path: str | Path) -> Path:
-    """Save a matplotlib figure as PNG atomically (temp file + rename)."""
-    import os
-    import tempfile
-
+    """Save a matplotlib figure as PNG atomically (``ddpwm.utils.io.atomic_path``); returns ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
     return path
 
 

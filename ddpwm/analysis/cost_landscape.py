@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from ddpwm.analysis.common import markdown_table, run_dir, save_figure, validation_windows, write_json
-from ddpwm.bench.common import atomic_write_text
 from ddpwm.planning.cost import cost_mask, goal_cost
 from ddpwm.training.checkpoints import load_world_model
+from ddpwm.utils.io import write_text_atomic
 
 
 def tv_ratio(c: np.ndarray) -> float:
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> dict:
     rows = [[n, r["summary"]["tv_ratio"], r["summary"]["local_minima"], r["summary"]["argmin_offset"]]
             for n, r in res["models"].items()]
     table = markdown_table(["model", "1-D TV ratio (1 = funnel)", "2-D local minima", "2-D argmin offset"], rows)
-    atomic_write_text(out / "cost_landscape.md", f"# Cost landscape (Figure 5)\n\n{table}\n\n{res['settings']}\n")
+    write_text_atomic(out / "cost_landscape.md", f"# Cost landscape (Figure 5)\n\n{table}\n\n{res['settings']}\n")
     print(table)
     return res
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ from scipy.stats import spearmanr
 from torch import nn
 
 from ddpwm.models.ssl_encoder import changed_patches, preprocess
+from ddpwm.utils.io import write_text_atomic
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 DEFAULT_ENCODER = "pretrained"  # the encoder group option of conf/landscape.yaml's defaults
@@ -261,13 +261,8 @@ def format_table(result: dict[str, Any]) -> str:
 
 
 def write_json(result: dict[str, Any], path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(result, f, indent=2, allow_nan=True)
-    os.replace(tmp, path)
-    return path
+    """Write the landscape result as indented JSON atomically (NaN kept as ``NaN``); returns ``path``."""
+    return write_text_atomic(path, json.dumps(result, indent=2, allow_nan=True))
 
 
 def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:

@@ -20,9 +20,9 @@ import argparse
 import torch
 
 from ddpwm.analysis.common import load_ddpwm_checkpoint, markdown_table, run_dir, validation_windows, write_json
-from ddpwm.bench.common import atomic_write_text
 from ddpwm.models import subpatch_change_labels
 from ddpwm.training.metrics import mask_metrics
+from ddpwm.utils.io import write_text_atomic
 
 
 def evaluate(ckpts: dict[str, str], data: str, samples: int = 400, seed: int = 0, batch_size: int = 32) -> dict:
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> dict:
             for n, r in res["results"].items()]
     table = markdown_table(["localizer", "IoU", "precision", "recall", "mean flagged", "mean true changed"], rows)
     write_json(out / "mask_quality.json", res)
-    atomic_write_text(out / "mask_quality.md", f"# Mask quality (Table 7)\n\n{table}\n\nground truth: "
+    write_text_atomic(out / "mask_quality.md", f"# Mask quality (Table 7)\n\n{table}\n\nground truth: "
                       f"{res['ground_truth_labels']}, {args.samples} validation windows, seed {args.seed}\n")
     print(table)
     return res

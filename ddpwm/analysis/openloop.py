@@ -25,9 +25,9 @@ import argparse
 import torch
 
 from ddpwm.analysis.common import markdown_table, run_dir, validation_windows, write_json
-from ddpwm.bench.common import atomic_write_text
 from ddpwm.models import images_to_target
 from ddpwm.training.checkpoints import load_decoder, load_world_model
+from ddpwm.utils.io import write_text_atomic
 
 
 def error_pixels(decoded: torch.Tensor, target: torch.Tensor, threshold: float) -> torch.Tensor:
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> dict:
                             f"token MSE, steps 1..{args.steps}"], rows)
     out = run_dir(args.out)
     write_json(out / "openloop.json", res)
-    atomic_write_text(out / "openloop.md", f"# {args.steps}-step open-loop pixel error\n\n{table}\n\n"
+    write_text_atomic(out / "openloop.md", f"# {args.steps}-step open-loop pixel error\n\n{table}\n\n"
                       f"{args.samples} validation windows, seed {args.seed}, |error| > {args.threshold} (max over RGB, "
                       + (f"[0, 1] units) on {res['decoder_output_px']} px decoded frames\n" if res["decoder"] is not None
                          else "[0, 1] units); no decoder: token MSE only\n"))

@@ -29,10 +29,10 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ddpwm.bench.common import atomic_write_text
 from ddpwm.models.encoders import build_encoder
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.mpc import MPCEvaluator, Normalizer, make_env
+from ddpwm.utils.io import write_text_atomic
 
 
 def state_from_proprio(env_name: str, env: Any) -> Callable[[np.ndarray], np.ndarray]:
@@ -245,7 +245,7 @@ def main(argv: list[str] | None = None) -> dict:
                               dataset=goal_ds, goal_steps=frameskip * args.goal_horizon if goal_ds else None)
             t0 = time.perf_counter()
             res = ev.run(model, out_dir=out / name)
-            atomic_write_text(out / name / "results.json", json.dumps(
+            write_text_atomic(out / name / "results.json", json.dumps(
                 {k: res[k] for k in ("metrics", "settings", "episodes", "decision_times")}, indent=1, default=float))
             row = {"name": name, "cost": cost, "step_budget": budget, **res["metrics"],
                    "wall_s": round(time.perf_counter() - t0, 1), "sim_s": round(model.sim_seconds, 1),
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> dict:
                                                           "iterations": args.iterations, "horizon": 5},
                "episodes": args.episodes, "seed": args.seed, "rows": rows,
                "goals": (f"{args.goal_horizon} model steps along {args.goal_data}" if goal_ds else "env.sample_start_goal")}
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1))
     return summary
 
 

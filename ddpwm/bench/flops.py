@@ -30,8 +30,9 @@ import torch.nn as nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from ddpwm.bench.common import atomic_write_text, changed_patches, paper_models, step_inputs
+from ddpwm.bench.common import changed_patches, paper_models, step_inputs
 from ddpwm.models import DDPWM, WorldModel
+from ddpwm.utils.io import write_text_atomic
 
 #: the DDP-WM parts of Table 2 and the modules they consist of
 DDPWM_PARTS = {
@@ -177,7 +178,7 @@ def main(argv: list[str] | None = None) -> dict:
     print()
     print(PAPER_NOTE)
     if args.json:
-        atomic_write_text(args.json, json.dumps(results, indent=2))
+        write_text_atomic(args.json, json.dumps(results, indent=2))
     return results
 
 

@@ -27,7 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from ddpwm.bench import flops, throughput
-from ddpwm.bench.common import atomic_write_text, machine
+from ddpwm.bench.common import machine
+from ddpwm.utils.io import write_text_atomic
 
 DEFAULT_OUT = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
 
@@ -189,7 +190,7 @@ def main(argv: list[str] | None = None) -> str:
     finished = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
     sections["Raw figures"] = "```json\n" + json.dumps(raw, default=float) + "\n```"
     text = render(sections, command, info, (load0, os.getloadavg()[0]), started, finished)
-    atomic_write_text(args.out, text)
+    write_text_atomic(args.out, text)
     print(text)
     return text
 

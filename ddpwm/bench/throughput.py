@@ -39,8 +39,9 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 
-from ddpwm.bench.common import atomic_write_text, changed_patches, machine, paper_models, step_inputs
+from ddpwm.bench.common import changed_patches, machine, paper_models, step_inputs
 from ddpwm.models import DDPWM, WorldModel
+from ddpwm.utils.io import write_text_atomic
 
 #: fp32; bf16 autocast (weights fp32, cast per op); bf16-weights: the model and its inputs cast to bf16 once
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "bf16-weights": None}
@@ -318,7 +319,7 @@ def main(argv: list[str] | None = None) -> dict:
             ap.error(f"--localizer-ckpt has {n_ckpt} patches, the paper-scale benchmark model {n_bench}: its changed "
                      f"counts do not transfer (print them with ddpwm.bench.throughput.localizer_counts instead)")
         k_counts = {task: localizer_counts(args.localizer_ckpt, args.data, args.k_samples, seed=0)}
-    save = (lambda res: atomic_write_text(args.json, json.dumps(res, indent=2))) if args.json else None
+    save = (lambda res: write_text_atomic(args.json, json.dumps(res, indent=2))) if args.json else None
     results = run(args.tasks, args.batches, args.dtypes, args.reps, args.warmup_batch or None, k_counts, args.device,
                   models_for=models_for, on_result=save)
     if args.model:

@@ -111,3 +111,13 @@ class TaskEnv(gym.Env):
         if not np.all(np.isfinite(s)):
             raise ValueError(f"{self.name}: state must be finite, got {s.tolist()}")
         return s
+
+    def check_position(self, field: str, xy: Any, lo: float, hi: float, where: str) -> None:
+        """Refuse a state's position ``xy`` (x, y) outside the square ``[lo, hi]^2`` of the scene (``where``).
+
+        The one range check of the planar tasks' ``set_state``: the message names the env, the state field,
+        its value and the valid range, e.g. ``pusht: agent position (1e9, 5.0) is outside the arena [0, 512]^2``.
+        """
+        x, y = float(xy[0]), float(xy[1])
+        if not (lo <= x <= hi and lo <= y <= hi):
+            raise ValueError(f"{self.name}: {field} ({x:g}, {y:g}) is outside the {where} [{lo:g}, {hi:g}]^2")

@@ -17,13 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
 import time
 
 import gymnasium as gym
 import numpy as np
 
 from ddpwm.envs import env_id
+from ddpwm.utils.io import write_json_atomic
 
 PLANAR = ("pusht", "pointmaze", "wall")
 TARGETS = {"pusht": 1000.0, "pointmaze": 2000.0, "wall": 1000.0}
@@ -71,14 +71,6 @@ def vectorised(name: str, steps: int, img_size: int, num_envs: int, seed: int) -
         vec.close()
 
 
-def _write_json(path: str, data: dict) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=folder)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--envs", nargs="+", default=list(PLANAR), choices=PLANAR)
@@ -123,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.num_envs > 0:
         print(f"async/s: AsyncVectorEnv with {args.num_envs} workers, uniform random actions, all cores")
     if args.json:
-        _write_json(args.json, results)
+        write_json_atomic(args.json, results, indent=2)
     return results
 
 

@@ -252,8 +252,7 @@ class PointMazeEnv(TaskEnv):
     def set_state(self, state) -> None:
         s = self.check_state(state)
         lo, hi = self._extent
-        if not (lo <= s[0] <= hi and lo <= s[1] <= hi):
-            raise ValueError(f"pointmaze: ball position ({s[0]}, {s[1]}) is outside the maze [{lo}, {hi}]^2")
+        self.check_position("ball position", s[:2], lo, hi, "maze")
         # a fresh pymunk space, so cached contacts of the old one cannot carry over: the state alone fixes
         # what follows
         self._build_space()

@@ -284,7 +284,16 @@ class PushTEnv(TaskEnv):
         return np.array([ax, ay, bx, by, self._block.angle % (2 * math.pi), vx, vy], dtype=np.float64)
 
     def set_state(self, state) -> None:
+        """Place agent and block at ``state`` (see the class docstring); a bad state raises ``ValueError``.
+
+        Refused: a wrong number of values, NaN/inf, and an agent or block position outside the arena, the
+        world ``[0, 512]^2`` (the picture; the env's own steps keep both inside it, the agent by clipping its
+        targets, the block by the walls). The angle (any finite value, taken modulo 2 pi) and the agent's
+        velocity are not range-checked.
+        """
         s = self.check_state(state)
+        self.check_position("agent position", s[0:2], 0.0, float(WORLD), "arena")
+        self.check_position("block position", s[2:4], 0.0, float(WORLD), "arena")
         # a fresh pymunk space: cached contacts (warm-start impulses) and the spatial index of the old one
         # would make what follows depend on the history, not only on the state (about 0.5 ms)
         self._build_space()

@@ -9,11 +9,12 @@ renders, at a fraction of their cost.
 from __future__ import annotations
 
 import os
-import tempfile
 from typing import Sequence
 
 import cv2
 import numpy as np
+
+from ddpwm.utils.io import atomic_write
 
 #: fractional bits of OpenCV's fixed-point coordinates (1/16 px)
 SHIFT = 4
@@ -60,18 +61,9 @@ def image_grid(rows: Sequence[Sequence[np.ndarray]], pad: int = 4, fill: int = 2
 
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """Write an RGB uint8 image as PNG atomically (temporary file in the same folder, then rename)."""
-    path = os.fspath(path)
+    """Write an RGB uint8 image as PNG atomically (``ddpwm.utils.io.atomic_write``)."""
     ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
     if not ok:
-        raise RuntimeError(f"could not encode PNG for {path}")
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        raise RuntimeError(f"could not encode PNG for {os.fspath(path)}")
+    with atomic_write(path, "wb") as f:
+        f.write(buf.tobytes())

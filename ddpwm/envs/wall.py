@@ -215,8 +215,7 @@ class WallEnv(TaskEnv):
             BORDER + DOOR_HALF < door_y < GRID - 1 - BORDER - DOOR_HALF
         ):
             raise ValueError(f"wall: layout (wall_x={wall_x}, door_y={door_y}) does not fit in the {GRID}-px grid")
-        if not (0.0 <= s[0] <= GRID - 1 and 0.0 <= s[1] <= GRID - 1):
-            raise ValueError(f"wall: dot position ({s[0]}, {s[1]}) is outside the grid [0, {GRID - 1}]^2")
+        self.check_position("dot position", s[:2], 0.0, GRID - 1, "grid")
         if (int(wall_x), int(door_y)) != self._layout:
             self._set_layout((int(wall_x), int(door_y)))
         self._pos[:] = s[:2]

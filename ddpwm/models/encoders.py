@@ -28,7 +28,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ddpwm.utils.io import safe_torch_load
+
 OFFICIAL_VITS14_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth"
+#: what ``encoder.weights=*.pth`` is, in the messages about a bad file
+WEIGHTS_WHAT = "DINOv2 weights (encoder.weights=)"
 HOW_TO_PROVIDE = (
     "Provide DINOv2 weights in one of these ways: (1) encoder.weights=/path/to/dinov2_vits14_pretrain.pth "
     f"(the official state dict, {OFFICIAL_VITS14_URL}); (2) encoder.weights=/path/to/folder holding an HF "
@@ -265,8 +269,13 @@ def load_dinov2(cfg: DinoV2Config):
     if w.endswith((".pth", ".pt")):
         if not os.path.isfile(w):
             raise FileNotFoundError(f"encoder.weights={cfg.weights!r}: file not found. {HOW_TO_PROVIDE}")
-        sd = torch.load(w, map_location="cpu", weights_only=True)
+        # an untrusted file: refused unless it is plain tensors (a pickle that would run code is never executed)
+        sd = safe_torch_load(w, what=WEIGHTS_WHAT)
         sd = sd.get("model", sd) if isinstance(sd, dict) else sd
+        if not isinstance(sd, dict) or not {"cls_token", "pos_embed", "patch_embed.proj.weight"} <= set(sd):
+            got = sorted(sd)[:5] if isinstance(sd, dict) else type(sd).__name__
+            raise ValueError(f"{WEIGHTS_WHAT} {w} is a torch file but not an official DINOv2 ViT state dict "
+                             f"(no cls_token / pos_embed / patch_embed.proj.weight; got {got}). {HOW_TO_PROVIDE}")
         model = Dinov2Model(HFConfig(**_arch_from_official(sd)))
         model.load_state_dict(official_to_hf_state_dict(sd, model), strict=True)
         return model, f"dinov2-official-{os.path.basename(w).rsplit('.', 1)[0]}"

@@ -11,7 +11,7 @@ patch tokens (B, N, D) after the final LayerNorm. Attributes ``embed_dim``, ``pa
 ``num_patches``, ``name``, ``cache_key()``.
 
 Checkpoint: a plain dict ``{"format", "version", "config", "state_dict", "meta"}`` written atomically by
-:func:`save_encoder_checkpoint` and read with ``torch.load(weights_only=True)`` by
+:func:`save_encoder_checkpoint` and read with ``ddpwm.utils.io.safe_torch_load`` (``weights_only=True``) by
 :func:`load_encoder_checkpoint`, which refuses a checkpoint trained at another image size or patch size (the
 patch grid and the position embedding would not match the rest of the pipeline).
 """
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -30,9 +29,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from ddpwm.models.encoders import register_encoder
+from ddpwm.utils.io import atomic_path, safe_torch_load
 
 CHECKPOINT_FORMAT = "ddpwm-ssl-encoder"
 CHECKPOINT_VERSION = 1
+#: what ``encoder.ckpt=`` is, in the messages about a bad file
+CHECKPOINT_WHAT = "encoder checkpoint (encoder.ckpt=)"
 
 
 @dataclass
@@ -208,12 +210,11 @@ def _file_hash(path: Path) -> str:
 
 
 def save_encoder_checkpoint(model: SSLViT, path: str | os.PathLike, meta: dict[str, Any] | None = None) -> Path:
-    """Write ``model``'s config and weights to ``path`` atomically (temp file + rename); returns the path.
+    """Write ``model``'s config and weights to ``path`` atomically (``ddpwm.utils.io``); returns the path.
 
     ``meta`` (plain types only: str, int, float, bool, lists/dicts of them) records provenance, e.g. the
     objective, dataset and training steps."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -221,31 +222,28 @@ def save_encoder_checkpoint(model: SSLViT, path: str | os.PathLike, meta: dict[s
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "meta": dict(meta or {}),
     }
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(payload, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
 def load_encoder_checkpoint(
     path: str | os.PathLike, image_size: int | None = None, patch_size: int | None = None
 ) -> tuple[SSLViT, dict[str, Any]]:
-    """Load a frozen :class:`SSLViT` and its ``meta`` from ``path`` (``torch.load(weights_only=True)``).
+    """Load a frozen :class:`SSLViT` and its ``meta`` from ``path`` (``ddpwm.utils.io.safe_torch_load``).
 
-    ``image_size`` / ``patch_size``, when given, must equal the checkpoint's: a checkpoint trained at another
-    size is refused with a ``ValueError`` naming both values (its position embedding and patch grid are fixed)."""
+    A missing file raises ``FileNotFoundError``; a file that is not plain tensors (a pickle that would run
+    code, which is never executed), truncated or of another format raises ``UnsafeOrBadFile``; both name the
+    path and ``encoder.ckpt=``. ``image_size`` / ``patch_size``, when given, must equal the checkpoint's: a
+    checkpoint trained at another size is refused with a ``ValueError`` naming both values (its position
+    embedding and patch grid are fixed)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
-            f"encoder checkpoint {path} not found: train one with `python train.py stage=encoder` and pass "
-            "encoder=pretrained ckpt=<run dir>/encoder.pt"
+            f"{CHECKPOINT_WHAT} {path} does not exist: train one with `python train.py stage=encoder` and pass "
+            "encoder=pretrained encoder.ckpt=<run dir>/encoder.pt"
         )
-    payload = torch.load(path, map_location="cpu", weights_only=True)
+    payload = safe_torch_load(path, what=CHECKPOINT_WHAT)
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(

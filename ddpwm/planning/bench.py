@@ -30,12 +30,13 @@ from dataclasses import dataclass
 
 import torch
 
-from ddpwm.bench.common import atomic_write_text, changed_patches, machine, paper_models
+from ddpwm.bench.common import changed_patches, machine, paper_models
 from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.mpc import rollout_cost
+from ddpwm.utils.io import write_text_atomic
 
 
 @dataclass
@@ -143,7 +144,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"  DDP-WM speed-up per decision: {speedup:.2f}x (issue target >= 7.5x at the Push-T setting)")
         rows.append({"setting": name, "speedup": speedup})
     if args.json:
-        atomic_write_text(args.json, json.dumps({"machine": info, "load_average": load, "rows": rows}, indent=2) + "\n")
+        write_text_atomic(args.json, json.dumps({"machine": info, "load_average": load, "rows": rows}, indent=2) + "\n")
     return rows
 
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -18,26 +16,10 @@ import numpy as np
 import torch
 
 from ddpwm.envs import env_id as resolve_env_id
-from ddpwm.planning.mpc import MPCEvaluator
+from ddpwm.planning.mpc import MPCEvaluator, check_count
+from ddpwm.utils.io import write_text_atomic
 
 log = logging.getLogger(__name__)
-
-
-def write_json_atomic(path: str | Path, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON via a temp file in the same folder + rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".json", prefix=f".{path.stem}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, default=_json_default)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 def _json_default(o: Any) -> Any:
@@ -81,6 +63,62 @@ def decoder_fn(decoder: torch.nn.Module):
     return decode
 
 
+def resolve_run_settings(
+    env: Mapping[str, Any], episodes: Any = None, step_budget: Any = None, dataset: Any = None
+) -> dict[str, Any]:
+    """plan.py's ``episodes``, ``step_budget`` and ``dataset`` checked against the task, before any model loads.
+
+    ``null`` (None) means the task's default: ``env.eval_episodes`` episodes (50 where the env config has
+    none) and ``env.planner.step_budget`` env steps. 0, negative or non-integer counts raise ``ValueError``
+    naming the setting, the value and the allowed range (they are never read as "unset").
+
+    ``dataset`` (held-out trajectories) is read only by tasks whose goals replay a trajectory segment (an env
+    config with ``goal_horizon``, i.e. Push-T). For those it is opened here: a path that is not a dataset
+    folder raises ``FileNotFoundError`` (missing, no ``*.mcap`` shards) or ``NotADirectoryError`` (a file), a
+    dataset of another task ``ValueError``, each naming ``dataset=`` and the path. For the other tasks (goals from
+    ``env.sample_start_goal``) a given dataset would go unused, so it raises ``ValueError`` saying so: whoever
+    passes one expects their goals to come from it, and they would not.
+
+    Returns ``{"episodes", "step_budget", "dataset"}`` (the dataset as a ``TrajectoryDataset`` or None).
+    """
+    default_episodes = 50 if env.get("eval_episodes") is None else env["eval_episodes"]
+    default_budget = (env.get("planner") or {}).get("step_budget")
+    if default_budget is None:
+        raise ValueError(f"env={env.get('name')} config has no planner.step_budget: set step_budget=N")
+    resolved = {
+        "episodes": check_count("episodes", default_episodes if episodes is None else episodes,
+                                null_means=f"the task's default (env.eval_episodes = {default_episodes})"),
+        "step_budget": check_count("step_budget", default_budget if step_budget is None else step_budget,
+                                   null_means=f"the task's default (env.planner.step_budget = {default_budget})"),
+        "dataset": None,
+    }
+    if dataset is None or dataset == "":
+        return resolved
+    path = Path(str(dataset)).expanduser()
+    if not env.get("goal_horizon"):
+        missing = "" if path.exists() else " (and that path does not exist)"
+        raise ValueError(
+            f"dataset={dataset} was given{missing}, but env={env.get('name')} does not use a dataset: its goals come "
+            f"from env.sample_start_goal (its config has goal_horizon: null); only goal_horizon tasks (pusht) replay "
+            f"held-out trajectories for their goals. Drop dataset= for this task"
+        )
+    from ddpwm.data import TrajectoryDataset
+
+    if path.is_file():
+        raise NotADirectoryError(f"dataset={dataset}: {path} is a file, not a dataset folder (expected a folder of "
+                                 f"*.mcap shards)")
+    try:
+        ds = TrajectoryDataset(path)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"dataset={dataset}: {e} (expected a folder of *.mcap shards, e.g. written by "
+                                f"python -m ddpwm.data.collect env={env.get('name')} output_dir=...)") from None
+    ds_env = resolve_env_id(str(ds.meta.get("env_id")))
+    if ds_env != resolve_env_id(env["id"]):
+        raise ValueError(f"dataset={dataset} holds {ds_env} episodes, but env={env['name']} was requested")
+    resolved["dataset"] = ds
+    return resolved
+
+
 def evaluate_checkpoint(
     ckpt: str | Path,
     env: Mapping[str, Any],
@@ -104,12 +142,14 @@ def evaluate_checkpoint(
 ) -> dict[str, Any]:
     """Plan ``episodes`` seeded episodes of ``env`` (a ``conf/env`` mapping) with the checkpoint's model.
 
-    Unset ``episodes``, ``step_budget`` and ``alpha`` come from the env config (``eval_episodes``,
-    ``planner.step_budget``, ``planner.alpha``). Writes ``out_dir/results.json`` and ``out_dir/videos/*.mp4``;
-    returns the results dict.
+    Unset (None) ``episodes``, ``step_budget`` and ``alpha`` come from the env config (``eval_episodes``,
+    ``planner.step_budget``, ``planner.alpha``); ``episodes``, ``step_budget`` and ``dataset`` are checked by
+    :func:`resolve_run_settings` before the checkpoint is read. Writes ``out_dir/results.json`` and
+    ``out_dir/videos/*.mp4``; returns the results dict.
     """
     from ddpwm.training.checkpoints import load_decoder, load_world_model
 
+    run = resolve_run_settings(env, episodes, step_budget, dataset)
     model, meta = load_world_model(ckpt, map_location=device)
     data = meta["data"]
     check_checkpoint_env(ckpt, data, env)
@@ -129,14 +169,8 @@ def evaluate_checkpoint(
     goal_steps = None
     if env.get("goal_horizon"):
         goal_steps = int(data["frameskip"]) * int(env["goal_horizon"])
-        if dataset:
-            from ddpwm.data import TrajectoryDataset
-
-            ds = TrajectoryDataset(dataset)
-            ds_env = resolve_env_id(str(ds.meta.get("env_id")))
-            if ds_env != resolve_env_id(env["id"]):
-                raise ValueError(f"goal dataset {dataset} holds {ds_env} episodes, but env={env['name']} was requested")
-        else:
+        ds = run["dataset"]
+        if ds is None:
             log.warning("%s goals come from held-out trajectories (dataset=PATH); none given: using "
                         "env.sample_start_goal instead", env["name"])
     evaluator = MPCEvaluator(
@@ -144,9 +178,9 @@ def evaluate_checkpoint(
         planner,
         meta["stats"],
         frameskip=int(data["frameskip"]),
-        episodes=int(episodes or env.get("eval_episodes") or 50),
+        episodes=run["episodes"],
         seed=seed,
-        step_budget=int(step_budget or env["planner"]["step_budget"]),
+        step_budget=run["step_budget"],
         n_exec=n_exec,
         history=history,
         alpha=float(env["planner"]["alpha"] if alpha is None else alpha),
@@ -183,7 +217,7 @@ def evaluate_checkpoint(
         "episodes_detail": out["episodes"],
         "videos": out["videos"],
     }
-    write_json_atomic(Path(out_dir) / "results.json", results)
+    write_text_atomic(Path(out_dir) / "results.json", json.dumps(results, indent=2, default=_json_default) + "\n")
     return results
 
 

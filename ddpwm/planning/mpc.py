@@ -49,6 +49,23 @@ def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> TaskEn
     return env
 
 
+def check_count(name: str, value: Any, minimum: int = 1, null_means: str | None = None) -> int:
+    """``value`` as an ``int >= minimum``, else a ``ValueError`` naming the setting, the value and the range.
+
+    The one check of the evaluation's counts (episodes, step budget, history, ...). ``null_means`` (e.g.
+    ``"the task's default (env.eval_episodes = 50)"``) adds to the message what ``null`` gives, for settings
+    where ``null`` is allowed: 0 and negative values are refused, never read as "unset". Integral
+    floats (``2.0``) are accepted; fractions, booleans and text are not.
+    """
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        value, ok = int(value), True
+    if not ok or value < minimum:
+        alt = f", or null for {null_means}" if null_means else ""
+        raise ValueError(f"{name}={value!r} is invalid: {name} must be an integer >= {minimum}{alt}")
+    return int(value)
+
+
 # --------------------------------------------------------------------------------------------- instances
 
 
@@ -277,9 +294,13 @@ class MPCEvaluator:
     ) -> None:
         if not 1 <= n_exec <= planner.horizon:
             raise ValueError(f"n_exec must be in [1, horizon={planner.horizon}], got {n_exec}")
-        for name, v in (("episodes", episodes), ("history", history), ("step_budget", step_budget), ("batch_episodes", batch_episodes), ("frameskip", frameskip)):
-            if v < 1:
-                raise ValueError(f"MPCEvaluator: {name} must be >= 1, got {v}")
+        episodes, history, step_budget, batch_episodes, frameskip = (
+            check_count(name, v) for name, v in (("episodes", episodes), ("history", history),
+                                                 ("step_budget", step_budget), ("batch_episodes", batch_episodes),
+                                                 ("frameskip", frameskip)))
+        record_videos = check_count("record_videos", record_videos, minimum=0)
+        if max_rollout_batch is not None:
+            max_rollout_batch = check_count("max_rollout_batch", max_rollout_batch, null_means="one rollout call")
         self.env_id = resolve_env_id(env_id)
         self.env_kwargs = dict(env_kwargs or {})
         self.planner = planner
@@ -460,7 +481,7 @@ class MPCEvaluator:
         "settings": ..., "videos": [paths]}``. Videos go to ``out_dir/videos`` (not written without ``out_dir``;
         the frames are then returned under ``"video_frames"``).
         """
-        n_episodes = episodes or self.episodes
+        n_episodes = self.episodes if episodes is None else check_count("episodes", episodes)
         was_training = getattr(model, "training", False)
         if hasattr(model, "eval"):
             model.eval()

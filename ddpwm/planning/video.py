@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
 import cv2
 import numpy as np
+
+from ddpwm.utils.io import atomic_path
 
 
 def side_by_side(panels: Sequence[np.ndarray], height: int | None = None) -> np.ndarray:
@@ -25,27 +26,26 @@ def side_by_side(panels: Sequence[np.ndarray], height: int | None = None) -> np.
 
 
 def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: int = 10) -> Path:
-    """Write RGB uint8 frames (all the same (H, W, 3)) to an mp4 (mp4v codec); temp file + rename."""
+    """Write RGB uint8 frames (all the same (H, W, 3)) to an mp4 (mp4v codec), atomically; returns ``path``."""
     path = Path(path)
     if len(frames) == 0:
         raise ValueError(f"write_video {path}: no frames")
     h, w = frames[0].shape[:2]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # the temp name keeps the .mp4 suffix: VideoWriter chooses the container from it
-    fd, tmp = tempfile.mkstemp(suffix=".mp4", prefix=f".{path.stem}.", dir=path.parent)
-    os.close(fd)
-    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    try:
-        if not writer.isOpened():
-            raise RuntimeError(f"write_video {path}: OpenCV could not open an mp4v writer")
-        for f in frames:
-            if f.shape != (h, w, 3) or f.dtype != np.uint8:
-                raise ValueError(f"write_video {path}: frames must all be ({h}, {w}, 3) uint8, got {f.shape} {f.dtype}")
-            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    except BaseException:
-        writer.release()
-        os.unlink(tmp)
-        raise
-    writer.release()
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        # VideoWriter chooses the container from the file's suffix, which the atomic temp name lacks: encode to
+        # a sibling ending in .mp4 (also a hidden temp name), then move it onto the temp file
+        staged = tmp.with_name(tmp.name + ".mp4")
+        writer = cv2.VideoWriter(str(staged), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        try:
+            if not writer.isOpened():
+                raise RuntimeError(f"write_video {path}: OpenCV could not open an mp4v writer")
+            for f in frames:
+                if f.shape != (h, w, 3) or f.dtype != np.uint8:
+                    raise ValueError(f"write_video {path}: frames must all be ({h}, {w}, 3) uint8, got {f.shape} {f.dtype}")
+                writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+            writer.release()
+            os.replace(staged, tmp)
+        finally:
+            writer.release()
+            staged.unlink(missing_ok=True)
     return path

@@ -25,6 +25,8 @@ from typing import Any, Mapping
 
 import torch
 
+from ddpwm.utils.io import UnsafeOrBadFile, safe_torch_load
+
 log = logging.getLogger(__name__)
 
 #: the stage each stage is built on
@@ -47,15 +49,16 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, not a ddpwm stage checkpoint, of the wrong stage, or incompatible."""
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a checkpoint file on CPU with ``weights_only=True``; raises ``CheckpointError`` if it is not one."""
+def read_checkpoint(path: str | Path, what: str = "checkpoint") -> dict[str, Any]:
+    """Load a checkpoint file on CPU with ``weights_only=True``; raises ``CheckpointError`` if it is not one.
+
+    ``what`` names the setting that pointed at the file (e.g. ``"ckpt_path="``) in the error message.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - torch raises several types for a bad file; all mean "not a checkpoint"
-        raise CheckpointError(f"{path} is not a readable torch checkpoint (weights_only=True): {e}") from e
+        ckpt = safe_torch_load(path, what=what)
+    except UnsafeOrBadFile as e:
+        raise CheckpointError(str(e)) from None
     hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
     if not isinstance(hp, dict) or hp.get("stage") not in STAGES:
         raise CheckpointError(
@@ -64,6 +67,21 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     for key in ("model", "encoder", "data"):
         if not isinstance(hp.get(key), dict):
             raise CheckpointError(f"{path}: hyper_parameters.{key} is missing (not a self-describing checkpoint)")
+    return ckpt
+
+
+def read_training_checkpoint(path: str | Path, what: str = "checkpoint") -> dict[str, Any]:
+    """A checkpoint of any training stage (the world-model stages and ``encoder``), loaded with
+    ``weights_only=True``: a dict with ``state_dict`` and ``hyper_parameters.stage``; else ``CheckpointError``."""
+    path = Path(path)
+    try:
+        ckpt = safe_torch_load(path, what=what)
+    except UnsafeOrBadFile as e:
+        raise CheckpointError(str(e)) from None
+    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    if not isinstance(hp, dict) or not isinstance(hp.get("stage"), str) or "state_dict" not in ckpt:
+        raise CheckpointError(f"{what} {path} is not a ddpwm training checkpoint (expected a Lightning checkpoint"
+                              f" with state_dict and hyper_parameters.stage)")
     return ckpt
 
 
@@ -144,7 +162,7 @@ def best_checkpoint(checkpoint_dir: str | Path) -> Path:
         )
     ckpt = read_checkpoint(last)
     for key, state in ckpt.get("callbacks", {}).items():
-        if str(key).startswith("ModelCheckpoint") and isinstance(state, dict) and state.get("best_model_path"):
+        if isinstance(state, dict) and state.get("best_model_path"):  # ModelCheckpoint or StageCheckpoint
             # the path is stored absolute; look it up by name in this folder so a moved experiment still works
             best = checkpoint_dir / Path(state["best_model_path"]).name
             if best.is_file():

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import contextlib
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from ddpwm.utils.io import write_text_atomic
 
 
 def register_resolvers() -> None:
@@ -32,13 +32,8 @@ def to_plain(cfg: Any) -> Any:
 
 
 def save_config(cfg: DictConfig, path: str | Path) -> None:
-    """Write the resolved config as YAML, atomically (temp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(OmegaConf.to_yaml(cfg, resolve=True))
-    os.replace(tmp, path)
+    """Write the resolved config as YAML, atomically (``ddpwm.utils.io.write_text_atomic``)."""
+    write_text_atomic(path, OmegaConf.to_yaml(cfg, resolve=True))
 
 
 @contextlib.contextmanager

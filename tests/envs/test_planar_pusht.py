@@ -214,3 +214,28 @@ def test_a_reused_env_behaves_like_a_fresh_one():
             states.append(info["state"])
         runs.append(np.stack(states))
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_set_state_refuses_positions_outside_the_arena_and_non_finite_values():
+    env = make()
+    good = [200.0, 200.0, 300.0, 380.0, 0.5, 1.0, -1.0]
+    env.set_state(good)
+    for bad, match in [
+        ([1e9, 200.0, 300.0, 380.0, 0.0, 0.0, 0.0], r"pusht: agent position \(1e\+09, 200\) is outside the arena \[0, 512\]\^2"),
+        ([200.0, -0.5, 300.0, 380.0, 0.0, 0.0, 0.0], r"pusht: agent position \(200, -0.5\) is outside the arena"),
+        ([200.0, 200.0, 300.0, 1e9, 0.0, 0.0, 0.0], r"pusht: block position \(300, 1e\+09\) is outside the arena \[0, 512\]\^2"),
+        ([200.0, 200.0, -600.0, 300.0, 0.0, 0.0, 0.0], r"pusht: block position \(-600, 300\) is outside"),
+        ([200.0, 200.0, 300.0, 380.0, np.nan, 0.0, 0.0], r"pusht: state must be finite"),
+        ([200.0, 200.0, 300.0, 380.0, 0.0, np.inf, 0.0], r"pusht: state must be finite"),
+        (np.zeros(6), r"pusht: state must have 7 values, got 6"),
+        (np.zeros(14), r"pusht: state must have 7 values, got 14"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            env.set_state(bad)
+        with pytest.raises(ValueError, match=match):
+            env.reset(seed=0, options={"state": bad})
+        # a refused state leaves the scene as it was
+        np.testing.assert_allclose(env.get_state(), good)
+    # the arena's edges are inside it
+    env.set_state([0.0, float(pt.WORLD), float(pt.WORLD), 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(env.get_state()[:4], [0.0, pt.WORLD, pt.WORLD, 0.0])

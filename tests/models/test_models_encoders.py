@@ -1,4 +1,5 @@
-"""DINOv2 encoder: local HF folder, official state dict (key mapping), random init, fail-fast, bf16, registry."""
+"""DINOv2 encoder: local HF folder, official state dict (key mapping), random init, fail-fast, bf16, registry,
+and the refusal of bad or hostile encoder files (encoder.ckpt=, encoder.weights=)."""
 
 import pytest
 import torch
@@ -134,3 +135,77 @@ def test_registry_accepts_other_kinds():
         assert enc(torch.zeros(1, 3, 30, 30, dtype=torch.uint8)).shape == (1, 4, 8)
     finally:
         del ENCODERS["const-test"]
+
+
+# ---- untrusted encoder files: encoder.ckpt= (our self-supervised encoder) and encoder.weights=*.pth (DINOv2)
+class _RunsCodeWhenUnpickled:
+    """A pickle payload that would write ``marker`` if the file were loaded with weights_only=False."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return exec, (f"open({self.marker!r}, 'w').write('code ran')",)
+
+
+def _valid_encoder_file(setting, path):
+    """A genuine file of that setting at ``path``: a tiny SSL checkpoint, or tiny official DINOv2 weights."""
+    with torch.random.fork_rng(devices=[]):  # leave the global RNG as the other tests expect it
+        if setting == "encoder.ckpt":
+            from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
+
+            save_encoder_checkpoint(SSLViT(SSLEncoderConfig(image_size=32, patch_size=8, embed_dim=32, depth=1,
+                                                            num_heads=2)), path)
+        else:
+            torch.save(hf_to_official_state_dict(tiny_hf()), path)
+
+
+def _build(setting, path):
+    with torch.random.fork_rng(devices=[]):
+        if setting == "encoder.ckpt":
+            return build_encoder({"kind": "pretrained", "ckpt": str(path)})
+        return build_encoder({"weights": str(path), "image_size": 56})
+
+
+def _assert_no_unsafe_advice(msg):
+    # ddpwm may say that it never uses weights_only=False; it must not advise it (torch's message does)
+    rest = msg.replace("never loads it with weights_only=False", "")
+    assert "weights_only=False" not in rest and "weights_only` set to `False`" not in rest, msg
+    assert "Re-running" not in msg and "trust the source" not in msg, msg
+
+
+@pytest.mark.parametrize("setting", ["encoder.ckpt", "encoder.weights"])
+@pytest.mark.parametrize("bad", ["hostile", "truncated", "missing"])
+def test_bad_encoder_file_is_refused_naming_file_and_setting(tmp_path, setting, bad):
+    from ddpwm.utils.io import UnsafeOrBadFile
+
+    path = tmp_path / ("encoder.pt" if setting == "encoder.ckpt" else "dinov2_vits14_pretrain.pth")
+    marker = tmp_path / "code_ran.txt"
+    if bad == "hostile":  # the format fields of a real file, plus an object whose unpickling runs code
+        torch.save({"format": "ddpwm-ssl-encoder", "version": 1, "cls_token": torch.zeros(1),
+                    "meta": _RunsCodeWhenUnpickled(marker)}, path)
+    elif bad == "truncated":
+        _valid_encoder_file(setting, path)
+        _build(setting, path)  # the whole file loads
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    expected = FileNotFoundError if bad == "missing" else UnsafeOrBadFile
+    with pytest.raises(expected) as err:
+        _build(setting, path)
+    msg = str(err.value)
+    assert str(path) in msg and f"{setting}=" in msg, msg
+    _assert_no_unsafe_advice(msg)
+    if bad == "hostile":
+        assert "refused" in msg and "exec" in msg, msg
+        assert not marker.exists()  # its code did not run
+        torch.load(path, weights_only=False)  # the premise: an unsafe load would have run it
+        assert marker.read_text() == "code ran"
+    if bad == "truncated":
+        assert "not a readable torch file" in msg, msg
+
+
+def test_dinov2_weights_of_another_kind_are_named(tmp_path):
+    path = tmp_path / "not_dinov2.pth"
+    torch.save({"state_dict": {"w": torch.zeros(2)}}, path)
+    with pytest.raises(ValueError, match=r"DINOv2 weights \(encoder.weights=\) .*not_dinov2.pth is a torch file but "
+                                         r"not an official DINOv2 ViT state dict"):
+        build_encoder({"weights": str(path), "image_size": 56})

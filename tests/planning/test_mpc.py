@@ -94,6 +94,13 @@ def test_mpc_bad_input():
         wall_evaluator(episodes=1).run(oracle)
     with pytest.raises(ValueError, match="n_exec"):
         wall_evaluator(n_exec=6)
+    # 0 is refused, not read as "the default"
+    for setting, value in [("episodes", 0), ("step_budget", 0), ("step_budget", -2), ("history", 0),
+                           ("batch_episodes", 0), ("max_rollout_batch", 0), ("record_videos", -1)]:
+        with pytest.raises(ValueError, match=rf"^{setting}={value} is invalid: {setting} must be an integer >="):
+            wall_evaluator(**{setting: value})
+    with pytest.raises(ValueError, match=r"^episodes=0 is invalid"):
+        wall_evaluator(episodes=1).run(oracle, episodes=0)
 
 
 POINTMAZE_STATS = {"action_mean": [0.0, 0.0], "action_std": [0.577, 0.577], "proprio_mean": [1.5, 1.5, 0.0, 0.0],

@@ -28,6 +28,13 @@ def test_callback_disabled_or_bad_settings():
     assert not cb.active
     with pytest.raises(ValueError, match="worker"):
         MPCEvalCallback(worker="thread")
+    # refused when the callback is built, not at the first evaluation after an epoch of training
+    for setting, value in [("step_budget", 0), ("step_budget", -5), ("episodes", 0), ("every_n_epochs", 0),
+                           ("step_budget", None), ("record_videos", -1)]:
+        low = 0 if setting == "record_videos" else 1
+        with pytest.raises(ValueError, match=rf"^callbacks.mpc_eval.{setting}={value} is invalid: "
+                                             rf"callbacks.mpc_eval.{setting} must be an integer >= {low}$"):
+            MPCEvalCallback(**{setting: value})
 
 
 def test_frame_grid():

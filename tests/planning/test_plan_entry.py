@@ -79,3 +79,78 @@ def test_plan_with_the_gradient_planner(smoke_dense_ckpt, tmp_path):
     res = plan.plan(cfg, tmp_path)
     assert res["settings"]["planner"]["type"] == "GradientPlanner"
     assert res["episodes_detail"][0]["env_steps"] == 5
+
+
+# ---- plan inputs are checked before the checkpoint is read (NEVER_READ does not exist: reaching it fails)
+NEVER_READ = "/nonexistent/never_read.ckpt"
+
+
+def plan_with(env, *extra, ckpt=NEVER_READ, tmp=None):
+    import plan
+
+    cfg = compose("plan", [f"ckpt={ckpt}", f"env={env}", "progress=false", "record_videos=0",
+                           "env.kwargs.img_size=56", *extra])
+    return plan.plan(cfg, tmp)
+
+
+@pytest.mark.parametrize("setting,value,default", [
+    ("episodes", "0", r"env.eval_episodes = 50"), ("episodes", "-3", r"env.eval_episodes = 50"),
+    ("episodes", "2.5", r"env.eval_episodes = 50"),
+    ("step_budget", "0", r"env.planner.step_budget = 50"), ("step_budget", "-1", r"env.planner.step_budget = 50"),
+])
+def test_plan_refuses_zero_or_negative_counts(tmp_path, setting, value, default):
+    """0 is not "unset": it used to run the task's default (50 episodes / 50 steps) without a word."""
+    with pytest.raises(ValueError, match=rf"^{setting}={value} is invalid: {setting} must be an integer >= 1, or null "
+                                         rf"for the task's default \({default}\)$"):
+        plan_with("wall", f"{setting}={value}", tmp=tmp_path)
+
+
+def test_null_counts_are_the_tasks_defaults(smoke_dense_ckpt, tmp_path):
+    res = plan_with("wall", "episodes=null", "step_budget=null", "env.eval_episodes=1", "env.planner.step_budget=5",
+                    "planner.num_samples=4", "planner.num_elites=2", "planner.iterations=1",
+                    ckpt=smoke_dense_ckpt, tmp=tmp_path)
+    assert res["episodes"] == 1 and res["settings"]["episodes"] == 1
+    assert res["settings"]["step_budget_env_steps"] == 5 and res["episodes_detail"][0]["env_steps"] <= 5
+
+
+def test_plan_refuses_a_dataset_its_task_does_not_use(tmp_path):
+    """Wall's goals come from env.sample_start_goal: a dataset= would be ignored, so it is an error instead."""
+    with pytest.raises(ValueError, match=r"dataset=/nonexistent was given \(and that path does not exist\), but "
+                                         r"env=wall does not use a dataset: its goals come from env.sample_start_goal"):
+        plan_with("wall", "dataset=/nonexistent", tmp=tmp_path)
+    with pytest.raises(ValueError, match=rf"dataset={tmp_path} was given, but env=pointmaze does not use a dataset"):
+        plan_with("pointmaze", f"dataset={tmp_path}", tmp=tmp_path)
+
+
+def test_plan_refuses_a_goal_dataset_that_is_not_one(tmp_path):
+    from ddpwm.data.collect import collect
+
+    with pytest.raises(FileNotFoundError, match=r"dataset=/nonexistent/pusht_val: dataset folder "
+                                                r"/nonexistent/pusht_val does not exist"):
+        plan_with("pusht", "dataset=/nonexistent/pusht_val", tmp=tmp_path)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(FileNotFoundError, match=rf"dataset={empty}: dataset folder {empty} holds no \*.mcap shards"):
+        plan_with("pusht", f"dataset={empty}", tmp=tmp_path)
+    a_file = tmp_path / "episodes.txt"
+    a_file.write_text("x")
+    with pytest.raises(NotADirectoryError, match=rf"dataset={a_file}: {a_file} is a file, not a dataset folder"):
+        plan_with("pusht", f"dataset={a_file}", tmp=tmp_path)
+    wall_data = tmp_path / "wall_data"
+    collect(env="wall", episodes=1, output_dir=wall_data, episode_length=5, env_kwargs={"img_size": 16},
+            workers=0, seed=0, progress=False)
+    with pytest.raises(ValueError, match=rf"dataset={wall_data} holds ddpwm/Wall-v0 episodes, but env=pusht"):
+        plan_with("pusht", f"dataset={wall_data}", tmp=tmp_path)
+
+
+def test_resolve_run_settings_opens_a_goal_dataset_of_the_task(tmp_path):
+    from ddpwm.data.collect import collect
+    from ddpwm.planning.evaluate import resolve_run_settings
+
+    collect(env="pusht", episodes=1, output_dir=tmp_path, episode_length=5, env_kwargs={"img_size": 16},
+            workers=0, seed=0, progress=False)
+    env = {"name": "pusht", "id": "ddpwm/PushT-v0", "goal_horizon": 5, "eval_episodes": 50,
+           "planner": {"step_budget": 50}}
+    run = resolve_run_settings(env, None, 7, str(tmp_path))
+    assert (run["episodes"], run["step_budget"], len(run["dataset"])) == (50, 7, 1)
+    assert resolve_run_settings(env)["dataset"] is None

@@ -133,4 +133,4 @@ def test_wrong_stage_or_missing_previous_stage_is_refused(chain, smoke_data_root
     bad = tmp_path / "not_a.ckpt"
     bad.write_bytes(b"garbage")
     msg = _instantiate_module(compose_train, smoke_overrides(tmp_path, smoke_data_root, "stage=primary", f"init_from={bad}"))
-    assert "not a readable torch checkpoint" in msg
+    assert "not a readable torch file" in msg and str(bad) in msg
