@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Sequence
 
@@ -31,11 +30,9 @@ def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: int = 10) -
     if len(frames) == 0:
         raise ValueError(f"write_video {path}: no frames")
     h, w = frames[0].shape[:2]
-    with atomic_path(path) as tmp:
-        # VideoWriter chooses the container from the file's suffix, which the atomic temp name lacks: encode to
-        # a sibling ending in .mp4 (also a hidden temp name), then move it onto the temp file
-        staged = tmp.with_name(tmp.name + ".mp4")
-        writer = cv2.VideoWriter(str(staged), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    # VideoWriter picks the container from the file's suffix: the temp file keeps ".mp4"
+    with atomic_path(path, keep_suffix=True) as tmp:
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
         try:
             if not writer.isOpened():
                 raise RuntimeError(f"write_video {path}: OpenCV could not open an mp4v writer")
@@ -43,9 +40,6 @@ def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: int = 10) -
                 if f.shape != (h, w, 3) or f.dtype != np.uint8:
                     raise ValueError(f"write_video {path}: frames must all be ({h}, {w}, 3) uint8, got {f.shape} {f.dtype}")
                 writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-            writer.release()
-            os.replace(staged, tmp)
         finally:
             writer.release()
-            staged.unlink(missing_ok=True)
     return path

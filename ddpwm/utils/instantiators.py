@@ -10,6 +10,8 @@ from lightning.pytorch import Callback
 from lightning.pytorch.loggers import Logger, MLFlowLogger
 from omegaconf import DictConfig, open_dict
 
+from ddpwm.utils.io import write_text_atomic
+
 log = logging.getLogger(__name__)
 
 #: file in a stage folder that remembers the MLflow run, so a resumed stage logs into the same run
@@ -55,9 +57,6 @@ def instantiate_loggers(logger_cfg: DictConfig | None, output_dir: str | Path, r
         log.info("Instantiating logger %s <%s>", name, target)
         logger = hydra.utils.instantiate(node)
         if isinstance(logger, MLFlowLogger):
-            run_id_file.parent.mkdir(parents=True, exist_ok=True)
-            tmp = run_id_file.with_suffix(".tmp")
-            tmp.write_text(str(logger.run_id))
-            tmp.replace(run_id_file)
+            write_text_atomic(run_id_file, str(logger.run_id))
         loggers.append(logger)
     return loggers

@@ -29,10 +29,12 @@ class UnsafeOrBadFile(ValueError):
     """A torch file that is missing, unreadable, or refused by ``weights_only=True``; the message names it."""
 
 
-def temp_path_for(path: str | os.PathLike) -> Path:
-    """A fresh hidden temp path beside ``path`` (``.<name>.tmp-<pid>-<random>``), not yet created."""
+def temp_path_for(path: str | os.PathLike, keep_suffix: bool = False) -> Path:
+    """A fresh hidden temp path beside ``path`` (``.<name>.tmp-<pid>-<random>``), not yet created.
+    ``keep_suffix``: end it with ``path``'s suffix too, for writers that pick a format from it (OpenCV)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{TMP_PREFIX}{path.name}{TMP_INFIX}{os.getpid()}-")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{TMP_PREFIX}{path.name}{TMP_INFIX}{os.getpid()}-",
+                               suffix=path.suffix if keep_suffix else "")
     os.close(fd)
     return Path(tmp)
 
@@ -57,15 +59,15 @@ def _fsync_dir(folder: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, fsync: bool = True) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, fsync: bool = True, keep_suffix: bool = False) -> Iterator[Path]:
     """Yield a temp path beside ``path``; whatever the block writes there is renamed onto ``path`` on success.
 
     For writers that need a file name rather than a file object (``torch.save``, ``np.save``, libraries). On any
-    exception the temp file is deleted and ``path`` is untouched.
+    exception the temp file is deleted and ``path`` is untouched. ``keep_suffix``: see :func:`temp_path_for`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path_for(path)
+    tmp = temp_path_for(path, keep_suffix=keep_suffix)
     try:
         yield tmp
         if fsync:
