@@ -6,10 +6,10 @@ defaults:
   - _self_
 
 episodes: 100
-output_dir: null          # required: the dataset folder (shards + stats.json)
-episode_length: ${env.episode_length}   # env steps per episode (frames = steps + 1)
+output_dir: null          # required: the dataset folder (shards + manifest.json); a rerun resumes it
+episode_length: ${env.episode_length}   # env steps per episode, >= 1 (frames = steps + 1)
 shard_size: 50            # episodes per MCAP shard (one worker writes one shard)
-workers: 2                # spawn worker processes; 0 collects in this process
+workers: 2                # spawn worker processes; 0 collects in this process (SIGINT/SIGTERM stop them cleanly)
 seed: 0                   # run seed; episode i uses SeedSequence([seed, i])
 progress: true
 

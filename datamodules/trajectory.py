@@ -3,8 +3,9 @@
 A window is ``T = num_hist + num_pred`` frames taken every ``frameskip`` env steps from one episode (windows
 start at every ``window_stride``-th step). Its model-step actions are the ``frameskip`` env actions between
 consecutive window frames, concatenated (Push-T: 5 x 2 = 10 values). Episodes are split into train/val with
-a seeded permutation; action and proprio are z-scored per env dimension with training-split statistics, which
-are also written to ``stats.json`` beside the shards (keyed by dataset fingerprint, split seed and val fraction).
+a seeded permutation; action and proprio are z-scored per env dimension with training-split statistics, kept in
+memory and also written to ``stats.json`` beside the shards (keyed by dataset fingerprint, split seed and val
+fraction) when the folder is writable; a read-only dataset trains the same, without the file.
 
 Batches are served whole: the sampler yields lists of window ids and :class:`WindowSet` gathers them with one
 vectorised NumPy index per field (memmap rows for images/tokens), because per-item ``__getitem__`` + collate
@@ -13,11 +14,11 @@ costs more than the data itself at thousands of windows per second.
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
 import sys
-import uuid
 import warnings
 from pathlib import Path
 from typing import Any, Mapping
@@ -30,6 +31,7 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, RandomSampler, S
 from ddpwm.data.cache import dataset_fingerprint, feature_cache, frame_offsets, image_cache, resize_frames
 from ddpwm.data.reader import TrajectoryDataset
 from ddpwm.data.split import normalisation_stats, split_episodes
+from ddpwm.utils.io import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -330,7 +332,8 @@ class TrajectoryDataModule(L.LightningDataModule):
         return stats
 
     def _store_stats(self, ds, train_eps, stats) -> None:
-        """Write the statistics into ``stats.json`` beside the shards (atomically); a read-only folder is fine."""
+        """Add the statistics to ``stats.json`` beside the shards (atomically, for the analyses that read it).
+        Training uses them from memory, so a folder that cannot be written (read-only) only skips the file."""
         path = self.data_dir / "stats.json"
         key = f"dataset={dataset_fingerprint(ds)}/split_seed={self.split_seed}/val_fraction={self.val_fraction}"
         entry = {**stats, "train_episodes": [ds.refs[e].index for e in train_eps]}
@@ -338,16 +341,18 @@ class TrajectoryDataModule(L.LightningDataModule):
             table = json.loads(path.read_text()) if path.exists() else {}
         except (OSError, ValueError):
             table = {}
+        if not isinstance(table, dict):
+            table = {}
         if table.get(key) == entry:
             return
         table[key] = entry
-        tmp = path.with_name(f".stats.json.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
         try:
-            tmp.write_text(json.dumps(table, indent=1))
-            os.replace(tmp, path)
+            with atomic_write(path) as f:
+                f.write(json.dumps(table, indent=1) + "\n")
         except OSError as e:
-            tmp.unlink(missing_ok=True)
-            log.warning("could not store normalisation statistics in %s: %s", path, e)
+            read_only = e.errno in (errno.EROFS, errno.EACCES, errno.EPERM)
+            log.log(logging.INFO if read_only else logging.WARNING, "normalisation statistics not stored in %s "
+                    "(%s); they are used from memory", path, e.strerror or e)
 
     # -- loaders -------------------------------------------------------------------------------------------
     def _loader(self, ws: WindowSet, train: bool) -> DataLoader:

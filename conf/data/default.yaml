@@ -18,7 +18,7 @@ image_cache: true         # frames decoded + resized once into a uint8 memmap; f
 cache_batch_size: 64
 cache_autocast: null      # null: the encoder's own dtype; true: bf16 autocast (part of the cache key)
 token_dtype: float16      # served tokens as cached; the model casts them on its device (float32: cast here)
-strict: true              # false: skip damaged episodes with a warning
+strict: true              # a shard missing/altered vs manifest.json or a damaged episode is an error; false: skip them (one warning)
 window_stride: 1
 seed: ${oc.select:seed,0}
 pin_memory: false

@@ -1,4 +1,5 @@
-"""Trajectory data on MCAP: the layout (:mod:`.format`), writer, reader, collection, ingestion, feature cache."""
+"""Trajectory data on MCAP: the layout (:mod:`.format`), writer, reader, manifest (:mod:`.manifest`), collection,
+ingestion, feature cache."""
 
 from ddpwm.data.format import FORMAT_VERSION, DatasetFormatError, Episode
 from ddpwm.data.reader import TrajectoryDataset

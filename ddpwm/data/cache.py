@@ -25,43 +25,19 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ddpwm.data.files import cache_root, file_digests
 from ddpwm.data.reader import TrajectoryDataset
+from ddpwm.utils.io import write_json_atomic
 
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
 
 
-def cache_root() -> Path:
-    """``$DDPWM_CACHE_DIR`` or ``~/.cache/ddpwm``."""
-    return Path(os.environ.get("DDPWM_CACHE_DIR", "~/.cache/ddpwm")).expanduser()
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def file_digest(path: Path) -> str:
-    """blake2b of a file's bytes, memoised under the cache root by (path, size, mtime, inode)."""
-    st = path.stat()
-    stamp = [str(path.resolve()), st.st_size, st.st_mtime_ns, st.st_ino]
-    memo_dir = cache_root() / "digests"
-    memo = memo_dir / (hashlib.blake2b(str(stamp[0]).encode(), digest_size=16).hexdigest() + ".json")
-    with contextlib.suppress(OSError, ValueError, KeyError):
-        rec = json.loads(memo.read_text())
-        if rec["stamp"] == stamp:
-            return rec["digest"]
-    h = hashlib.blake2b(digest_size=20)
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    digest = h.hexdigest()
-    with contextlib.suppress(OSError):
-        memo_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write_text(memo, json.dumps({"stamp": stamp, "digest": digest}))
-    return digest
+    """blake2b-160 of a file's bytes, memoised under the cache root by (path, size, mtime, inode) together with
+    the sha256 the dataset manifest checks (:func:`ddpwm.data.files.file_digests`: one read gives both)."""
+    return file_digests(path).blake2b
 
 
 def dataset_fingerprint(ds: TrajectoryDataset) -> str:
@@ -131,8 +107,7 @@ class MemmapCache:
             fill(out)
             out.flush()
             del out
-            manifest = {"key_fields": self.key_fields, "complete": True}
-            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+            write_json_atomic(tmp / "manifest.json", {"key_fields": self.key_fields, "complete": True})
             if self.dir.exists():
                 shutil.rmtree(self.dir)
             os.replace(tmp, self.dir)

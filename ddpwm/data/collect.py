@@ -2,10 +2,15 @@
 output_dir=DIR`` (Hydra app, ``conf/collect.yaml``).
 
 Episodes are grouped into shards of ``shard_size``; shard k holds episodes ``k*M ... k*M+M-1`` and is written
-by one worker process (``spawn`` context: forked children of a process that initialised taichi hang) into a
-temp file renamed into place when complete. A rerun skips the shards already present (after checking that they
-were made with the same settings) and removes temp files of interrupted runs, so it resumes where it stopped.
-Episode i uses env seed ``SeedSequence([seed, i])``, so a dataset does not depend on sharding or workers.
+by one worker process (:mod:`ddpwm.data.workers`) into a temp file renamed into place when complete; the parent
+then adds it to ``manifest.json`` (:mod:`ddpwm.data.manifest`). Episode i uses env seed
+``SeedSequence([seed, i])``, so a dataset does not depend on sharding or workers.
+
+Resuming: a rerun with the same settings removes temp files of interrupted runs, keeps every shard that checks
+out in full (its manifest sha256, every message) and collects the rest; a damaged shard is moved aside to
+``<name>.corrupt`` and collected again (:mod:`ddpwm.data.resume`). SIGINT or SIGTERM stops the workers within
+seconds, keeps only whole shards and exits non-zero saying how to resume; workers whose parent is killed
+(SIGKILL) notice and exit within seconds.
 """
 
 from __future__ import annotations
@@ -13,23 +18,24 @@ from __future__ import annotations
 import json
 import logging
 import math
-import multiprocessing as mp
 import os
-import queue
+import shlex
+import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from ddpwm.data import format as fmt
-from ddpwm.data.writer import ShardWriter, check_existing_shard, dataset_record
+from ddpwm.data import manifest as mf
+from ddpwm.data.resume import check_existing_shard, read_manifest_for_resume, remove_stale_temp_files
+from ddpwm.data.workers import Interrupted, StopSignals, exit_code, hold_stop, run_tasks
+from ddpwm.data.writer import ShardWriter, dataset_record
 
 log = logging.getLogger(__name__)
 
 _ENV = None  # (env id + kwargs, env): the worker's env, made once per process and task
-_PROGRESS = None  # queue of finished-episode ticks to the parent's progress bar
 
 
 def episode_seed(run_seed: int, index: int) -> int:
@@ -75,13 +81,12 @@ def _state(task, info) -> np.ndarray:
     return np.asarray(info["state"] if "state" in info else task.get_state(), np.float32).reshape(-1)
 
 
-def _init_worker(progress) -> None:
-    global _PROGRESS
-    _PROGRESS = progress
-
-
-def write_collected_shard(path: str, meta: dict[str, Any], indices: list[int], episode_length: int) -> str:
-    """Roll out episodes ``indices`` and write them to ``path`` (atomically); runs in a worker process."""
+def write_collected_shard(path: str, meta: dict[str, Any], indices: list[int], episode_length: int,
+                          progress: Callable[[int], None] | None = None,
+                          commit: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Roll out episodes ``indices``, write them to ``path`` (atomically) and return the shard's manifest entry;
+    runs in a worker process (or in this one with ``workers=0``). ``progress(1)`` after each episode;
+    ``commit(entry)`` once the shard is in place, before a stop signal can end the process."""
     global _ENV
     key = json.dumps([meta["env_id"], meta["env_kwargs"]], sort_keys=True)
     if _ENV is None or _ENV[0] != key:
@@ -92,9 +97,26 @@ def write_collected_shard(path: str, meta: dict[str, Any], indices: list[int], e
     with ShardWriter(path, meta) as w:
         for i in indices:
             w.add_episode(rollout(env, i, meta["seed"], episode_length))
-            if _PROGRESS is not None:
-                _PROGRESS.put(1)
-    return path
+            if progress is not None:
+                progress(1)
+        with hold_stop():  # a finished shard is renamed into place and recorded, or neither
+            w.close()
+            entry = mf.shard_entry(path, indices, w.frames)
+            if commit is not None:
+                commit(entry)
+    return entry
+
+
+def check_settings(episodes: int, episode_length: int, shard_size: int, workers: int) -> None:
+    """Refuse impossible settings before any env is made, naming the setting and its range."""
+    for name, value, low, what in (
+            ("episodes", episodes, 1, "episodes to collect"),
+            ("episode_length", episode_length, 1, "env steps per episode; an episode holds episode_length + 1 "
+                                                  "frames"),
+            ("shard_size", shard_size, 1, "episodes per shard"),
+            ("workers", workers, 0, "worker processes; 0 collects in this process")):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name}={value!r}: must be an integer >= {low} ({what})")
 
 
 def shard_plan(episodes: int, shard_size: int) -> list[list[int]]:
@@ -143,58 +165,59 @@ def collect(
     progress: bool = True,
 ) -> list[Path]:
     """Collect ``episodes`` episodes of ``env`` into ``output_dir`` (resuming); returns the shard paths.
-    ``workers=0`` collects in this process."""
+    ``workers=0`` collects in this process. SIGINT/SIGTERM raise :class:`~ddpwm.data.workers.Interrupted`
+    (a ``KeyboardInterrupt``) once the workers are stopped; the shards finished by then are kept and listed in
+    the manifest."""
     from tqdm.auto import tqdm
 
+    check_settings(episodes, episode_length, shard_size, workers)
     out = Path(output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".shard_*.mcap.tmp-*"):  # left by a killed run; never a finished shard
-        stale.unlink()
-    meta = probe_record(env, dict(env_kwargs or {}), frameskip, seed)
-    plan = shard_plan(episodes, shard_size)
-    todo = []
-    for k, indices in enumerate(plan):
-        path = shard_path(out, k)
-        if path.exists():
-            check_existing_shard(path, meta, indices)
-        else:
-            todo.append((k, indices))
-    done = sum(len(ix) for k, ix in enumerate(plan) if (k, ix) not in todo)
-    extra = sorted(p.name for p in out.glob("shard_*.mcap") if p not in {shard_path(out, k) for k in range(len(plan))})
-    if extra:
-        raise ValueError(f"{out}: holds shards beyond the {len(plan)} planned for episodes={episodes}, "
-                         f"shard_size={shard_size}: {extra}; use the same settings or another output_dir")
-    bar = tqdm(total=episodes, initial=done, desc=f"collecting {meta['env_id']}", unit="ep", disable=not progress)
-    try:
-        if workers <= 0:
-            for k, indices in todo:
-                write_collected_shard(str(shard_path(out, k)), meta, indices, episode_length)
-                bar.update(len(indices))
-        else:
-            ctx = mp.get_context("spawn")
-            ticks = ctx.Queue()
-            with ProcessPoolExecutor(max_workers=min(workers, max(len(todo), 1)), mp_context=ctx,
-                                     initializer=_init_worker, initargs=(ticks,)) as pool:
-                pending = {pool.submit(write_collected_shard, str(shard_path(out, k)), meta, ix, episode_length)
-                           for k, ix in todo}
-                while pending:
-                    finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                    _drain(ticks, bar)
-                    for f in finished:
-                        f.result()  # re-raise a worker's error
-                time.sleep(0.05)
-                _drain(ticks, bar)
-    finally:
-        bar.close()
-    return [shard_path(out, k) for k in range(len(plan))]
+    with StopSignals() as stop:
+        out.mkdir(parents=True, exist_ok=True)
+        remove_stale_temp_files(out)
+        meta = probe_record(env, dict(env_kwargs or {}), frameskip, seed)
+        plan = shard_plan(episodes, shard_size)
+        old = read_manifest_for_resume(out)
+        listed = {} if old is None else {s["name"]: s for s in old["shards"]}
+        manifest = mf.new_manifest(meta, planned_episodes=episodes)
+        todo = []
+        for k, indices in enumerate(plan):
+            path = shard_path(out, k)
+            entry = check_existing_shard(path, meta, indices, listed.get(path.name)) if path.exists() else None
+            if entry is None:
+                todo.append((k, indices))
+            else:
+                mf.set_shard(manifest, entry)
+        planned = {shard_path(out, k) for k in range(len(plan))}
+        extra = sorted(p.name for p in out.glob("shard_*.mcap") if p not in planned)
+        if extra:
+            raise ValueError(f"{out}: holds shards beyond the {len(plan)} planned for episodes={episodes}, "
+                             f"shard_size={shard_size}: {extra}; use the same settings or another output_dir")
+        mf.write_manifest(out, manifest)  # the verified shards, also when none is left to collect
 
+        def finished(k: int, entry: dict[str, Any]) -> None:
+            mf.set_shard(manifest, entry)
+            mf.write_manifest(out, manifest)
 
-def _drain(ticks, bar) -> None:
-    while True:
+        bar = tqdm(total=episodes, initial=manifest["episodes"], desc=f"collecting {meta['env_id']}", unit="ep",
+                   disable=not progress)
         try:
-            bar.update(ticks.get_nowait())
-        except queue.Empty:
-            return
+            if workers <= 0:
+                for k, indices in todo:
+                    write_collected_shard(str(shard_path(out, k)), meta, indices, episode_length,
+                                          progress=bar.update, commit=lambda entry, k=k: finished(k, entry))
+            elif todo:
+                tasks = [(k, (str(shard_path(out, k)), meta, ix, episode_length)) for k, ix in todo]
+                run_tasks(write_collected_shard, tasks, workers, stop, on_done=finished, on_tick=bar.update,
+                          describe=lambda k: shard_path(out, k).name)
+        except Interrupted as e:
+            remove_stale_temp_files(out)  # left only by a worker that had to be killed
+            raise Interrupted(e.signum, f"{e}; {len(manifest['shards'])} of {len(plan)} shards of {out} are "
+                                        f"complete ({manifest['episodes']} of {episodes} episodes), each kept and "
+                                        f"listed in {mf.MANIFEST_NAME}") from None
+        finally:
+            bar.close()
+    return [shard_path(out, k) for k in range(len(plan))]
 
 
 def main() -> None:
@@ -209,9 +232,15 @@ def main() -> None:
             raise ValueError("output_dir is required: python -m ddpwm.data.collect env=wall output_dir=DIR")
         kwargs = OmegaConf.to_container(cfg.env.kwargs, resolve=True)
         t0 = time.perf_counter()
-        shards = collect(env=cfg.env.name, episodes=cfg.episodes, output_dir=cfg.output_dir,
-                         episode_length=cfg.episode_length, env_kwargs=kwargs, shard_size=cfg.shard_size,
-                         workers=cfg.workers, seed=cfg.seed, frameskip=cfg.env.frameskip, progress=cfg.progress)
+        try:
+            shards = collect(env=cfg.env.name, episodes=cfg.episodes, output_dir=cfg.output_dir,
+                             episode_length=cfg.episode_length, env_kwargs=kwargs, shard_size=cfg.shard_size,
+                             workers=cfg.workers, seed=cfg.seed, frameskip=cfg.env.frameskip, progress=cfg.progress)
+        except KeyboardInterrupt as e:  # SIGINT/SIGTERM (Interrupted) or a Ctrl-C outside the handlers
+            command = shlex.join(["python", "-m", "ddpwm.data.collect", *sys.argv[1:]])
+            print(f"collection stopped: {e or 'interrupted'}. Only whole shards were kept; run the same command "
+                  f"again to resume:\n  {command}", file=sys.stderr, flush=True)
+            sys.exit(exit_code(e))
         log.info("%d shards in %s (%.1f s)", len(shards), cfg.output_dir, time.perf_counter() - t0)
 
     _run()

@@ -1,6 +1,8 @@
-"""The ddpwm trajectory layout on MCAP, format version 1.
+"""The ddpwm trajectory layout on MCAP, format version 2 (version 1 still reads).
 
-A dataset is a folder of MCAP shards (``*.mcap``); each shard holds whole episodes.
+A dataset is a folder of MCAP shards (``*.mcap``); each shard holds whole episodes. Beside them,
+``manifest.json`` (:mod:`ddpwm.data.manifest`) lists every shard with its size, sha256 and episodes, so a
+missing, truncated, altered or foreign shard is found by name.
 
 Channels (message encoding ``protobuf``, schemas stored in the file, so any MCAP tool decodes them):
 
@@ -29,11 +31,21 @@ Metadata records (every value is a JSON document, so numbers and dicts survive t
 - ``ddpwm.episode`` (one per episode): ``index`` (dataset-wide), ``length`` (frames T), ``start_time``,
   ``end_time`` (log times of its first and last frame, ns), ``seed`` (env seed or null).
 
+Both records also carry ``checksum``: the sha256 hex digest of the canonical JSON (:func:`canonical_json`) of
+the record's other fields, decoded. MCAP protects chunks with CRCs but not metadata, so without it an edited
+byte (``frameskip`` 5 -> 3) would read as valid data.
+
+Versions: ``format_version`` 2 (written now) requires ``checksum`` in every record; version 1 (written before
+checksums and manifests) has none and still reads, its integrity unchecked, which the reader's warning about
+the missing manifest says. The two differ in nothing else, so a version-1 dataset resumed by a newer collect
+may hold shards of both versions; comparisons between dataset records ignore ``format_version``.
+
 Chunks are zstd-compressed with message indexes, so a reader seeks straight to an episode.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from typing import Any
@@ -44,8 +56,11 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf import timestamp_pb2  # noqa: F401  (registers google/protobuf/timestamp.proto in the pool)
 
-FORMAT_VERSION = 1
-SUPPORTED_VERSIONS = (1,)
+FORMAT_VERSION = 2
+SUPPORTED_VERSIONS = (1, 2)
+#: the first version whose records carry (and must carry) a checksum
+CHECKSUM_VERSION = 2
+CHECKSUM_FIELD = "checksum"
 
 CAMERA_TOPIC = "/camera"
 ACTION_TOPIC = "/action"
@@ -113,6 +128,50 @@ class Episode:
 def encode_record(fields: dict[str, Any]) -> dict[str, str]:
     """Metadata record values as JSON strings."""
     return {k: json.dumps(v) for k, v in fields.items()}
+
+
+def canonical_json(fields: dict[str, Any]) -> str:
+    """The byte-stable JSON a record checksum is computed over: keys sorted, no spaces, ASCII only."""
+    return json.dumps(fields, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def record_checksum(fields: dict[str, Any]) -> str:
+    """sha256 hex digest of the canonical JSON of ``fields`` without their ``checksum``."""
+    body = {k: v for k, v in fields.items() if k != CHECKSUM_FIELD}
+    return hashlib.sha256(canonical_json(body).encode()).hexdigest()
+
+
+def seal_record(fields: dict[str, Any]) -> dict[str, Any]:
+    """``fields`` (as they will decode: tuples become lists) plus their ``checksum``, ready for
+    :func:`encode_record`."""
+    body = {k: json.loads(json.dumps(v)) for k, v in fields.items() if k != CHECKSUM_FIELD}
+    return {**body, CHECKSUM_FIELD: record_checksum(body)}
+
+
+def check_record(fields: dict[str, Any], name: str, where: str, required: bool) -> dict[str, Any]:
+    """Verify a decoded record's ``checksum`` and return the record without it. ``required``: a record without
+    one is an error (format version >= 2); otherwise (version 1) it is accepted unchecked."""
+    body = {k: v for k, v in fields.items() if k != CHECKSUM_FIELD}
+    if CHECKSUM_FIELD not in fields:
+        if required:
+            raise DatasetFormatError(
+                f"{where}: metadata record {name!r} has no {CHECKSUM_FIELD!r} field, which format_version >= "
+                f"{CHECKSUM_VERSION} requires (record: {canonical_json(body)}); "
+                "it was rewritten by another tool: restore the shard or re-collect it")
+        return body
+    stored, computed = fields[CHECKSUM_FIELD], record_checksum(body)
+    if stored != computed:
+        raise DatasetFormatError(
+            f"{where}: metadata record {name!r} fails its checksum: it holds {canonical_json(body)}, which hashes "
+            f"to {computed}, but its checksum is {stored}; a field was edited or damaged after the shard was "
+            "written, so none of its values can be trusted: restore the shard or re-collect it")
+    return body
+
+
+def dataset_record_diff(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Fields in which two dataset records differ, ignoring ``format_version`` and ``checksum``."""
+    skip = {"format_version", CHECKSUM_FIELD}
+    return sorted(k for k in (set(a) | set(b)) - skip if a.get(k) != b.get(k))
 
 
 def decode_record(data: dict[str, str], where: str) -> dict[str, Any]:

@@ -20,7 +20,9 @@ Source layouts (as DINO-WM's loaders read them):
 
 DINO-WM stores one action per frame; action t leads from frame t to t+1, so the action of an episode's last
 frame (which leads nowhere recorded) is dropped. Float images in [0, 1] become uint8; ``--image-size`` resizes
-with INTER_AREA. Shards are written atomically and a rerun skips the shards already converted.
+with INTER_AREA. Shards are written atomically and listed in ``manifest.json`` (:mod:`ddpwm.data.manifest`) as
+they are finished; a rerun keeps the shards already converted that check out in full and converts the rest
+(a damaged one is moved aside to ``<name>.corrupt`` and converted again, :mod:`ddpwm.data.resume`).
 """
 
 from __future__ import annotations
@@ -36,8 +38,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ddpwm.data import manifest as mf
 from ddpwm.data.format import DEFAULT_DT_NS, Episode
-from ddpwm.data.writer import ShardWriter, check_existing_shard, dataset_record
+from ddpwm.data.resume import check_existing_shard, read_manifest_for_resume, remove_stale_temp_files
+from ddpwm.data.writer import ShardWriter, dataset_record
 
 #: format -> (env id, DINO-WM frameskip); deformable picks rope or granular with --env
 FORMATS = {
@@ -259,19 +263,23 @@ def _ingest_one(fmt_name, src: Path, dst: Path, env, image_size, shard_size, pro
         source=f"ddpwm.data.ingest --format {fmt_name} {src.resolve()}",
     )
     dst.mkdir(parents=True, exist_ok=True)
-    for stale in dst.glob(".shard_*.mcap.tmp-*"):
-        stale.unlink()
+    remove_stale_temp_files(dst)
     n_shards = math.ceil(source.count / shard_size)
+    old = read_manifest_for_resume(dst)
+    listed = {} if old is None else {s["name"]: s for s in old["shards"]}
+    manifest = mf.new_manifest(meta, planned_episodes=source.count)
     bar = tqdm(total=source.count, desc=f"ingesting {src}", unit="ep", disable=not progress)
     for k in range(n_shards):
         indices = list(range(k * shard_size, min((k + 1) * shard_size, source.count)))
         path = dst / f"shard_{k:05d}.mcap"
-        if path.exists():
-            check_existing_shard(path, meta, indices)
-        else:
+        entry = check_existing_shard(path, meta, indices, listed.get(path.name)) if path.exists() else None
+        if entry is None:
             with ShardWriter(path, meta) as w:
                 for i in indices:
                     w.add_episode(first if i == 0 else source.episode(i, image_size))
+            entry = mf.shard_entry(path, indices, w.frames)
+        mf.set_shard(manifest, entry)
+        mf.write_manifest(dst, manifest)
         bar.update(len(indices))
     bar.close()
     return dst, meta

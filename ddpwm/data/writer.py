@@ -11,6 +11,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 from ddpwm.data import format as fmt
+from ddpwm.utils.io import atomic_path
 
 #: chunks also close at every episode end; this bounds a chunk inside an episode, so reading a few frames
 #: (windows served straight from the MCAP files) decompresses about 0.5 MiB
@@ -48,9 +49,15 @@ def dataset_record(
     }
 
 
+class _Aborted(Exception):
+    """Thrown into the atomic write of an aborted shard, so it deletes its temp file."""
+
+
 class ShardWriter:
-    """Write whole episodes into ``path``: data goes to a temp file beside it, renamed onto ``path`` by
-    :meth:`close`; if the ``with`` block raises, the temp file is deleted and ``path`` is never created.
+    """Write whole episodes into ``path``: data goes to a hidden temp file beside it
+    (:func:`ddpwm.utils.io.atomic_path`), fsynced and renamed onto ``path`` by :meth:`close`; if the ``with``
+    block raises (an error, or a signal turned into an exception), the temp file is deleted and ``path`` is never
+    created. Both metadata records are sealed with their checksum (:func:`ddpwm.data.format.seal_record`).
 
     >>> with ShardWriter("shard_00000.mcap", meta) as w:  # doctest: +SKIP
     ...     w.add_episode(episode)
@@ -60,22 +67,34 @@ class ShardWriter:
         missing = [k for k in fmt.DATASET_FIELDS if k not in meta]
         if missing:
             raise ValueError(f"dataset metadata for {path} lacks fields {missing}")
+        if compression not in ("zstd", "lz4"):
+            raise ValueError(f"compression must be 'zstd' or 'lz4', got {compression!r}")
         self.path = Path(path)
         self.meta = dict(meta)
-        self.tmp_path = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
-        self._file = open(self.tmp_path, "wb")
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
-        self._writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=comp)
-        self._writer.start(profile=fmt.PROFILE, library="ddpwm")
-        self._writer.add_metadata(fmt.DATASET_RECORD, fmt.encode_record(self.meta))
-        self._channels = {}
-        for topic in fmt.TOPICS:
-            cls = fmt.CompressedImage if topic == fmt.CAMERA_TOPIC else fmt.Float32Array
-            schema_id = register_schema(self._writer, cls)
-            self._channels[topic] = self._writer.register_channel(topic, "protobuf", schema_id)
+        self._closed = True  # until the temp file is open: nothing to abort
+        self._atomic = atomic_path(self.path)
+        self.tmp_path = self._atomic.__enter__()
+        try:
+            self._file = open(self.tmp_path, "wb")
+        except BaseException:
+            self._atomic.__exit__(_Aborted, _Aborted(), None)
+            raise
+        self._closed = False
+        try:
+            comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}[compression]
+            self._writer = Writer(self._file, chunk_size=CHUNK_SIZE, compression=comp)
+            self._writer.start(profile=fmt.PROFILE, library="ddpwm")
+            self._writer.add_metadata(fmt.DATASET_RECORD, fmt.encode_record(fmt.seal_record(self.meta)))
+            self._channels = {}
+            for topic in fmt.TOPICS:
+                cls = fmt.CompressedImage if topic == fmt.CAMERA_TOPIC else fmt.Float32Array
+                schema_id = register_schema(self._writer, cls)
+                self._channels[topic] = self._writer.register_channel(topic, "protobuf", schema_id)
+        except BaseException:
+            self.abort()
+            raise
         self._clock = 0  # ns, the control clock of this shard
         self.episodes: list[dict[str, Any]] = []
-        self._closed = False
 
     def add_episode(self, ep: fmt.Episode) -> dict[str, Any]:
         """Append one episode (validated against the dataset record); returns its ``ddpwm.episode`` record."""
@@ -110,7 +129,7 @@ class ShardWriter:
         self._writer.flush()
         end = start + (T - 1) * dt
         record = {"index": int(ep.index), "length": T, "start_time": start, "end_time": end, "seed": ep.seed}
-        self._writer.add_metadata(fmt.EPISODE_RECORD, fmt.encode_record(record))
+        self._writer.add_metadata(fmt.EPISODE_RECORD, fmt.encode_record(fmt.seal_record(record)))
         self.episodes.append(record)
         self._clock = end + 2 * dt  # a one-step gap on the clock between episodes
         return record
@@ -118,23 +137,32 @@ class ShardWriter:
     def _write(self, topic: str, msg: Any, ts: int) -> None:
         self._writer.add_message(self._channels[topic], log_time=ts, data=msg.SerializeToString(), publish_time=ts)
 
+    @property
+    def frames(self) -> int:
+        """Frames written so far."""
+        return sum(r["length"] for r in self.episodes)
+
     def close(self) -> Path:
         """Finish the file (summary, indexes), fsync it and rename it onto ``path``."""
         if not self._closed:
-            self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-            os.replace(self.tmp_path, self.path)
+            try:
+                self._writer.finish()
+                self._file.close()
+            except BaseException:
+                self.abort()
+                raise
             self._closed = True
+            self._atomic.__exit__(None, None, None)  # fsync, rename onto path, fsync the folder
         return self.path
 
     def abort(self) -> None:
         """Drop the temp file; ``path`` stays as it was."""
         if not self._closed:
-            self._file.close()
-            self.tmp_path.unlink(missing_ok=True)
             self._closed = True
+            try:
+                self._file.close()
+            finally:
+                self._atomic.__exit__(_Aborted, _Aborted(), None)
 
     def __enter__(self) -> "ShardWriter":
         return self
@@ -152,21 +180,3 @@ def write_shard(path: str | os.PathLike, meta: dict[str, Any], episodes) -> Path
         for ep in episodes:
             w.add_episode(ep)
     return Path(path)
-
-
-def check_existing_shard(path: Path, meta: dict[str, Any], indices: list[int]) -> None:
-    """Resuming a run: a shard already in the output folder must be complete and come from the same settings
-    (dataset record and planned episode indices); raises ``ValueError`` naming what differs."""
-    from ddpwm.data.reader import read_shard_index
-
-    try:
-        found, eps = read_shard_index(path)
-    except fmt.DatasetFormatError as e:
-        raise ValueError(f"{path}: an existing shard is unreadable ({e}); move it away to recollect it") from None
-    diff = sorted(k for k in set(meta) | set(found) if meta.get(k) != found.get(k))
-    if diff:
-        raise ValueError(f"{path}: made with other settings (fields {diff}: {[found.get(k) for k in diff]} vs "
-                         f"{[meta.get(k) for k in diff]}); use another output folder")
-    if [e.index for e in eps] != list(indices):
-        raise ValueError(f"{path}: holds episodes {[e.index for e in eps]}, this run plans {list(indices)} "
-                         "(episodes/shard_size changed?); use the same settings or another output folder")

@@ -15,7 +15,6 @@ depend on the machine and its load; ``--json`` also writes them to a file.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 

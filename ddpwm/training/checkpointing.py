@@ -143,6 +143,12 @@ class StageCheckpoint(ModelCheckpoint):
             self._previous_sigint = signal.signal(signal.SIGINT, on_sigint)
             self._previous_sigterm = signal.signal(signal.SIGTERM, on_sigterm)
 
+    def on_validation_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        # a stop asked for just before validation also waits for its end
+        if trainer.received_sigterm and self._signal is not None:
+            self._pending = True
+            trainer._signal_connector.received_sigterm = False
+
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         super().on_validation_end(trainer, pl_module)
         if not self._should_save_on_train_epoch_end(trainer) and self._epoch_complete:

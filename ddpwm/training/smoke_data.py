@@ -2,7 +2,9 @@
 
 It is collected with ``ddpwm.data.collect`` (the task's own data policy, per-episode seeds) into a folder named
 by its settings under ``smoke_data.root``; collection goes to a temporary folder renamed into place, so a killed
-run or a concurrent one (DDP ranks) never leaves a half-written dataset behind.
+run or a concurrent one (DDP ranks) never leaves a half-written dataset behind. ``collect`` writes its
+``manifest.json``; a smoke dataset made before manifests existed gets one once its shards check out in full, and
+one that fails the check is moved aside (``<name>.corrupt``) and collected again.
 """
 
 from __future__ import annotations
@@ -14,7 +16,10 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
+from ddpwm.data import manifest as mf
 from ddpwm.data.collect import collect
+from ddpwm.data.files import move_aside
+from ddpwm.data.format import DatasetFormatError
 from ddpwm.utils.config import to_plain
 
 log = logging.getLogger(__name__)
@@ -34,7 +39,7 @@ def ensure_smoke_dataset(cfg: DictConfig) -> Path:
                          "(python -m ddpwm.data.collect ... writes one) or use debug=smoke")
     spec = to_plain(cfg.smoke_data)
     out = smoke_dataset_dir(spec)
-    if any(out.glob("*.mcap")):
+    if any(out.glob("*.mcap")) and _has_manifest(out):
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
@@ -52,3 +57,19 @@ def ensure_smoke_dataset(cfg: DictConfig) -> Path:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _has_manifest(out: Path) -> bool:
+    """Give a smoke dataset of an older ddpwm its manifest; False (after moving it aside) if it fails the check."""
+    if (out / mf.MANIFEST_NAME).exists():
+        return True
+    try:
+        mf.write_manifest(out, mf.build_manifest(out))
+        return True
+    except DatasetFormatError as e:
+        log.warning("the smoke dataset %s is damaged (%s); moved it aside to %s, collecting it again", out, e,
+                    move_aside(out).name)
+        return False
+    except OSError as e:  # a read-only root: use it as it is (it opens with a warning about the manifest)
+        log.info("could not add a manifest to the smoke dataset %s (%s)", out, e)
+        return True

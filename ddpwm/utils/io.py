@@ -29,13 +29,28 @@ class UnsafeOrBadFile(ValueError):
     """A torch file that is missing, unreadable, or refused by ``weights_only=True``; the message names it."""
 
 
+def new_file_mode() -> int:
+    """The mode ``open(path, "w")`` gives a new file: 0o666 less the umask."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def temp_path_for(path: str | os.PathLike, keep_suffix: bool = False) -> Path:
-    """A fresh hidden temp path beside ``path`` (``.<name>.tmp-<pid>-<random>``), not yet created.
-    ``keep_suffix``: end it with ``path``'s suffix too, for writers that pick a format from it (OpenCV)."""
+    """Create an empty hidden temp file beside ``path`` (``.<name>.tmp-<pid>-<random>``) and return its path.
+
+    It gets the mode a plain ``open(path, "w")`` would give (``mkstemp`` makes it private, 0o600), or ``path``'s
+    own mode when ``path`` exists, so an atomic write changes a file's content and never its permissions.
+    ``keep_suffix``: end it with ``path``'s suffix too, for writers that pick a format from it (OpenCV).
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{TMP_PREFIX}{path.name}{TMP_INFIX}{os.getpid()}-",
                                suffix=path.suffix if keep_suffix else "")
-    os.close(fd)
+    try:
+        mode = path.stat().st_mode & 0o7777 if path.exists() else new_file_mode()
+        os.fchmod(fd, mode)
+    finally:
+        os.close(fd)
     return Path(tmp)
 
 

@@ -10,6 +10,7 @@ from mcap_protobuf.schema import register_schema
 
 from ddpwm.data import Episode, dataset_record, write_shard
 from ddpwm.data import format as fmt
+from ddpwm.data.manifest import build_manifest, write_manifest
 
 
 def make_episodes(n, lengths=None, size=16, action_dim=2, proprio_dim=2, state_dim=3, seed=0, start_index=0):
@@ -34,14 +35,16 @@ def make_meta(size=16, action_dim=2, proprio_dim=2, state_dim=3, frameskip=1):
                           policy="hand", seed=0, action_dim=action_dim, proprio_dim=proprio_dim, state_dim=state_dim)
 
 
-def forge_shard(path, meta, episodes, mutate=None, skip_topics=(), drop=()):
+def forge_shard(path, meta, episodes, mutate=None, skip_topics=(), drop=(), seal=True):
     """Write a shard by hand from the documented layout (format.py), letting a test damage it:
     ``mutate(topic, episode_index, step, values) -> values`` edits vectors before encoding; ``drop`` lists
-    (topic, episode_index, step) messages to leave out."""
+    (topic, episode_index, step) messages to leave out; ``seal=False`` leaves out the records' checksums (as
+    format version 1 did)."""
+    seal_ = fmt.seal_record if seal else dict
     with open(path, "wb") as f:
         w = Writer(f)
         w.start(profile=fmt.PROFILE, library="forge")
-        w.add_metadata(fmt.DATASET_RECORD, fmt.encode_record(meta))
+        w.add_metadata(fmt.DATASET_RECORD, fmt.encode_record(seal_(meta)))
         ch = {}
         for topic in fmt.TOPICS:
             if topic in skip_topics:
@@ -67,8 +70,9 @@ def forge_shard(path, meta, episodes, mutate=None, skip_topics=(), drop=()):
                         msg = fmt.encode_vector(vals, ep.index, t, ts)
                     w.add_message(ch[topic], log_time=ts, data=msg.SerializeToString(), publish_time=ts)
             w.flush()
-            w.add_metadata(fmt.EPISODE_RECORD, fmt.encode_record(
-                {"index": ep.index, "length": T, "start_time": clock, "end_time": clock + (T - 1) * dt, "seed": ep.seed}))
+            record = {"index": ep.index, "length": T, "start_time": clock, "end_time": clock + (T - 1) * dt,
+                      "seed": ep.seed}
+            w.add_metadata(fmt.EPISODE_RECORD, fmt.encode_record(seal_(record)))
             clock += (T + 1) * dt
         w.finish()
 
@@ -120,13 +124,20 @@ def tiny_encoder():
     return TinyEncoder
 
 
+def write_dataset(d, meta, episodes, shard_size=3, manifest=True):
+    """Shards of ``shard_size`` episodes in folder ``d`` (and their manifest, as collect writes it)."""
+    d.mkdir(parents=True, exist_ok=True)
+    for k in range(0, len(episodes), shard_size):
+        write_shard(d / f"shard_{k // shard_size:05d}.mcap", meta, episodes[k:k + shard_size])
+    if manifest:
+        write_manifest(d, build_manifest(d))
+    return d
+
+
 @pytest.fixture
 def hand_dataset(tmp_path):
-    """A two-shard dataset of 5 hand-made episodes, 16 px."""
-    d = tmp_path / "hand"
-    d.mkdir()
+    """A two-shard dataset of 5 hand-made episodes, 16 px, with its manifest."""
     eps = make_episodes(5)
     m = make_meta()
-    write_shard(d / "shard_00000.mcap", m, eps[:3])
-    write_shard(d / "shard_00001.mcap", m, eps[3:])
+    d = write_dataset(tmp_path / "hand", m, eps)
     return d, eps, m

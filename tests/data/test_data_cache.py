@@ -8,6 +8,7 @@ import torch
 from datamodules import TrajectoryDataModule
 from ddpwm.data import TrajectoryDataset, write_shard
 from ddpwm.data.cache import MemmapCache, cache_root, feature_cache, image_cache
+from ddpwm.data.manifest import build_manifest, write_manifest
 
 
 def _entries(kind):
@@ -66,6 +67,7 @@ def test_invalidation(tmp_path, hand_dataset, tiny_encoder, episodes, meta):
     assert other.calls > 0 and len(_entries("features")) == 2
     # changed dataset content -> rebuilt
     write_shard(d / "shard_00001.mcap", m, episodes(2, seed=9, start_index=3))
+    write_manifest(d, build_manifest(d))  # a deliberate change: the dataset's manifest is rebuilt
     ds2 = TrajectoryDataset(d)
     enc.calls = 0
     changed = np.array(feature_cache(ds2, enc, 16, progress=False))

@@ -24,7 +24,8 @@ def test_cli_round_trip_equals_env(tmp_path):
     cmd = [sys.executable, "-m", "ddpwm.data.collect", "env=wall", "episodes=5", f"output_dir={out}",
            "shard_size=2", "workers=2", "episode_length=6", "env.kwargs.img_size=32", "seed=7", "progress=false"]
     subprocess.run(cmd, check=True, cwd=tmp_path, env=env, timeout=120)
-    assert sorted(p.name for p in out.iterdir()) == ["shard_00000.mcap", "shard_00001.mcap", "shard_00002.mcap"]
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "shard_00000.mcap", "shard_00001.mcap",
+                                                     "shard_00002.mcap"]
     assert not (tmp_path / "outputs").exists()
     ds = TrajectoryDataset(out)
     assert ds.meta["env_id"] == "ddpwm/Wall-v0" and ds.meta["seed"] == 7 and ds.meta["image_size"] == 32
@@ -66,8 +67,10 @@ def test_resume_after_interruption(tmp_path, monkeypatch):
     (out / ".shard_00002.mcap.tmp-99999").write_bytes(b"half a shard from a killed run")
     with pytest.raises(KeyboardInterrupt):
         collect("wall", 6, out, episode_length=4, env_kwargs=KW, shard_size=2, workers=0, progress=False)
-    assert sorted(p.name for p in out.iterdir()) == ["shard_00000.mcap"]  # no half-written shard, temp removed
-    assert len(TrajectoryDataset(out)) == 2
+    # no half-written shard, temp removed; the manifest lists the finished shard
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "shard_00000.mcap"]
+    with pytest.warns(UserWarning, match="2 of the 6 planned episodes"):
+        assert len(TrajectoryDataset(out)) == 2
 
     calls.clear()
     monkeypatch.setattr(collect_mod, "rollout", lambda *a: (calls.append(a[1]), real(*a))[1])

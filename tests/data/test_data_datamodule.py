@@ -10,6 +10,7 @@ import torch
 
 from datamodules import TrajectoryDataModule, split_episodes, window_index
 from ddpwm.data import Episode, write_shard
+from ddpwm.data.manifest import build_manifest, write_manifest
 
 
 def _ramp_dataset(tmp_path, meta, lengths=(12, 9, 15, 11), size=8):
@@ -24,6 +25,7 @@ def _ramp_dataset(tmp_path, meta, lengths=(12, 9, 15, 11), size=8):
         eps.append(Episode(e, img, np.stack([100 * e + t[:-1], -t[:-1]], 1), np.stack([100 * e + t, t], 1),
                            np.stack([100 * e + t, t, t], 1), None))
     write_shard(d / "shard_00000.mcap", meta(size=size), eps)
+    write_manifest(d, build_manifest(d))
     return d, eps
 
 

@@ -12,6 +12,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from ddpwm.data import DatasetFormatError, TrajectoryDataset, write_shard
 from ddpwm.data import format as fmt
 
+pytestmark = pytest.mark.filterwarnings("ignore:.*has no manifest.json:UserWarning")  # layout tests: forged shards
+
 
 def _digest(folder):
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
@@ -150,6 +152,9 @@ def test_unknown_format_version(tmp_path, forge, episodes, meta):
 
 def test_truncated_and_corrupt_shards(hand_dataset):
     d, eps, _ = hand_dataset
+    # the reader's own checks, as on a dataset without a manifest (with one, the manifest names the shard first:
+    # test_data_manifest.py)
+    (d / "manifest.json").unlink()
     before1 = (d / "shard_00001.mcap").read_bytes()
     # truncated: the summary is gone
     (d / "shard_00001.mcap").write_bytes(before1[: len(before1) // 2])

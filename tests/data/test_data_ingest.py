@@ -11,6 +11,7 @@ import torch
 
 from ddpwm.data import TrajectoryDataset
 from ddpwm.data.ingest import ingest, main
+from ddpwm.data.manifest import read_manifest, verify
 
 
 def _frames(rng, n, T, size=16):
@@ -102,6 +103,11 @@ def test_pointmaze_and_wall(tmp_path):
     before = (tmp_path / "wall" / "shard_00000.mcap").stat().st_mtime_ns
     ingest("wall", wall, tmp_path / "wall", progress=False)
     assert (tmp_path / "wall" / "shard_00000.mcap").stat().st_mtime_ns == before
+    # both datasets carry a manifest that matches every shard
+    for d in (tmp_path / "maze", tmp_path / "wall"):
+        ok, report = verify(d, full=True)
+        assert ok, report
+    assert read_manifest(tmp_path / "maze")["episodes"] == 3
 
 
 def test_deformable(tmp_path):
