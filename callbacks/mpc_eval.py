@@ -48,7 +48,7 @@ class MPCEvalCallback(L.Callback):
             ``episodes`` and ``step_budget`` must be integers >= 1 (0 or null raise ``ValueError`` here).
         planner: a ``CEMPlanner``/``GradientPlanner`` (default: a small CEM, 100 samples, 10 elites, 5 iterations).
         cost_mask: ``{"enabled", "threshold", "dilation"}`` (Eq. 4).
-        env_kwargs: passed to the task (e.g. ``img_size``); the task itself is the one the model was trained on.
+        env_kwargs: passed to the task (e.g. ``image_size``); the task itself is the one the model was trained on.
         record_videos: episodes recorded; the first is logged as a video (or as an image grid, see below).
         worker: "main" or "spawn".
         enabled: false -> the callback is inert.

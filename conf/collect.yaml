@@ -1,5 +1,5 @@
 # Offline dataset collection: python -m ddpwm.data.collect env=wall episodes=100 output_dir=data/wall
-# Image size and task options come from the env group (env.kwargs), e.g. env.kwargs.img_size=64.
+# Image size and task options come from the env group (env.kwargs), e.g. env.kwargs.image_size=64.
 defaults:
   - env: wall
   - override hydra/job_logging: stdout

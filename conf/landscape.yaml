@@ -8,7 +8,7 @@ defaults:
 # checkpoint of encoder=pretrained (short form of encoder.ckpt=...)
 ckpt: null
 seed: 0
-img_size: ${env.kwargs.img_size}   # render size; every encoder resizes to its own input size
+image_size: ${env.kwargs.image_size}   # render size; every encoder resizes to its own input size
 num_states: 240                    # pool of states from the task's start/goal sampler
 num_pairs: 2000                    # (state, goal) pairs drawn from the pool, for the Spearman correlation
 num_probes: 240                    # pairs also probed one step closer to the goal, for flat_share

@@ -47,7 +47,7 @@ class DemoScale:
     train_episodes: int = 300
     heldout_episodes: int = 20  # goals come from these (never trained on)
     episode_length: int = 50
-    img_size: int = 64  # the pretrained encoder's input (8 x 8 patches of 8 px)
+    image_size: int = 64  # the pretrained encoder's input (8 x 8 patches of 8 px)
     encoder_steps: int = 800  # self-supervised encoder pretraining (stage=encoder)
     epochs: tuple[int, int, int] = (2, 3, 2)  # localizer, primary, lrm (experiment=wall_cpu: 8 each)
     train_batches: int | None = None  # per epoch; None: the whole training split (~190 batches of 32)
@@ -77,8 +77,8 @@ def _train(stage: str, args: list[str], label: str) -> None:
 
 def _common(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> list[str]:
     return [
-        "experiment=wall_cpu", f"data.data_dir={data_dir}", f"encoder.image_size={scale.img_size}",
-        f"env.kwargs.img_size={scale.img_size}", "experiment_name=demo_wall", f"paths.output_root={out / 'train'}",
+        "experiment=wall_cpu", f"data.data_dir={data_dir}", f"encoder.image_size={scale.image_size}",
+        f"env.kwargs.image_size={scale.image_size}", "experiment_name=demo_wall", f"paths.output_root={out / 'train'}",
         "logger=csv", f"seed={seed}", "trainer.log_every_n_steps=10", "++trainer.enable_model_summary=false",
         "callbacks.progress_bar.refresh_rate=0", "data.progress=false",
     ]
@@ -124,14 +124,14 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out).resolve()
     t_start = time.perf_counter()
 
-    data_dir = out / "data" / f"wall-{scale.train_episodes}x{scale.episode_length}-{scale.img_size}px-seed{args.seed}"
+    data_dir = out / "data" / f"wall-{scale.train_episodes}x{scale.episode_length}-{scale.image_size}px-seed{args.seed}"
     print(f"[demo] 1/4 collect {scale.train_episodes} Wall episodes of {scale.episode_length} steps -> {data_dir}",
           flush=True)
     collect(env="wall", episodes=scale.train_episodes, output_dir=data_dir, episode_length=scale.episode_length,
-            env_kwargs={"img_size": scale.img_size}, workers=0, seed=args.seed, progress=False)
+            env_kwargs={"image_size": scale.image_size}, workers=0, seed=args.seed, progress=False)
     heldout_dir = data_dir.with_name(data_dir.name + "-heldout")
     collect(env="wall", episodes=scale.heldout_episodes, output_dir=heldout_dir, episode_length=scale.episode_length,
-            env_kwargs={"img_size": scale.img_size}, workers=0, seed=args.seed + 1, progress=False)
+            env_kwargs={"image_size": scale.image_size}, workers=0, seed=args.seed + 1, progress=False)
 
     print("[demo] 2/4 pretrain the self-supervised encoder on the collected data", flush=True)
     pretrain_encoder(out, data_dir, scale, args.seed)
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"{scale.iterations} iterations, horizon 5, step budget {scale.step_budget} env steps; goals "
           f"{scale.goal_horizon} model steps along held-out trajectories)", flush=True)
     env = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / "env" / "wall.yaml"), resolve=True)
-    env["kwargs"]["img_size"] = scale.img_size
+    env["kwargs"]["image_size"] = scale.image_size
     env["goal_horizon"] = scale.goal_horizon
     planner = CEMPlanner(horizon=5, num_samples=scale.num_samples, num_elites=scale.num_elites,
                          iterations=scale.iterations, seed=99)
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"[demo] results: {plan_dir / 'results.json'}")
     print(f"[demo] videos:  {plan_dir / 'videos'}  (real | goal, side by side)")
     print(f"[demo] checkpoints: {out / 'train' / 'demo_wall'}  -- plan again with:")
-    print(f"         python plan.py ckpt={ckpt} env=wall env.kwargs.img_size={scale.img_size} "
+    print(f"         python plan.py ckpt={ckpt} env=wall env.kwargs.image_size={scale.image_size} "
           f"env.goal_horizon={scale.goal_horizon} dataset={heldout_dir}")
     print(f"[demo] total {minutes:.1f} min")
     return results

@@ -62,7 +62,7 @@ def test_pixel_baseline_tokens_are_patch_pixels():
 
 def test_same_state_rendered_twice_costs_zero():
     cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "conf" / "env" / "wall.yaml")
-    probe = ls.TaskProbe(cfg, img_size=32, seed=0)
+    probe = ls.TaskProbe(cfg, image_size=32, seed=0)
     states = probe.sample_states(np.random.default_rng(0), 3)
     frames = probe.render_states(np.concatenate([states, states[:1]]))
     enc = SSLViT(SSLEncoderConfig(image_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2)).freeze()
@@ -78,7 +78,7 @@ def test_landscape_command_end_to_end(tmp_path, capsys):
     out = tmp_path / "landscape.json"
     result = ls.main([
         "env=wall", "encoder=pretrained", f"ckpt={ckpt}", "encoder.image_size=32", "baselines=[pixels]",
-        "pixels.image_size=32", "img_size=32", "num_states=16", "num_pairs=40", "num_probes=8",
+        "pixels.image_size=32", "image_size=32", "num_states=16", "num_pairs=40", "num_probes=8",
         "num_transitions=4", f"output={out}",
     ])
     saved = json.loads(out.read_text())
@@ -97,7 +97,7 @@ def test_landscape_on_rope_scores_against_the_chamfer_distance(tmp_path):
     # probe one step closer moves the particles part of the way to the goal's
     out = tmp_path / "rope.json"
     result = ls.main([
-        "env=rope", "~encoder", "baselines=[pixels]", "pixels.image_size=32", "img_size=32",
+        "env=rope", "~encoder", "baselines=[pixels]", "pixels.image_size=32", "image_size=32",
         "num_states=8", "num_pairs=24", "num_probes=6", "num_transitions=2", f"output={out}",
     ])
     assert result["settings"]["task"]["distance"] == "chamfer"

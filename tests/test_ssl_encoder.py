@@ -114,7 +114,7 @@ def test_token_mse_matrix_matches_direct_computation():
 
 def _wall_windows(episodes: int, length: int, size: int, seed: int = 0):
     """Frames of random-policy Wall episodes: (E, L, 3, S, S) uint8 and (E, L-1, 2) actions."""
-    env = gym.make(env_id("wall"), render_mode="rgb_array", img_size=size)
+    env = gym.make(env_id("wall"), render_mode="rgb_array", image_size=size)
     rng = np.random.default_rng(seed)
     frames, actions = [], []
     for e in range(episodes):

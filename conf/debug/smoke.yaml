@@ -20,7 +20,7 @@ data:
   val_fraction: 0.25
 smoke_data:
   env: wall
-  env_kwargs: {img_size: 56}
+  env_kwargs: {image_size: 56}
   episodes: 8
   episode_length: 30
   seed: 0

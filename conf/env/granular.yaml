@@ -1,7 +1,7 @@
 # Granular (Taichi MLS-MPM), DINO-WM settings: frameskip 1, history 1, 30 CEM iterations, Chamfer distance.
 name: granular
 id: ddpwm/Granular-v0
-kwargs: {img_size: 224}
+kwargs: {image_size: 224}
 action_dim: 4
 proprio_dim: 2
 state_dim: 2048        # 1024 particles x 2 (particles_per_side 32); set by the env from its particle count

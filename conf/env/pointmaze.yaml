@@ -1,7 +1,7 @@
 # PointMaze U-maze (pymunk), DINO-WM settings: frameskip 5, history 3, alpha 0, 10 CEM iterations.
 name: pointmaze
 id: ddpwm/PointMaze-v0
-kwargs: {img_size: 224}
+kwargs: {image_size: 224}
 action_dim: 2
 proprio_dim: 4
 state_dim: 4

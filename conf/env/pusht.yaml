@@ -1,7 +1,7 @@
 # Push-T (pymunk), DINO-WM settings: frameskip 5, history 3, alpha 1, 30 CEM iterations.
 name: pusht
 id: ddpwm/PushT-v0
-kwargs: {img_size: 224}
+kwargs: {image_size: 224}
 action_dim: 2          # per env step; a model step is frameskip * action_dim = 10
 proprio_dim: 4
 state_dim: 7

@@ -1,7 +1,7 @@
 # Rope (Taichi MLS-MPM), DINO-WM settings: frameskip 1, history 1, 10 CEM iterations, Chamfer distance.
 name: rope
 id: ddpwm/Rope-v0
-kwargs: {img_size: 224}
+kwargs: {image_size: 224}
 action_dim: 4          # pusher start xy, end xy (table units)
 proprio_dim: 2
 state_dim: 800         # 400 particles x 2 (particles_across 4); set by the env from its particle count

@@ -1,6 +1,6 @@
 # @package _global_
 # Push-T at CPU scale; shared CPU settings (self-supervised encoder at 64 px, shrunk models) in conf/scale/cpu.yaml.
-#   python -m ddpwm.data.collect env=pusht episodes=300 episode_length=100 env.kwargs.img_size=64 output_dir=data/pusht_cpu
+#   python -m ddpwm.data.collect env=pusht episodes=300 episode_length=100 env.kwargs.image_size=64 output_dir=data/pusht_cpu
 #   python train.py experiment=pusht_cpu stage=encoder     # self-supervised encoder -> outputs/pusht_cpu/encoder/encoder.pt
 #   python train.py experiment=pusht_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=pusht_cpu stage=dense       # the DINO-WM baseline, same data and encoder

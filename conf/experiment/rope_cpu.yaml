@@ -1,6 +1,6 @@
 # @package _global_
 # Rope at CPU scale; shared CPU settings (self-supervised encoder at 64 px, shrunk models) in conf/scale/cpu.yaml.
-#   python -m ddpwm.data.collect env=rope episodes=200 episode_length=5 env.kwargs.img_size=64 output_dir=data/rope_cpu
+#   python -m ddpwm.data.collect env=rope episodes=200 episode_length=5 env.kwargs.image_size=64 output_dir=data/rope_cpu
 #   python train.py experiment=rope_cpu stage=encoder     # self-supervised encoder -> outputs/rope_cpu/encoder/encoder.pt
 #   python train.py experiment=rope_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=rope_cpu stage=dense       # the DINO-WM baseline, same data and encoder

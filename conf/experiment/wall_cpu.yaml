@@ -1,6 +1,6 @@
 # @package _global_
 # Wall at CPU scale (docs/reproduction.md has the measured results); shared CPU settings in conf/scale/cpu.yaml.
-#   python -m ddpwm.data.collect env=wall episodes=300 episode_length=50 env.kwargs.img_size=64 output_dir=data/wall_cpu
+#   python -m ddpwm.data.collect env=wall episodes=300 episode_length=50 env.kwargs.image_size=64 output_dir=data/wall_cpu
 #   python train.py experiment=wall_cpu stage=encoder     # self-supervised encoder -> outputs/wall_cpu/encoder/encoder.pt
 #   python train.py experiment=wall_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=wall_cpu stage=dense       # the DINO-WM baseline, same data and encoder

@@ -5,7 +5,7 @@
 #     8 x 8 = 64 patches, pretrained by `train.py experiment=<task>_cpu stage=encoder` on the task's own frames
 #     and actions into <experiment_dir>/encoder/encoder.pt (conf/stage/encoder.yaml). It is NOT DINOv2 (whose
 #     weights cannot be downloaded here); results name it ("ssl-vit-64px-p8-d96x3"). With DINOv2's weights, add
-#     encoder=dinov2 encoder.weights=... encoder.image_size=224 env.kwargs.img_size=224;
+#     encoder=dinov2 encoder.weights=... encoder.image_size=224 env.kwargs.image_size=224;
 #   - models: the paper's architecture shrunk (conf/model_scale/cpu_{ddpwm,dense}.yaml);
 #   - the feature cache (the frozen encoder runs once per frame), batch 32, one torch thread.
 # Optimizer (AdamW 7e-4, wd 0.01, constant lr), history and frameskip stay the task's (paper) settings.
@@ -16,7 +16,7 @@ defaults:
 # torch_threads=null may be faster.
 torch_threads: 1
 env:
-  kwargs: {img_size: 64}
+  kwargs: {image_size: 64}
 encoder:
   ckpt: ${paths.experiment_dir}/encoder/encoder.pt
   image_size: 64

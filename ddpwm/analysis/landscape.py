@@ -113,11 +113,11 @@ def change_energy_share(z_prev: torch.Tensor, z_next: torch.Tensor, moved: torch
 class TaskProbe:
     """Places a task's env in given states and renders them; draws the pairs and transitions measured."""
 
-    def __init__(self, env_cfg: Any, img_size: int, seed: int) -> None:
+    def __init__(self, env_cfg: Any, image_size: int, seed: int) -> None:
         from ddpwm.envs import env_id
 
         kwargs = dict(OmegaConf.to_container(env_cfg.kwargs, resolve=True)) if env_cfg.get("kwargs") else {}
-        kwargs["img_size"] = img_size
+        kwargs["image_size"] = image_size
         self.gym_env = gym.make(env_id(env_cfg.id), render_mode="rgb_array", **kwargs)
         self.gym_env.reset(seed=seed)
         self.env = self.gym_env.unwrapped
@@ -196,7 +196,7 @@ def measure(
 def probe_set(cfg: Any) -> tuple[dict[str, torch.Tensor], dict[str, np.ndarray]]:
     """Render the pool of states, the pairs' 'one step closer' states and the transitions of the task."""
     rng = np.random.default_rng(int(cfg.seed))
-    probe = TaskProbe(cfg.env, int(cfg.img_size), int(cfg.seed))
+    probe = TaskProbe(cfg.env, int(cfg.image_size), int(cfg.seed))
     pool = probe.sample_states(rng, int(cfg.num_states))
     state = rng.integers(0, len(pool), int(cfg.num_pairs))
     goal = (state + rng.integers(1, len(pool), len(state))) % len(pool)  # never the state itself
@@ -239,7 +239,7 @@ def run(cfg: DictConfig, encoder_cfgs: dict[str, Any]) -> dict[str, Any]:
     return {
         "env": cfg.env.name,
         "settings": {k: OmegaConf.to_container(cfg, resolve=True)[k] for k in
-                     ("seed", "img_size", "num_states", "num_pairs", "num_probes", "num_transitions", "eps",
+                     ("seed", "image_size", "num_states", "num_pairs", "num_probes", "num_transitions", "eps",
                       "change_threshold", "task")},
         "distance": {"min": float(pairs["distance"].min()), "median": float(np.median(pairs["distance"])),
                      "max": float(pairs["distance"].max())},

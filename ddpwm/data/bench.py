@@ -111,7 +111,7 @@ def bench_loader(data_dir: Path, encoder, workers: int, seconds: float, batch: i
     return rows
 
 
-def bench_collection(tasks, episodes: int, workers: int, img_size: int, tmp: Path) -> list[dict]:
+def bench_collection(tasks, episodes: int, workers: int, image_size: int, tmp: Path) -> list[dict]:
     from omegaconf import OmegaConf
 
     from ddpwm.data.collect import collect, make_env, rollout
@@ -121,7 +121,7 @@ def bench_collection(tasks, episodes: int, workers: int, img_size: int, tmp: Pat
     rows = []
     for task in tasks:
         cfg = OmegaConf.load(conf_dir / f"{task}.yaml")
-        kwargs = {**OmegaConf.to_container(cfg.kwargs), "img_size": img_size}
+        kwargs = {**OmegaConf.to_container(cfg.kwargs), "image_size": image_size}
         length = int(cfg.episode_length)
         try:
             t0 = time.perf_counter()
@@ -149,11 +149,11 @@ def bench_collection(tasks, episodes: int, workers: int, img_size: int, tmp: Pat
             print(f"{task:10s} failed: {type(e).__name__}: {str(e).strip().splitlines()[-1]}", flush=True)
             rows.append({"task": task, "failed": f"{type(e).__name__}: {e}"})
             continue
-        rows.append({"task": task, "episode_length": length, "img_size": img_size, "episodes": episodes,
+        rows.append({"task": task, "episode_length": length, "image_size": image_size, "episodes": episodes,
                      "env_make_s": round(make_s, 2), "rollout_eps_per_s": round(inproc, 3),
                      "collect_eps_per_s_in_process": round(rates[0], 3),
                      f"collect_eps_per_s_{workers}_spawn_workers": round(rates[workers], 3)})
-        print(f"{task:10s} {length:4d} steps @ {img_size}px: rollout {inproc:8.3f} eps/s; collect (env + PNG + "
+        print(f"{task:10s} {length:4d} steps @ {image_size}px: rollout {inproc:8.3f} eps/s; collect (env + PNG + "
               f"MCAP, incl. env start-up) in-process {rates[0]:8.3f} eps/s, {workers} spawn workers "
               f"{rates[workers]:8.3f} eps/s", flush=True)
     return rows
@@ -168,7 +168,7 @@ def main(argv=None) -> None:
     p.add_argument("--encoder", choices=["standin", "dinov2"], default="standin")
     p.add_argument("--tasks", nargs="*", default=list(TASKS), help="tasks for the collection benchmark")
     p.add_argument("--collect-episodes", type=int, default=4)
-    p.add_argument("--collect-img-size", type=int, default=224)
+    p.add_argument("--collect-image-size", type=int, default=224)
     p.add_argument("--threads", type=int, default=2, help="torch threads (the target machine has 2 cores)")
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     a = p.parse_args(argv)
@@ -182,7 +182,7 @@ def main(argv=None) -> None:
         print(f"cpu cores visible: {os.cpu_count()}, torch threads: {torch.get_num_threads()}, load average "
           f"{os.getloadavg()[0]:.1f} (other processes share these cores)", flush=True)
         t0 = time.perf_counter()
-        collect("wall", a.episodes, data, episode_length=50, env_kwargs={"img_size": 224}, shard_size=20,
+        collect("wall", a.episodes, data, episode_length=50, env_kwargs={"image_size": 224}, shard_size=20,
                 workers=a.workers, seed=0, progress=False)
         print(f"dataset: {a.episodes} Wall episodes x 51 frames at 224 px, collected in "
               f"{time.perf_counter() - t0:.1f} s", flush=True)
@@ -193,7 +193,7 @@ def main(argv=None) -> None:
         else:
             encoder = PatchEmbedStandIn()
         loader_rows = bench_loader(data, encoder, a.workers, a.seconds, a.batch_size)
-        collect_rows = bench_collection(a.tasks, a.collect_episodes, a.workers, a.collect_img_size, tmp)
+        collect_rows = bench_collection(a.tasks, a.collect_episodes, a.workers, a.collect_image_size, tmp)
     result = {"loader": loader_rows, "collection": collect_rows, "cpu_count": os.cpu_count(),
               "load_average_end": os.getloadavg()[0],
               "torch_threads": a.threads, "encoder": encoder.cache_key()}

@@ -257,7 +257,7 @@ def _ingest_one(fmt_name, src: Path, dst: Path, env, image_size, shard_size, pro
     if first.images.shape[1] != first.images.shape[2]:
         raise ValueError(f"{src}: frames are {first.images.shape[1:3]}, square frames expected (use --image-size)")
     meta = dataset_record(
-        env_id=env_id, env_kwargs={"img_size": size}, image_size=size, frameskip=frameskip,
+        env_id=env_id, env_kwargs={"image_size": size}, image_size=size, frameskip=frameskip,
         policy=f"dino_wm:{fmt_name}", seed=None, action_dim=source.actions.shape[-1],
         proprio_dim=source.proprio.shape[-1], state_dim=source.states.shape[-1], dt_ns=DEFAULT_DT_NS,
         source=f"ddpwm.data.ingest --format {fmt_name} {src.resolve()}",

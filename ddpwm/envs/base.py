@@ -7,6 +7,8 @@ against a goal, sample evaluation instances and run the data-collection policy; 
 
 from __future__ import annotations
 
+import warnings
+
 from abc import abstractmethod
 from typing import Any, Callable
 
@@ -85,14 +87,22 @@ class TaskEnv(gym.Env):
             raise ValueError(f"{self.name}: action must be finite, got {a.tolist()}")
         return a
 
-    def init_render(self, render_mode: str | None, img_size: int, min_size: int = 8) -> None:
-        """Validate and store the render settings shared by every task (``rgb_array`` at a square size)."""
+    def init_render(self, render_mode: str | None, image_size: int, min_size: int = 8,
+                    img_size: int | None = None) -> None:
+        """Validate and store the render settings shared by every task (``rgb_array`` at a square size).
+
+        ``img_size`` is the former name of ``image_size`` (datasets recorded before the rename name it so in
+        their ``env_kwargs``); it is accepted with a warning.
+        """
+        if img_size is not None:
+            warnings.warn(f"{self.name}: img_size is now called image_size", DeprecationWarning, stacklevel=3)
+            image_size = img_size
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"{self.name}: render_mode must be 'rgb_array' (or None), got {render_mode!r}")
-        if int(img_size) != img_size or img_size < min_size:
-            raise ValueError(f"{self.name}: img_size must be an integer >= {min_size}, got {img_size!r}")
+        if int(image_size) != image_size or image_size < min_size:
+            raise ValueError(f"{self.name}: image_size must be an integer >= {min_size}, got {image_size!r}")
         self.render_mode = render_mode
-        self.img_size = int(img_size)
+        self.image_size = int(image_size)
 
     def check_state_pair(self, goal_state: Any, state: Any) -> tuple[np.ndarray, np.ndarray]:
         """Validate the two states of ``eval_state``; returns them flat, float64."""

@@ -1,6 +1,6 @@
 """Speed of the planar tasks: env steps per second with rendering, one process and vectorised.
 
-``python -m ddpwm.envs.bench`` prints, for Push-T, PointMaze and Wall at ``--img-size`` (224):
+``python -m ddpwm.envs.bench`` prints, for Push-T, PointMaze and Wall at ``--image-size`` (224):
 
 * ``step/s``: ``env.step`` alone, in one process pinned to one core, replaying the actions of the task's data
   policy (recorded in an untimed first pass from the same seed, so the timed pass sees the data distribution);
@@ -28,13 +28,13 @@ PLANAR = ("pusht", "pointmaze", "wall")
 TARGETS = {"pusht": 1000.0, "pointmaze": 2000.0, "wall": 1000.0}
 
 
-def _make(name: str, img_size: int):
-    return gym.make(env_id(name), img_size=img_size).unwrapped
+def _make(name: str, image_size: int):
+    return gym.make(env_id(name), image_size=image_size).unwrapped
 
 
-def single_process(name: str, steps: int, img_size: int, seed: int) -> dict[str, float]:
+def single_process(name: str, steps: int, image_size: int, seed: int) -> dict[str, float]:
     """Steps per second of one env (rendering every step): replayed policy actions, and policy + step."""
-    env = _make(name, img_size)
+    env = _make(name, image_size)
     obs, _ = env.reset(seed=seed)
     policy = env.data_policy(np.random.default_rng(seed))
     t0 = time.perf_counter()
@@ -54,9 +54,9 @@ def single_process(name: str, steps: int, img_size: int, seed: int) -> dict[str,
     return {"step_per_s": step_only, "policy_step_per_s": with_policy}
 
 
-def vectorised(name: str, steps: int, img_size: int, num_envs: int, seed: int) -> float:
+def vectorised(name: str, steps: int, image_size: int, num_envs: int, seed: int) -> float:
     """Env steps per second summed over an AsyncVectorEnv stepping uniform random actions."""
-    vec = gym.vector.AsyncVectorEnv([lambda: gym.make(env_id(name), img_size=img_size)] * num_envs)
+    vec = gym.vector.AsyncVectorEnv([lambda: gym.make(env_id(name), image_size=image_size)] * num_envs)
     try:
         vec.reset(seed=seed)
         vec.action_space.seed(seed)
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--envs", nargs="+", default=list(PLANAR), choices=PLANAR)
     parser.add_argument("--steps", type=int, default=3000, help="timed steps per env in one process")
-    parser.add_argument("--img-size", type=int, default=224)
+    parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--num-envs", type=int, default=max(2, min(8, os.cpu_count() or 2)),
                         help="AsyncVectorEnv workers (0 skips the vectorised run)")
     parser.add_argument("--vector-steps", type=int, default=500, help="timed vector steps")
@@ -86,22 +86,22 @@ def main(argv: list[str] | None = None) -> dict:
 
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"ddpwm.envs.bench: img_size {args.img_size}, {args.steps} steps per env, "
+    print(f"ddpwm.envs.bench: image_size {args.image_size}, {args.steps} steps per env, "
           f"{os.cpu_count()} CPUs, load average {load:.2f} (other processes slow these figures down)")
-    results: dict = {"img_size": args.img_size, "steps": args.steps, "cpu_count": os.cpu_count(),
+    results: dict = {"image_size": args.image_size, "steps": args.steps, "cpu_count": os.cpu_count(),
                      "load_average": load, "envs": {}}
     if cores:
         os.sched_setaffinity(0, {cores[0]})  # "one core": the single-process figures use one CPU
     try:
         for name in args.envs:
-            results["envs"][name] = single_process(name, args.steps, args.img_size, args.seed)
+            results["envs"][name] = single_process(name, args.steps, args.image_size, args.seed)
     finally:
         if cores:
             os.sched_setaffinity(0, set(cores))
     if args.num_envs > 0:
         for name in args.envs:
             results["envs"][name]["async_per_s"] = vectorised(
-                name, args.vector_steps, args.img_size, args.num_envs, args.seed
+                name, args.vector_steps, args.image_size, args.num_envs, args.seed
             )
         results["num_envs"] = args.num_envs
 

@@ -19,9 +19,9 @@ from ddpwm.envs import ENV_IDS
 from ddpwm.envs.render import image_grid, write_png
 
 
-def rollout_frames(name: str, steps: int, frames: int, img_size: int, seed: int) -> list[np.ndarray]:
+def rollout_frames(name: str, steps: int, frames: int, image_size: int, seed: int) -> list[np.ndarray]:
     """``frames`` pictures evenly spaced over a ``steps``-step data-policy rollout (first and last included)."""
-    env = gym.make(ENV_IDS[name], img_size=img_size).unwrapped
+    env = gym.make(ENV_IDS[name], image_size=image_size).unwrapped
     try:
         obs, _ = env.reset(seed=seed)
         policy = env.data_policy(np.random.default_rng(seed))
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> dict[str, str]:
     parser.add_argument("--envs", nargs="+", default=list(ENV_IDS), choices=list(ENV_IDS))
     parser.add_argument("--steps", type=int, default=50, help="env steps per rollout")
     parser.add_argument("--frames", type=int, default=6, help="pictures per env")
-    parser.add_argument("--img-size", type=int, default=160)
+    parser.add_argument("--image-size", type=int, default=160)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.steps < 1 or args.frames < 2:
@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict[str, str]:
     for name in args.envs:
         t0 = time.perf_counter()
         try:
-            frames = rollout_frames(name, args.steps, args.frames, args.img_size, args.seed)
+            frames = rollout_frames(name, args.steps, args.frames, args.image_size, args.seed)
         except (ImportError, gym.error.Error) as e:  # module or dependency missing, or the id not registered
             skipped[name] = f"{type(e).__name__}: {e}"
             print(f"gallery: skipped {name} ({skipped[name]})")

@@ -13,7 +13,7 @@ distance. The DINO-WM/DDP-WM Granular task, re-made on our MPM core because the 
 line at 2 units/s, lift, let the sand settle for 0.25 s.
 
 **Observation** ``{"visual": (S, S, 3) uint8, "proprio": (2,) float32}``: a top-down image of the table
-(``img_size`` S, default 224; each particle a blue disc of radius 0.04 on light grey, +y up) and the board's
+(``image_size`` S, default 224; each particle a blue disc of radius 0.04 on light grey, +y up) and the board's
 xy at the end of the last push ((0, 0) before the first push; the board is lifted, so it is not drawn).
 
 **State** (``get_state``/``set_state``, ``info["state"]``): the particle positions flattened,
@@ -74,7 +74,8 @@ class GranularEnv(MPMTaskEnv):
     def __init__(
         self,
         render_mode: str | None = "rgb_array",
-        img_size: int = 224,
+        image_size: int = 224,
+        img_size: int | None = None,
         n_grid: int = 64,
         particles_per_side: int = 32,
         youngs: float = 400.0,
@@ -106,7 +107,8 @@ class GranularEnv(MPMTaskEnv):
         self.spacing = self.patch / self.particles_per_side
         cells = (np.arange(self.particles_per_side) + 0.5) * self.spacing - self.patch / 2
         self._lattice = np.stack(np.meshgrid(cells, cells, indexing="ij"), axis=-1).reshape(-1, 2)  # (n, 2)
-        super().__init__(mpm, render_mode=render_mode, img_size=img_size, success_threshold=success_threshold)
+        super().__init__(mpm, render_mode=render_mode, image_size=image_size, img_size=img_size,
+                         success_threshold=success_threshold)
 
     def _initial_positions(self, rng: np.random.Generator) -> np.ndarray:
         jitter = rng.uniform(-0.3, 0.3, size=self._lattice.shape) * self.spacing

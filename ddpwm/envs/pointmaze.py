@@ -91,18 +91,18 @@ def wall_edges(layout: tuple[str, ...] = U_MAZE) -> list[tuple[tuple[float, floa
 
 
 @functools.lru_cache(maxsize=8)
-def maze_background(layout: tuple[str, ...], img_size: int) -> np.ndarray:
+def maze_background(layout: tuple[str, ...], image_size: int) -> np.ndarray:
     """(S, S, 3) uint8 picture of the floor checker and the walls, each pixel the exact area average of what it
     covers (cells and checker squares are boxes, so the areas are products of 1-D overlaps). Read-only."""
     lo = CELL_OFFSET - 0.5
     hi = lo + max(len(layout), len(layout[0]))
-    edges = lo + np.arange(img_size + 1) * (hi - lo) / img_size  # pixel borders, both axes
+    edges = lo + np.arange(image_size + 1) * (hi - lo) / image_size  # pixel borders, both axes
     width = edges[1] - edges[0]
 
     def overlap(a: float, b: float) -> np.ndarray:  # (S,) fraction of each pixel inside [a, b]
         return np.clip((np.minimum(edges[1:], b) - np.maximum(edges[:-1], a)) / width, 0.0, 1.0)
 
-    wall = np.zeros((img_size, img_size))
+    wall = np.zeros((image_size, image_size))
     for x_lo, x_hi, y_lo, y_hi in wall_boxes(layout):
         wall += np.outer(overlap(x_lo, x_hi), overlap(y_lo, y_hi))
     # D4RL's ground checker: squares of 2 units with edges on even world coordinates (world = state + 1.2)
@@ -152,7 +152,7 @@ class PointMazeEnv(TaskEnv):
     +-5.23.
 
     ## Arguments
-    ``render_mode="rgb_array"``, ``img_size=224``.
+    ``render_mode="rgb_array"``, ``image_size=224``.
 
     ## Data policy
     Uniform random actions in [-1, 1]^2 (DINO-WM's PointMaze data: 2,000 random episodes of 100 steps).
@@ -165,8 +165,8 @@ class PointMazeEnv(TaskEnv):
     default_frameskip = 5
     primary_metric = "success_rate"
 
-    def __init__(self, render_mode: str | None = "rgb_array", img_size: int = 224):
-        self.init_render(render_mode, img_size)
+    def __init__(self, render_mode: str | None = "rgb_array", image_size: int = 224, img_size: int | None = None):
+        self.init_render(render_mode, image_size, img_size=img_size)
         self.layout = U_MAZE
         self._boxes = wall_boxes(self.layout)
         rows, cols = len(self.layout), len(self.layout[0])
@@ -179,7 +179,7 @@ class PointMazeEnv(TaskEnv):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Dict(
             {
-                "visual": spaces.Box(0, 255, shape=(self.img_size, self.img_size, 3), dtype=np.uint8),
+                "visual": spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8),
                 "proprio": spaces.Box(
                     np.array([lo, lo, -np.inf, -np.inf], dtype=np.float32),
                     np.array([hi, hi, np.inf, np.inf], dtype=np.float32),
@@ -189,8 +189,8 @@ class PointMazeEnv(TaskEnv):
         )
 
         self._build_space()
-        self._px_per_unit = self.img_size / (hi - lo)
-        self._background = maze_background(self.layout, self.img_size)
+        self._px_per_unit = self.image_size / (hi - lo)
+        self._background = maze_background(self.layout, self.image_size)
 
     def _build_space(self) -> None:
         space = pymunk.Space()

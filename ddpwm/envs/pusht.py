@@ -149,7 +149,7 @@ class PushTEnv(TaskEnv):
     comes within 40 of a wall (the agent could not get between them to push it free), are redrawn.
 
     ## Arguments
-    ``render_mode="rgb_array"``, ``img_size=224``.
+    ``render_mode="rgb_array"``, ``image_size=224``.
 
     ## Data policy
     A noisy scripted pusher (``data_policy``): it picks a point on the T's outline, approaches it from outside
@@ -163,12 +163,12 @@ class PushTEnv(TaskEnv):
     default_frameskip = 5
     primary_metric = "success_rate"
 
-    def __init__(self, render_mode: str | None = "rgb_array", img_size: int = 224):
-        self.init_render(render_mode, img_size)
+    def __init__(self, render_mode: str | None = "rgb_array", image_size: int = 224, img_size: int | None = None):
+        self.init_render(render_mode, image_size, img_size=img_size)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Dict(
             {
-                "visual": spaces.Box(0, 255, shape=(self.img_size, self.img_size, 3), dtype=np.uint8),
+                "visual": spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8),
                 "proprio": spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32),
             }
         )
@@ -177,7 +177,7 @@ class PushTEnv(TaskEnv):
         self._goal_parts = np.concatenate(t_parts(self.goal_pose)).astype(np.float32)
         self._goal_boxes = _part_boxes(self._goal_parts)
         self._build_space()
-        self._scale = self.img_size / WORLD
+        self._scale = self.image_size / WORLD
         self._background = self._draw_background()
 
     # ---------------------------------------------------------------- physics
@@ -214,7 +214,7 @@ class PushTEnv(TaskEnv):
         return pts * self._scale - 0.5
 
     def _draw_background(self) -> np.ndarray:
-        img = np.full((self.img_size, self.img_size, 3), 255, dtype=np.uint8)
+        img = np.full((self.image_size, self.image_size, 3), 255, dtype=np.uint8)
         draw.fill_polygons(img, [self._px(p) for p in t_parts(self.goal_pose)], GOAL_RGB)
         walls = np.array([(WALL_LO, WALL_HI), (WALL_LO, WALL_LO), (WALL_HI, WALL_LO), (WALL_HI, WALL_HI)])
         draw.outline_polygons(img, [self._px(walls)], WALL_RGB, max(1, int(round(2 * WALL_RADIUS * self._scale))))

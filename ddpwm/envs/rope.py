@@ -12,7 +12,7 @@ units; values beyond +-3 are clipped). One env step = lower the pusher at the st
 2 units/s, lift, let the rope settle for 0.25 s.
 
 **Observation** ``{"visual": (S, S, 3) uint8, "proprio": (2,) float32}``: a top-down image of the table
-(``img_size`` S, default 224; the rope drawn as discs of radius 0.075 in rust red on light grey, +y up) and
+(``image_size`` S, default 224; the rope drawn as discs of radius 0.075 in rust red on light grey, +y up) and
 the pusher's xy at the end of the last push ((0, 0) before the first push; the pusher is lifted, so it is not
 drawn).
 
@@ -70,7 +70,8 @@ class RopeEnv(MPMTaskEnv):
     def __init__(
         self,
         render_mode: str | None = "rgb_array",
-        img_size: int = 224,
+        image_size: int = 224,
+        img_size: int | None = None,
         n_grid: int = 64,
         particles_across: int = 4,
         youngs: float = 1000.0,
@@ -99,7 +100,8 @@ class RopeEnv(MPMTaskEnv):
         along = (np.arange(self.particles_along) + 0.5) / self.particles_along * self.length - self.length / 2
         across = (np.arange(self.particles_across) + 0.5) / self.particles_across * self.thickness - self.thickness / 2
         self._straight = np.stack(np.meshgrid(along, across, indexing="ij"), axis=-1).reshape(-1, 2)
-        super().__init__(mpm, render_mode=render_mode, img_size=img_size, success_threshold=success_threshold)
+        super().__init__(mpm, render_mode=render_mode, image_size=image_size, img_size=img_size,
+                         success_threshold=success_threshold)
 
     def _initial_positions(self, rng: np.random.Generator) -> np.ndarray:
         centre = rng.uniform(-0.5, 0.5, size=2)

@@ -48,7 +48,7 @@ class WallEnv(TaskEnv):
 
     ## Observation space
     ``Dict(visual=Box(0, 255, (S, S, 3), uint8), proprio=Box(0, 64, (2,), float32))``: the grid
-    upscaled bilinearly to ``img_size`` S, and the dot position (x = column, y = row, grid pixels).
+    upscaled bilinearly to ``image_size`` S, and the dot position (x = column, y = row, grid pixels).
 
     ## State
     ``(x, y, wall_x, door_y)`` float, so one state fixes the whole scene, random layouts included.
@@ -65,7 +65,7 @@ class WallEnv(TaskEnv):
     at the first, ``sample_start_goal`` returns both.
 
     ## Arguments
-    ``render_mode="rgb_array"``, ``img_size=224``, ``random_wall=False``.
+    ``render_mode="rgb_array"``, ``image_size=224``, ``random_wall=False``.
 
     ## Data policy
     Uniform random actions in [-1, 1]^2 (DINO-WM's Wall data: 1,920 random episodes of 50 steps).
@@ -78,13 +78,14 @@ class WallEnv(TaskEnv):
     default_frameskip = 5
     primary_metric = "success_rate"
 
-    def __init__(self, render_mode: str | None = "rgb_array", img_size: int = 224, random_wall: bool = False):
-        self.init_render(render_mode, img_size)
+    def __init__(self, render_mode: str | None = "rgb_array", image_size: int = 224, random_wall: bool = False,
+                 img_size: int | None = None):
+        self.init_render(render_mode, image_size, img_size=img_size)
         self.random_wall = bool(random_wall)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Dict(
             {
-                "visual": spaces.Box(0, 255, shape=(self.img_size, self.img_size, 3), dtype=np.uint8),
+                "visual": spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8),
                 "proprio": spaces.Box(0.0, GRID - 1.0, shape=(2,), dtype=np.float32),
             }
         )
@@ -148,7 +149,7 @@ class WallEnv(TaskEnv):
         gb[~self._floor] = 0
         self._canvas[:, :, 1] = gb
         self._canvas[:, :, 2] = gb
-        return cv2.resize(self._canvas, (self.img_size, self.img_size), interpolation=cv2.INTER_LINEAR)
+        return cv2.resize(self._canvas, (self.image_size, self.image_size), interpolation=cv2.INTER_LINEAR)
 
     # ---------------------------------------------------------------- dynamics
     def _resolve_move(self, x1: float, y1: float, x2: float, y2: float) -> tuple[float, float]:

@@ -252,7 +252,7 @@ class MPCEvaluator:
     """Seeded closed-loop evaluation of a world model on one task (see the module docstring).
 
     Args:
-        env_id: task name or gymnasium id; ``env_kwargs`` are passed to it (e.g. ``img_size``).
+        env_id: task name or gymnasium id; ``env_kwargs`` are passed to it (e.g. ``image_size``).
         planner: a ``CEMPlanner`` or ``GradientPlanner``; its ``horizon`` is the planning horizon.
         stats: action/proprio normalisation of the checkpoint (``meta["stats"]``).
         frameskip: env steps per model step (the checkpoint's).

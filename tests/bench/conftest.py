@@ -77,7 +77,7 @@ def tiny_world(tmp_path_factory):
     """{"data": dataset dir, "ckpt": {stage: path}} for the tiny Wall setup."""
     root = tmp_path_factory.mktemp("bench_world")
     data = root / "data"
-    collect("wall", episodes=6, output_dir=data, episode_length=14, env_kwargs={"img_size": 56}, shard_size=6,
+    collect("wall", episodes=6, output_dir=data, episode_length=14, env_kwargs={"image_size": 56}, shard_size=6,
             workers=0, seed=0, frameskip=1, progress=False)
     from ddpwm.data import TrajectoryDataset
 

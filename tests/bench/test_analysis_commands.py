@@ -119,7 +119,7 @@ def test_ablation(tiny_world, tmp_path):
     c = tiny_world["ckpt"]
     res = ablation.main(["--ddpwm", c["lrm"], "--naive", c["primary"], "--out", str(tmp_path), "--episodes", "1",
                          "--step-budget", "2", "--horizon", "2", "--samples", "6", "--elites", "2",
-                         "--iterations", "1", "--batch-episodes", "1", "--env-kwargs", '{"img_size": 56}'])
+                         "--iterations", "1", "--batch-episodes", "1", "--env-kwargs", '{"image_size": 56}'])
     assert [(r["lrm"], r["cost_mask"]) for r in res["rows"]] == [(True, True), (True, False), (False, True),
                                                                  (False, False)]
     for r in res["rows"]:

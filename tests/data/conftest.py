@@ -31,7 +31,7 @@ def make_episodes(n, lengths=None, size=16, action_dim=2, proprio_dim=2, state_d
 
 
 def make_meta(size=16, action_dim=2, proprio_dim=2, state_dim=3, frameskip=1):
-    return dataset_record(env_id="test/Hand-v0", env_kwargs={"img_size": size}, image_size=size, frameskip=frameskip,
+    return dataset_record(env_id="test/Hand-v0", env_kwargs={"image_size": size}, image_size=size, frameskip=frameskip,
                           policy="hand", seed=0, action_dim=action_dim, proprio_dim=proprio_dim, state_dim=state_dim)
 
 

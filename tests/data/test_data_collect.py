@@ -15,14 +15,14 @@ from ddpwm.data import TrajectoryDataset
 from ddpwm.data.collect import collect, episode_seed, make_env, rollout
 
 ROOT = Path(__file__).resolve().parents[2]
-KW = {"img_size": 32}
+KW = {"image_size": 32}
 
 
 def test_cli_round_trip_equals_env(tmp_path):
     out = tmp_path / "wall"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "ddpwm.data.collect", "env=wall", "episodes=5", f"output_dir={out}",
-           "shard_size=2", "workers=2", "episode_length=6", "env.kwargs.img_size=32", "seed=7", "progress=false"]
+           "shard_size=2", "workers=2", "episode_length=6", "env.kwargs.image_size=32", "seed=7", "progress=false"]
     subprocess.run(cmd, check=True, cwd=tmp_path, env=env, timeout=120)
     assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "shard_00000.mcap", "shard_00001.mcap",
                                                      "shard_00002.mcap"]

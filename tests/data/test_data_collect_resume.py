@@ -15,7 +15,7 @@ import ddpwm.data.collect as collect_mod
 from ddpwm.data import TrajectoryDataset
 from ddpwm.data.collect import collect
 
-KW = {"img_size": 16}
+KW = {"image_size": 16}
 MANIFEST_NAME = "manifest.json"
 RUN = dict(episode_length=3, env_kwargs=KW, shard_size=2, workers=0, progress=False)
 

@@ -28,7 +28,7 @@ STOP_WITHIN_S = 5.0
 
 def _cmd(out: Path) -> list[str]:
     return [sys.executable, "-m", "ddpwm.data.collect", "env=wall", f"episodes={SHARDS}", f"output_dir={out}",
-            "shard_size=1", "workers=2", f"episode_length={STEPS}", "env.kwargs.img_size=16", "progress=false"]
+            "shard_size=1", "workers=2", f"episode_length={STEPS}", "env.kwargs.image_size=16", "progress=false"]
 
 
 def _env() -> dict:

@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from ddpwm.data import DatasetFormatError, TrajectoryDataset, write_shard
 from ddpwm.data.collect import collect
 
-KW = {"img_size": 16}
+KW = {"image_size": 16}
 MANIFEST_NAME = "manifest.json"
 
 

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _dataset(tmp_path) -> Path:
     out = tmp_path / "wall"
-    collect("wall", 4, out, episode_length=6, env_kwargs={"img_size": 16}, shard_size=2, workers=0, progress=False)
+    collect("wall", 4, out, episode_length=6, env_kwargs={"image_size": 16}, shard_size=2, workers=0, progress=False)
     return out
 
 

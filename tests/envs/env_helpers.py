@@ -20,7 +20,7 @@ def policy_rollout(env, seed: int, policy_seed: int, steps: int) -> tuple[np.nda
     return np.stack(states), np.stack(frames)
 
 
-def deterministic_mpm_env(request, env_id: str, img_size: int):
+def deterministic_mpm_env(request, env_id: str, image_size: int):
     """A deterministic MPM env for a whole test module (its kernels compile once), with the taichi kernel cache in
     pytest's cache folder; use as the body of a module-scoped fixture (``yield from``)."""
     from ddpwm.envs.mpm import ti_init
@@ -28,4 +28,4 @@ def deterministic_mpm_env(request, env_id: str, img_size: int):
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("DDPWM_CACHE_DIR", str(request.config.cache.mkdir("ddpwm")))
         ti_init("cpu", deterministic=True)
-        yield gym.make(env_id, img_size=img_size, deterministic=True).unwrapped
+        yield gym.make(env_id, image_size=image_size, deterministic=True).unwrapped

@@ -12,8 +12,8 @@ from env_helpers import policy_rollout
 IMG = 64
 
 
-def make(img_size: int = IMG) -> pm.PointMazeEnv:
-    return gym.make("ddpwm/PointMaze-v0", img_size=img_size).unwrapped
+def make(image_size: int = IMG) -> pm.PointMazeEnv:
+    return gym.make("ddpwm/PointMaze-v0", image_size=image_size).unwrapped
 
 
 def distance_to_walls(env: pm.PointMazeEnv, x: float, y: float) -> float:
@@ -107,7 +107,7 @@ def test_success_criterion_on_hand_made_states():
 
 
 def test_render_colours_at_known_pixels():
-    env = make(img_size=224)
+    env = make(image_size=224)
     obs, _ = env.reset(seed=0, options={"state": [2.5, 1.5, 0.0, 0.0]})  # checker edges at 0.8, 2.8
     img = obs["visual"]
 

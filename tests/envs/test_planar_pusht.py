@@ -15,8 +15,8 @@ from env_helpers import policy_rollout
 IMG = 96
 
 
-def make(img_size: int = IMG) -> pt.PushTEnv:
-    return gym.make("ddpwm/PushT-v0", img_size=img_size).unwrapped
+def make(image_size: int = IMG) -> pt.PushTEnv:
+    return gym.make("ddpwm/PushT-v0", image_size=image_size).unwrapped
 
 
 def pymunk_vertices(env: pt.PushTEnv) -> np.ndarray:
@@ -139,7 +139,7 @@ def test_success_criterion_and_coverage_on_hand_made_states():
 
 
 def test_render_colours_at_known_pixels():
-    env = make(img_size=224)
+    env = make(image_size=224)
     obs, _ = env.reset(seed=0, options={"state": [100.0, 100.0, 300.0, 380.0, 0.0, 0.0, 0.0]})
     img = obs["visual"]
 

@@ -12,7 +12,7 @@ PLANAR = ["pusht", "pointmaze", "wall"]
 
 def test_async_vector_env_steps_every_planar_task():
     for name in PLANAR:
-        vec = gym.vector.AsyncVectorEnv([lambda n=name: gym.make(ddpwm.envs.env_id(n), img_size=32)] * 2)
+        vec = gym.vector.AsyncVectorEnv([lambda n=name: gym.make(ddpwm.envs.env_id(n), image_size=32)] * 2)
         try:
             obs, info = vec.reset(seed=[1, 2])
             assert obs["visual"].shape == (2, 32, 32, 3) and obs["visual"].dtype == np.uint8
@@ -27,7 +27,7 @@ def test_async_vector_env_steps_every_planar_task():
 
 def test_gallery_writes_a_picture_grid(tmp_path):
     written = gallery.main(["--out", str(tmp_path), "--envs", *PLANAR, "--steps", "4", "--frames", "3",
-                            "--img-size", "32"])
+                            "--image-size", "32"])
     assert set(written) == {*PLANAR, "gallery"}
     grid = cv2.imread(written["gallery"])
     assert grid.shape == (3 * (32 + 4) + 4, 3 * (32 + 4) + 4, 3)  # 3 rows (envs) x 3 frames, 4-px padding
@@ -37,7 +37,7 @@ def test_gallery_writes_a_picture_grid(tmp_path):
 
 def test_bench_measures_each_env(tmp_path):
     out = tmp_path / "bench.json"
-    res = bench.main(["--steps", "20", "--num-envs", "0", "--img-size", "32", "--json", str(out)])
+    res = bench.main(["--steps", "20", "--num-envs", "0", "--image-size", "32", "--json", str(out)])
     assert set(res["envs"]) == set(PLANAR)
     for r in res["envs"].values():
         assert r["step_per_s"] > 0 and r["policy_step_per_s"] > 0

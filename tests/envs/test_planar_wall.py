@@ -13,7 +13,7 @@ IMG = 64
 
 
 def make(**kw) -> WallEnv:
-    return gym.make("ddpwm/Wall-v0", img_size=kw.pop("img_size", IMG), **kw).unwrapped
+    return gym.make("ddpwm/Wall-v0", image_size=kw.pop("image_size", IMG), **kw).unwrapped
 
 
 @pytest.mark.parametrize("random_wall", [False, True])
@@ -119,7 +119,7 @@ def test_success_criterion_on_hand_made_states():
 
 
 def test_render_colours_at_known_pixels():
-    env = make(img_size=224)
+    env = make(image_size=224)
     obs, _ = env.reset(seed=0, options={"state": [15.0, 45.0, 32, 30]})
     img = obs["visual"]
 
@@ -135,7 +135,7 @@ def test_render_colours_at_known_pixels():
 
 
 def test_random_wall_layouts_vary_and_are_drawn():
-    env = make(random_wall=True, img_size=65)
+    env = make(random_wall=True, image_size=65)
     layouts = set()
     for seed in range(8):
         obs, _ = env.reset(seed=seed)

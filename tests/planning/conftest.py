@@ -18,7 +18,7 @@ SMOKE_MPC = [
     "callbacks.mpc_eval.planner.num_samples=8",
     "callbacks.mpc_eval.planner.num_elites=2",
     "callbacks.mpc_eval.planner.iterations=1",
-    "callbacks.mpc_eval.env_kwargs={img_size:56}",
+    "callbacks.mpc_eval.env_kwargs={image_size:56}",
     "callbacks.progress_bar.refresh_rate=0",
 ]
 

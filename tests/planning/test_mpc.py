@@ -16,19 +16,19 @@ WALL_LAYOUT = (32, 30)  # the fixed-wall task: proprio + this layout is the full
 
 def wall_oracle():
     return OracleWorldModel("wall", WALL_STATS, frameskip=5, state_of=lambda p: np.array([p[0], p[1], *WALL_LAYOUT]),
-                            env_kwargs={"img_size": 16})
+                            env_kwargs={"image_size": 16})
 
 
 def wall_evaluator(**kw):
     args = dict(planner=CEMPlanner(horizon=5, num_samples=100, num_elites=10, iterations=5), stats=WALL_STATS,
                 frameskip=5, episodes=4, seed=1, step_budget=75, alpha=0.0, use_cost_mask=False, batch_episodes=4,
-                record_videos=0, env_kwargs={"img_size": 16}, progress=False)
+                record_videos=0, env_kwargs={"image_size": 16}, progress=False)
     args.update(kw)
     return MPCEvaluator("wall", **args)
 
 
 def test_oracle_state_matches_env():
-    env = make_env("wall", {"img_size": 16})
+    env = make_env("wall", {"image_size": 16})
     obs, info = env.reset(seed=3)
     assert np.allclose(np.array([*obs["proprio"], *WALL_LAYOUT]), info["state"], atol=1e-5)
 
@@ -74,7 +74,7 @@ def test_zero_plan_does_not_solve_wall():
 
 
 def test_instances_and_normaliser():
-    env = make_env("wall", {"img_size": 16})
+    env = make_env("wall", {"image_size": 16})
     a, b = sample_instance(env, 3, 99), sample_instance(env, 3, 99)
     assert np.array_equal(a.start_state, b.start_state) and np.array_equal(a.goal_visual, b.goal_visual)
     assert a.seed == 99 * 3 + 1 and a.goal_visual.shape == (16, 16, 3)
@@ -110,16 +110,16 @@ POINTMAZE_STATS = {"action_mean": [0.0, 0.0], "action_std": [0.577, 0.577], "pro
 def pointmaze_evaluator(planner):
     return MPCEvaluator("pointmaze", planner, POINTMAZE_STATS, frameskip=5, episodes=3, seed=99, step_budget=50,
                         alpha=0.0, use_cost_mask=False, batch_episodes=3, record_videos=0,
-                        env_kwargs={"img_size": 16}, progress=False)
+                        env_kwargs={"image_size": 16}, progress=False)
 
 
 def test_mpc_with_true_simulator_solves_pointmaze():
     """The force-driven ball (momentum, walls): PointMaze's proprio is its full state, the cost is the position MSE."""
-    env = make_env("pointmaze", {"img_size": 16})
+    env = make_env("pointmaze", {"image_size": 16})
     obs, info = env.reset(seed=0)
     assert np.allclose(obs["proprio"], info["state"], atol=1e-4)
     oracle = OracleWorldModel("pointmaze", POINTMAZE_STATS, frameskip=5, state_of=lambda p: p,
-                              env_kwargs={"img_size": 16}, token_dims=(0, 1))
+                              env_kwargs={"image_size": 16}, token_dims=(0, 1))
     out = pointmaze_evaluator(CEMPlanner(horizon=5, num_samples=60, num_elites=6, iterations=3)).run(oracle)
     assert out["metrics"]["success_rate"] == 1.0
     assert all(e["final"]["pos_dist"] < 0.5 for e in out["episodes"])
@@ -130,7 +130,7 @@ def test_mpc_with_true_simulator_solves_pointmaze():
 
 def test_mpc_history_feeds_observed_frames_and_executed_actions():
     oracle = OracleWorldModel("wall", WALL_STATS, frameskip=5, state_of=lambda p: np.array([p[0], p[1], *WALL_LAYOUT]),
-                              env_kwargs={"img_size": 16}, num_hist=2)
+                              env_kwargs={"image_size": 16}, num_hist=2)
     ev = wall_evaluator(episodes=1, history=2, step_budget=50,
                         planner=CEMPlanner(horizon=5, num_samples=4, num_elites=2, iterations=1))
     ev.run(oracle)
@@ -144,10 +144,10 @@ def test_pusht_goal_from_replayed_dataset_segment(tmp_path):
     from ddpwm.data import TrajectoryDataset
     from ddpwm.data.collect import collect
 
-    collect(env="pusht", episodes=2, output_dir=tmp_path, episode_length=40, env_kwargs={"img_size": 32},
+    collect(env="pusht", episodes=2, output_dir=tmp_path, episode_length=40, env_kwargs={"image_size": 32},
             workers=0, seed=0, progress=False)
     ds = TrajectoryDataset(tmp_path)
-    env = make_env("pusht", {"img_size": 32})
+    env = make_env("pusht", {"image_size": 32})
     inst = sample_instance(env, 0, 99, dataset=ds, goal_steps=25)
     starts = [ds.episode(i).states for i in range(len(ds))]
     hit = [(i, t) for i, st in enumerate(starts) for t in range(len(st)) if np.allclose(st[t], inst.start_state)]

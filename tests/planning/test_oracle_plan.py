@@ -17,7 +17,7 @@ from ddpwm.planning.mpc import make_env
 def _dataset(tmp_path_factory, env: str, episodes: int):
     """``episodes`` data-policy episodes of 30 steps at 16 px (seed 0)."""
     out = tmp_path_factory.mktemp(f"{env}16")
-    collect(env=env, episodes=episodes, output_dir=out, episode_length=30, env_kwargs={"img_size": 16}, workers=0,
+    collect(env=env, episodes=episodes, output_dir=out, episode_length=30, env_kwargs={"image_size": 16}, workers=0,
             seed=0, progress=False)
     return out
 
@@ -28,16 +28,16 @@ def wall_data(tmp_path_factory):
 
 
 def test_state_from_proprio_rebuilds_wall_and_pointmaze_states():
-    env = make_env("wall", {"img_size": 16})
+    env = make_env("wall", {"image_size": 16})
     obs, info = env.reset(seed=5)
     np.testing.assert_allclose(op.state_from_proprio("wall", env)(obs["proprio"]), info["state"], atol=1e-5)
-    maze = make_env("pointmaze", {"img_size": 16})
+    maze = make_env("pointmaze", {"image_size": 16})
     obs, info = maze.reset(seed=5)
     np.testing.assert_allclose(op.state_from_proprio("pointmaze", maze)(obs["proprio"]), info["state"], atol=1e-5)
     with pytest.raises(ValueError, match="random_wall"):
-        op.state_from_proprio("wall", make_env("wall", {"img_size": 16, "random_wall": True}))
+        op.state_from_proprio("wall", make_env("wall", {"image_size": 16, "random_wall": True}))
     with pytest.raises(ValueError, match="pusht"):
-        op.state_from_proprio("pusht", make_env("pusht", {"img_size": 16}))
+        op.state_from_proprio("pusht", make_env("pusht", {"image_size": 16}))
 
 
 def test_pusht_state_features_weigh_the_angle_like_the_success_thresholds():
@@ -76,16 +76,16 @@ def test_mpc_hands_the_true_states_to_the_simulator_model_on_pusht(pusht_data):
             seen.append(None if state is None else state.clone())
             return super().encode(visual, proprio, state)
 
-    model = Spy("pusht", {"img_size": 16}, stats, frameskip=5, encoder=None, cost="state")
+    model = Spy("pusht", {"image_size": 16}, stats, frameskip=5, encoder=None, cost="state")
     with pytest.raises(ValueError, match="pass state="):  # by hand, without states: a clear error
         model.encode(torch.zeros(1, 1, 3, 16, 16, dtype=torch.uint8), torch.zeros(1, 1, 4))
     seen.clear()
     ds = TrajectoryDataset(pusht_data)
     planner = CEMPlanner(horizon=2, num_samples=6, num_elites=2, iterations=1, seed=0)
     ev = MPCEvaluator("pusht", planner, stats, 5, episodes=1, seed=3, step_budget=10, n_exec=1,
-                      env_kwargs={"img_size": 16}, dataset=ds, goal_steps=10, record_videos=0, progress=False)
+                      env_kwargs={"image_size": 16}, dataset=ds, goal_steps=10, record_videos=0, progress=False)
     res = ev.run(model)
-    inst = sample_instance(make_env("pusht", {"img_size": 16}), 0, 3, ds, 10)
+    inst = sample_instance(make_env("pusht", {"image_size": 16}), 0, 3, ds, 10)
     assert all(s is not None and s.shape[-1] == 7 for s in seen)
     np.testing.assert_allclose(seen[0][0, 0].numpy(), inst.goal_state)  # the goal, encoded first
     np.testing.assert_allclose(seen[1][0, 0].numpy(), inst.start_state)  # the first decision sees the start
@@ -95,7 +95,7 @@ def test_mpc_hands_the_true_states_to_the_simulator_model_on_pusht(pusht_data):
 
 
 def test_oracle_plan_command_runs_on_pusht(pusht_data, tmp_path):
-    out = op.main(["--env", "pusht", "--env-kwargs", '{"img_size": 16}', "--cost", "state", "--data", str(pusht_data),
+    out = op.main(["--env", "pusht", "--env-kwargs", '{"image_size": 16}', "--cost", "state", "--data", str(pusht_data),
                    "--goal-data", str(pusht_data), "--goal-horizon", "1", "--episodes", "1", "--samples", "6",
                    "--elites", "2", "--iterations", "1", "--step-budget", "5", "--out", str(tmp_path)])
     assert out["env"] == "pusht" and out["rows"][0]["episodes"] == 1
@@ -105,8 +105,8 @@ def test_simulator_rollout_matches_stepping_the_env_and_encodes_rendered_frames(
     stats = op.dataset_stats(wall_data)  # no stats.json yet: mean/std over all episodes
     assert len(stats["action_std"]) == 2 and min(stats["action_std"]) > 0
     enc = SSLViT(SSLEncoderConfig(image_size=16, patch_size=8, embed_dim=16, depth=1, num_heads=2)).freeze()
-    model = op.SimulatorWorldModel("wall", {"img_size": 16}, stats, frameskip=2, encoder=enc)
-    env = make_env("wall", {"img_size": 16})
+    model = op.SimulatorWorldModel("wall", {"image_size": 16}, stats, frameskip=2, encoder=enc)
+    env = make_env("wall", {"image_size": 16})
     obs, info = env.reset(seed=3)
     vis = torch.as_tensor(obs["visual"]).permute(2, 0, 1)[None, None]  # (1, 1, 3, 16, 16)
     pro = torch.as_tensor(model.norm.proprio(obs["proprio"][None, None]))
@@ -129,7 +129,7 @@ def test_simulator_rollout_matches_stepping_the_env_and_encodes_rendered_frames(
 
 def test_oracle_plan_command_solves_near_goals_with_the_state_cost(wall_data, tmp_path):
     # goals 2 model steps along the data's own trajectories: the true dynamics with the state cost reach them
-    out = op.main(["--env", "wall", "--env-kwargs", '{"img_size": 16}', "--cost", "state", "--data", str(wall_data),
+    out = op.main(["--env", "wall", "--env-kwargs", '{"image_size": 16}', "--cost", "state", "--data", str(wall_data),
                    "--goal-data", str(wall_data), "--goal-horizon", "2", "--episodes", "3", "--samples", "60",
                    "--iterations", "4", "--step-budget", "20", "--out", str(tmp_path)])
     row = out["rows"][0]

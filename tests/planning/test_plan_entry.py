@@ -7,7 +7,7 @@ import torch
 from conftest import compose
 
 PLAN_SMALL = ["episodes=2", "step_budget=10", "planner.num_samples=8", "planner.num_elites=2",
-              "planner.iterations=1", "env.kwargs.img_size=56", "progress=false", "record_videos=1"]
+              "planner.iterations=1", "env.kwargs.image_size=56", "progress=false", "record_videos=1"]
 
 
 def run_plan(ckpt, out_dir, extra=()):
@@ -62,7 +62,7 @@ def test_video_shows_decoded_imagined_rollout(smoke_dense_ckpt):
     torch.manual_seed(0)
     decoder = Decoder(DecoderConfig(in_dim=model.visual_dim, channel=8, res_blocks=1, res_channel=4)).eval()
     ev = MPCEvaluator("wall", CEMPlanner(horizon=5, num_samples=4, num_elites=2, iterations=1), meta["stats"],
-                      frameskip=5, episodes=1, step_budget=10, record_videos=1, env_kwargs={"img_size": 56},
+                      frameskip=5, episodes=1, step_budget=10, record_videos=1, env_kwargs={"image_size": 56},
                       decoder=decoder_fn(decoder), progress=False)
     frames = ev.run(model)["video_frames"][0]
     assert len(frames) == 11  # the start frame and one per env step
@@ -74,7 +74,7 @@ def test_plan_with_the_gradient_planner(smoke_dense_ckpt, tmp_path):
     import plan
 
     cfg = compose("plan", [f"ckpt={smoke_dense_ckpt}", "env=wall", "planner=gradient", "planner.num_samples=2",
-                           "planner.iterations=2", "episodes=1", "step_budget=5", "env.kwargs.img_size=56",
+                           "planner.iterations=2", "episodes=1", "step_budget=5", "env.kwargs.image_size=56",
                            "progress=false", "record_videos=0"])
     res = plan.plan(cfg, tmp_path)
     assert res["settings"]["planner"]["type"] == "GradientPlanner"
@@ -89,7 +89,7 @@ def plan_with(env, *extra, ckpt=NEVER_READ, tmp=None):
     import plan
 
     cfg = compose("plan", [f"ckpt={ckpt}", f"env={env}", "progress=false", "record_videos=0",
-                           "env.kwargs.img_size=56", *extra])
+                           "env.kwargs.image_size=56", *extra])
     return plan.plan(cfg, tmp)
 
 
@@ -137,7 +137,7 @@ def test_plan_refuses_a_goal_dataset_that_is_not_one(tmp_path):
     with pytest.raises(NotADirectoryError, match=rf"dataset={a_file}: {a_file} is a file, not a dataset folder"):
         plan_with("pusht", f"dataset={a_file}", tmp=tmp_path)
     wall_data = tmp_path / "wall_data"
-    collect(env="wall", episodes=1, output_dir=wall_data, episode_length=5, env_kwargs={"img_size": 16},
+    collect(env="wall", episodes=1, output_dir=wall_data, episode_length=5, env_kwargs={"image_size": 16},
             workers=0, seed=0, progress=False)
     with pytest.raises(ValueError, match=rf"dataset={wall_data} holds ddpwm/Wall-v0 episodes, but env=pusht"):
         plan_with("pusht", f"dataset={wall_data}", tmp=tmp_path)
@@ -147,7 +147,7 @@ def test_resolve_run_settings_opens_a_goal_dataset_of_the_task(tmp_path):
     from ddpwm.data.collect import collect
     from ddpwm.planning.evaluate import resolve_run_settings
 
-    collect(env="pusht", episodes=1, output_dir=tmp_path, episode_length=5, env_kwargs={"img_size": 16},
+    collect(env="pusht", episodes=1, output_dir=tmp_path, episode_length=5, env_kwargs={"image_size": 16},
             workers=0, seed=0, progress=False)
     env = {"name": "pusht", "id": "ddpwm/PushT-v0", "goal_horizon": 5, "eval_episodes": 50,
            "planner": {"step_budget": 50}}

@@ -21,7 +21,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 
 
-def _measure(env_name: str, steps: int, img_size: int, arch: str, threads: int, cache_root: str) -> dict:
+def _measure(env_name: str, steps: int, image_size: int, arch: str, threads: int, cache_root: str) -> dict:
     """Run in a spawned process: build the env, compile, then time `steps` data-policy steps."""
     os.environ["DDPWM_CACHE_DIR"] = cache_root
     import gymnasium as gym
@@ -32,7 +32,7 @@ def _measure(env_name: str, steps: int, img_size: int, arch: str, threads: int, 
 
     ti_init(arch, num_threads=threads)
     t1 = time.perf_counter()
-    env = gym.make(ddpwm.envs.env_id(env_name), img_size=img_size, arch=arch).unwrapped
+    env = gym.make(ddpwm.envs.env_id(env_name), image_size=image_size, arch=arch).unwrapped
     obs, _ = env.reset(seed=0)
     policy = env.data_policy(np.random.default_rng(0))
     obs, *_ = env.step(policy(obs))  # compiles the push kernel
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["rope", "granular"], choices=["rope", "granular"])
     parser.add_argument("--steps", type=int, default=30, help="timed env steps per env and run")
-    parser.add_argument("--img-size", type=int, default=224)
+    parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--arch", default="cpu", choices=["cpu", "cuda", "vulkan", "auto"])
     parser.add_argument("--threads", type=int, default=2, help="CPU threads for taichi")
     args = parser.parse_args(argv)
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for cache in ("cold", "warm"):
                 # a worker that exits normally (not a terminated Pool worker) writes taichi's kernel cache
                 with ProcessPoolExecutor(1, mp_context=ctx) as pool:
-                    job = pool.submit(_measure, name, args.steps, args.img_size, args.arch, args.threads, cache_root)
+                    job = pool.submit(_measure, name, args.steps, args.image_size, args.arch, args.threads, cache_root)
                     r = job.result()
                 r["cache"] = cache
                 r["load_avg_1min"] = round(os.getloadavg()[0], 2)

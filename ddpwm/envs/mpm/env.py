@@ -43,10 +43,11 @@ class MPMTaskEnv(TaskEnv):
         self,
         mpm: MPMConfig,
         render_mode: str | None = "rgb_array",
-        img_size: int = 224,
+        image_size: int = 224,
+        img_size: int | None = None,
         success_threshold: float = 0.2,
     ):
-        self.init_render(render_mode, img_size, min_size=16)
+        self.init_render(render_mode, image_size, min_size=16, img_size=img_size)
         if mpm.half_extent != TABLE_HALF:
             raise ValueError(
                 f"{self.name}: the MPM domain must be the table, half extent {TABLE_HALF}, got {mpm.half_extent}"
@@ -57,7 +58,7 @@ class MPMTaskEnv(TaskEnv):
         self.state_dim = 2 * mpm.n_particles
         self.observation_space = spaces.Dict(
             {
-                "visual": spaces.Box(0, 255, (self.img_size, self.img_size, 3), np.uint8),
+                "visual": spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8),
                 "proprio": spaces.Box(-TABLE_HALF, TABLE_HALF, (2,), np.float32),
             }
         )
@@ -104,7 +105,7 @@ class MPMTaskEnv(TaskEnv):
 
     def render(self) -> np.ndarray:
         """Top-down RGB image (S, S, 3) uint8 of the table: the particles as discs of ``particle_radius``."""
-        s = self.img_size
+        s = self.image_size
         img = np.empty((s, s, 3), np.uint8)
         img[:] = BACKGROUND_RGB
         px = world_to_pixel(self.sim.positions(), s)  # (n, 2) continuous pixel coordinates (col, row)
