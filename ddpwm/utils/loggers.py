@@ -103,7 +103,11 @@ def rewind_mlflow(logger, progress: Mapping[str, Any]) -> int:
                     "in run %s", type(store).__name__, progress["global_step"], logger.run_id)
         return 0
     run_id = logger.run_id
-    with store.ManagedSessionMaker() as session:
+    try:  # MLflow 3 opens read-only sessions unless told otherwise; older versions take no argument
+        session_maker = store.ManagedSessionMaker(read_only=False)
+    except TypeError:
+        session_maker = store.ManagedSessionMaker()
+    with session_maker as session:
         points = session.query(SqlMetric).filter(SqlMetric.run_uuid == run_id).all()
         epochs = {}  # MLflow has no epoch per point: Lightning logs "epoch" as a metric at the same step
         for p in points:
