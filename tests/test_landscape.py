@@ -12,7 +12,7 @@ from omegaconf import OmegaConf
 from scipy.stats import spearmanr
 
 from ddpwm.analysis import landscape as ls
-from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
+from ddpwm.models.encoders.ssl import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
 
 
 def test_rank_correlation_matches_scipy_on_known_numbers():

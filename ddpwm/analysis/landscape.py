@@ -37,7 +37,8 @@ from omegaconf import DictConfig, OmegaConf
 from scipy.stats import spearmanr
 from torch import nn
 
-from ddpwm.models.ssl_encoder import changed_patches, preprocess
+from ddpwm.models.encoders.base import preprocess
+from ddpwm.models.encoders.ssl import changed_patches
 from ddpwm.utils.io import write_text_atomic
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"

@@ -17,6 +17,7 @@ import torch
 import torch.nn as nn
 
 from ddpwm.models.embeddings import StepEmbedding, tile_tokens
+from ddpwm.models.encoders.base import keep_out_of_state_dict
 
 
 @dataclass
@@ -64,8 +65,7 @@ class WorldModel(nn.Module):
         self.encoder = None
         if encoder is not None:
             self.attach_encoder(encoder)
-        self.register_state_dict_post_hook(_drop_encoder_keys)
-        self.register_load_state_dict_post_hook(_ignore_missing_encoder_keys)
+        keep_out_of_state_dict(self, "encoder")
 
     # ---- observation -> latent -------------------------------------------------------------------------
     def attach_encoder(self, encoder: nn.Module) -> None:
@@ -146,12 +146,3 @@ class WorldModel(nn.Module):
                 frames.append(step[:, 0])
         return {"visual": torch.stack(vis, 1), "proprio": torch.stack(pro, 1)}
 
-
-def _drop_encoder_keys(module, state_dict, prefix, local_metadata):
-    for key in [k for k in state_dict if k.startswith(prefix + "encoder.")]:
-        del state_dict[key]
-
-
-def _ignore_missing_encoder_keys(module, incompatible_keys):
-    missing = incompatible_keys.missing_keys
-    missing[:] = [k for k in missing if not k.startswith("encoder.") and ".encoder." not in k]

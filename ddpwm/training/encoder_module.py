@@ -1,6 +1,6 @@
 """Stage ``encoder``: self-supervised pretraining of the observation model on a task's frames and actions.
 
-``python train.py stage=encoder env=wall data.data_dir=...`` trains a :class:`~ddpwm.models.ssl_encoder.SSLViT`
+``python train.py stage=encoder env=wall data.data_dir=...`` trains a :class:`~ddpwm.models.encoders.ssl.SSLViT`
 from the dataset's images and actions only -- no simulator state, since a real robot log has none -- and
 writes the frozen encoder as ``<output_dir>/encoder.pt`` (after every epoch, atomically), selectable afterwards
 as ``encoder=pretrained ckpt=<output_dir>/encoder.pt``.
@@ -102,7 +102,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, changed_patches, save_encoder_checkpoint
+from ddpwm.models.encoders.ssl import SSLEncoderConfig, SSLViT, changed_patches, save_encoder_checkpoint
 from ddpwm.utils.config import to_plain
 
 

@@ -5,14 +5,8 @@ import pytest
 import torch
 from transformers import Dinov2Config, Dinov2Model
 
-from ddpwm.models.encoders import (
-    ENCODERS,
-    VITS14_ARCH,
-    ObservationEncoder,
-    build_encoder,
-    hf_to_official_state_dict,
-    official_to_hf_state_dict,
-)
+from ddpwm.models.encoders import ENCODERS, ObservationEncoder, build_encoder
+from ddpwm.models.encoders.dinov2 import VITS14_ARCH, hf_to_official_state_dict, official_to_hf_state_dict
 
 TINY_ARCH = dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=1, mlp_ratio=2, patch_size=14,
                  image_size=56, layerscale_value=1.0, layer_norm_eps=1e-6)
@@ -152,7 +146,7 @@ def _valid_encoder_file(setting, path):
     """A genuine file of that setting at ``path``: a tiny SSL checkpoint, or tiny official DINOv2 weights."""
     with torch.random.fork_rng(devices=[]):  # leave the global RNG as the other tests expect it
         if setting == "encoder.ckpt":
-            from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
+            from ddpwm.models.encoders.ssl import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
 
             save_encoder_checkpoint(SSLViT(SSLEncoderConfig(image_size=32, patch_size=8, embed_dim=32, depth=1,
                                                             num_heads=2)), path)

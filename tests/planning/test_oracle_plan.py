@@ -10,7 +10,7 @@ import torch
 
 from ddpwm.analysis import oracle_plan as op
 from ddpwm.data.collect import collect
-from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
+from ddpwm.models.encoders.ssl import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
 from ddpwm.planning.mpc import make_env
 
 

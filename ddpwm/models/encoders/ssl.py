@@ -3,12 +3,13 @@
 DDP-WM (like DINO-WM) plans in the patch tokens of a frozen observation model ``g_phi`` (paper Sec. 3.1).
 Where DINOv2's weights cannot be fetched, this encoder is trained on the task's own frames and actions
 (``python train.py stage=encoder``, :mod:`ddpwm.training.encoder_module`), then frozen and used exactly where
-DINOv2 is: ``encoder=pretrained ckpt=path/to/encoder.pt``.
+DINOv2 is: encoder kind ``ssl`` with ``ckpt=path/to/encoder.pt`` (kind ``pretrained``, its earlier name, is still
+accepted: the checkpoints of the world-model stages trained on it store that name).
 
-Interface (docs/ARCHITECTURE.md, "Encoder"): ``forward(images)`` takes (B, 3, H, W) uint8 or float in [0, 1] at
-any size, resizes to ``image_size``, normalises with mean = std = 0.5 (DINO-WM's transform) and returns the
-patch tokens (B, N, D) after the final LayerNorm. Attributes ``embed_dim``, ``patch_size``, ``image_size``,
-``num_patches``, ``name``, ``cache_key()``.
+It is an :class:`~ddpwm.models.encoders.base.ObservationEncoder` (docs/ARCHITECTURE.md, "Encoder"): the input is
+resized to ``image_size`` and normalised with mean = std = 0.5 (DINO-WM's transform), the output is the patch
+tokens (B, N, D) after the final LayerNorm. Unlike DINOv2 it is trainable as built; :meth:`freeze` makes it the
+frozen observation model.
 
 Checkpoint: a plain dict ``{"format", "version", "config", "state_dict", "meta"}`` written atomically by
 :func:`save_encoder_checkpoint` and read with ``ddpwm.utils.io.safe_torch_load`` (``weights_only=True``) by
@@ -28,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ddpwm.models.encoders import register_encoder
+from ddpwm.models.encoders.base import ObservationEncoder, check_dtype, preprocess, register_encoder, state_dict_digest
 from ddpwm.utils.io import atomic_path, safe_torch_load
 
 CHECKPOINT_FORMAT = "ddpwm-ssl-encoder"
@@ -78,17 +79,6 @@ class SSLEncoderConfig:
         return cls(**d)
 
 
-def preprocess(images: torch.Tensor, image_size: int) -> torch.Tensor:
-    """(B, 3, H, W) uint8 or float in [0, 1] -> (B, 3, S, S) float normalised to [-1, 1] at ``image_size``."""
-    if images.ndim != 4 or images.shape[1] != 3:
-        raise ValueError(f"encoder input must be (B, 3, H, W) images, got shape {tuple(images.shape)}")
-    x = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
-    if x.shape[-2:] != (image_size, image_size):
-        # antialias: downscaling 224 -> 64 px without it aliases the thin walls of the mazes
-        x = F.interpolate(x, size=(image_size, image_size), mode="bilinear", antialias=True, align_corners=False)
-    return (x - 0.5) / 0.5
-
-
 def changed_patches(prev: torch.Tensor, nxt: torch.Tensor, image_size: int, patch_size: int, threshold: float):
     """Patches whose pixels changed between two frames: (B, 3, H, W) x 2 -> (B, N) bool.
 
@@ -112,23 +102,20 @@ def sincos_2d(grid: int, dim: int) -> torch.Tensor:
     return torch.cat([rows, cols], dim=-1).reshape(grid * grid, dim).float()  # (N, dim)
 
 
-class SSLViT(nn.Module):
+class SSLViT(ObservationEncoder):
     """Pre-LN ViT over non-overlapping patches, no class token: images -> patch tokens (B, N, D).
 
-    Trainable as built; :meth:`freeze` turns it into the frozen observation model (eval, no grad)."""
+    Trainable as built; :meth:`freeze` turns it into the frozen observation model (eval, no grad). ``dtype``:
+    "float32", or "bfloat16" for bf16 autocast of the forward pass (weights stay float32)."""
 
-    def __init__(self, cfg: SSLEncoderConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = cfg = cfg or SSLEncoderConfig()
-        self.image_size = cfg.image_size
-        self.patch_size = cfg.patch_size
-        self.embed_dim = cfg.embed_dim
+    def __init__(self, cfg: SSLEncoderConfig | None = None, dtype: str = "float32") -> None:
+        cfg = cfg or SSLEncoderConfig()
+        super().__init__(cfg.image_size, cfg.patch_size, cfg.embed_dim, "dino_wm", dtype)
+        self.cfg = cfg
         self.grid = cfg.image_size // cfg.patch_size
-        self.num_patches = self.grid * self.grid
         self.name = f"ssl-vit-{cfg.image_size}px-p{cfg.patch_size}-d{cfg.embed_dim}x{cfg.depth}"
+        #: sha256 of the checkpoint file it was loaded from (else the weights are hashed at each cache_key())
         self._content_hash: str | None = None
-        #: "float32", or "bfloat16" for bf16 autocast of the forward pass (weights stay float32)
-        self.dtype = "float32"
 
         gen = torch.Generator().manual_seed(cfg.seed)
         self.patch_embed = nn.Conv2d(3, cfg.embed_dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
@@ -166,39 +153,18 @@ class SSLViT(nn.Module):
             else:
                 nn.init.zeros_(p)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = preprocess(images, self.image_size)  # (B, 3, S, S)
-        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=self.dtype == "bfloat16"):
-            x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B, N, D)
-            x = self.blocks(x + self.pos_embed)  # (B, N, D)
-            x = self.norm(x)  # (B, N, D)
-        return x.float()
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.patch_embed(x).flatten(2).transpose(1, 2)  # (B, N, D)
+        x = self.blocks(x + self.pos_embed)  # (B, N, D)
+        return self.norm(x)  # (B, N, D)
 
-    def freeze(self) -> "SSLViT":
-        """Frozen observation model: eval mode, no gradients."""
-        self.eval()
-        for p in self.parameters():
-            p.requires_grad_(False)
-        return self
+    def key_settings(self) -> list[str]:
+        return [self.dtype]  # image size, patch size and width are in the name; the normalisation is fixed
 
-    def train(self, mode: bool = True) -> "SSLViT":
-        # a frozen encoder stays in eval mode when a parent module calls .train()
-        frozen = not any(p.requires_grad for p in self.parameters())
-        return super().train(mode and not frozen)
-
-    def cache_key(self) -> str:
-        """Changes whenever the features would: architecture, image size, dtype and the weights' content hash
-        (the checkpoint file's sha256 when loaded from one, else a hash of the current weights)."""
-        digest = self._content_hash or _state_dict_hash(self.state_dict())
-        return f"{self.name}-{self.dtype}-{digest[:16]}"
-
-
-def _state_dict_hash(state_dict: dict[str, torch.Tensor]) -> str:
-    h = hashlib.sha256()
-    for k in sorted(state_dict):
-        h.update(k.encode())
-        h.update(state_dict[k].detach().cpu().contiguous().float().numpy().tobytes())
-    return h.hexdigest()
+    def weights_digest(self) -> str:
+        """The checkpoint file's sha256 when loaded from one, else a hash of the current weights (which change
+        while the encoder trains)."""
+        return self._content_hash or state_dict_digest(self.state_dict(), "sha256")
 
 
 def _file_hash(path: Path) -> str:
@@ -241,7 +207,7 @@ def load_encoder_checkpoint(
     if not path.is_file():
         raise FileNotFoundError(
             f"{CHECKPOINT_WHAT} {path} does not exist: train one with `python train.py stage=encoder` and pass "
-            "encoder=pretrained encoder.ckpt=<run dir>/encoder.pt"
+            "it as encoder.ckpt=<run dir>/encoder.pt (encoder kind ssl)"
         )
     payload = safe_torch_load(path, what=CHECKPOINT_WHAT)
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
@@ -267,20 +233,18 @@ def load_encoder_checkpoint(
     return model.freeze(), dict(payload.get("meta", {}))
 
 
-@register_encoder("pretrained")
-def build_pretrained_encoder(cfg: Any) -> SSLViT:
-    """Builder registered as encoder kind ``pretrained``: ``cfg`` has ``ckpt`` and optional ``image_size``,
+@register_encoder("ssl")
+@register_encoder("pretrained")  # the kind's earlier name, stored in the checkpoints trained on it
+def build_ssl_encoder(cfg: Any) -> SSLViT:
+    """Builder of encoder kind ``ssl`` (and ``pretrained``): ``cfg`` has ``ckpt`` and optional ``image_size``,
     ``patch_size`` (refused when they differ from the checkpoint's) and ``dtype`` (float32, or bfloat16 autocast)."""
     get = cfg.get if hasattr(cfg, "get") else lambda k, d=None: getattr(cfg, k, d)
     ckpt = get("ckpt")
     if not ckpt:
         raise ValueError(
-            "encoder=pretrained needs a checkpoint: pass ckpt=<path to encoder.pt> "
+            "the self-supervised encoder (encoder kind ssl) needs a checkpoint: pass ckpt=<path to encoder.pt> "
             "(written by `python train.py stage=encoder`)"
         )
     model, _ = load_encoder_checkpoint(ckpt, image_size=get("image_size"), patch_size=get("patch_size"))
-    dtype = get("dtype", "float32") or "float32"
-    if dtype not in ("float32", "bfloat16"):
-        raise ValueError(f"encoder.dtype={dtype!r}, expected 'float32' or 'bfloat16'")
-    model.dtype = dtype
+    model.dtype = check_dtype(get("dtype", "float32") or "float32")
     return model

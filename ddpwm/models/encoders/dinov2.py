@@ -1,33 +1,27 @@
-"""Frozen observation encoders: images -> patch tokens (B, N, D).
+"""The frozen DINOv2 observation encoder (kind ``dinov2``): images -> patch tokens (B, N, D).
 
-The default is DINOv2 ViT-S/14 through ``transformers.Dinov2Model`` (timm cannot be used with this project's CPU
-torch). Images are resized to ``image_size`` (196 px -> 14 x 14 = 196 patches, as DINO-WM) and normalised with
+The default encoder: DINOv2 ViT-S/14 through ``transformers.Dinov2Model`` (timm cannot be used with this project's
+CPU torch). Images are resized to ``image_size`` (196 px -> 14 x 14 = 196 patches, as DINO-WM) and normalised with
 DINO-WM's (0.5, 0.5) by default; the output is the final-LayerNorm patch tokens without CLS
 (DINOv2's ``x_norm_patchtokens``).
 
 Weights (``weights``): a hub id (``facebook/dinov2-small``, read from the local HF cache only unless
 ``allow_download``), a local HF-format folder (``save_pretrained``), or the official ``dinov2_vits14_pretrain.pth``
 state dict, whose keys are mapped to the HF names. ``pretrained=false`` builds the same architecture with seeded
-random weights, named "dinov2-random-init" everywhere (``arch`` may shrink it for tests and smoke runs).
-
-Other kinds register themselves in ``ENCODERS`` (``@register_encoder("pretrained")``) and are built by
-``build_encoder(cfg)`` from a config whose ``kind`` selects them.
+random weights, named "dinov2-random-init" everywhere (``arch`` may shrink it for tests and smoke runs): the
+stand-in where the pretrained weights are not available (``conf/encoder/random.yaml``).
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import hashlib
 import os
 import re
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
-import torch.nn as nn
-import torch.nn.functional as F
 
+from ddpwm.models.encoders.base import ObservationEncoder, register_encoder
 from ddpwm.utils.io import safe_torch_load
 
 OFFICIAL_VITS14_URL = "https://dl.fbaipublicfiles.com/dinov2/dinov2_vits14/dinov2_vits14_pretrain.pth"
@@ -40,105 +34,6 @@ HOW_TO_PROVIDE = (
     "local HF cache (HF_HOME), or encoder.allow_download=true on a machine with internet; or (4) "
     "encoder.pretrained=false for seeded random weights (named dinov2-random-init in every result)."
 )
-
-ENCODERS: dict[str, Callable[[dict], "ObservationEncoder"]] = {}
-
-
-def register_encoder(kind: str):
-    """Decorator: register a builder ``fn(cfg: dict) -> ObservationEncoder`` under ``kind``."""
-
-    def deco(fn):
-        ENCODERS[kind] = fn
-        return fn
-
-    return deco
-
-
-def _plain(cfg) -> dict:
-    if dataclasses.is_dataclass(cfg):
-        return dataclasses.asdict(cfg)
-    if hasattr(cfg, "items") and not isinstance(cfg, dict):  # omegaconf DictConfig
-        from omegaconf import OmegaConf
-
-        return OmegaConf.to_container(cfg, resolve=True)
-    return dict(cfg)
-
-
-def build_encoder(cfg) -> "ObservationEncoder":
-    """Build a frozen encoder from a config (dict, DictConfig or dataclass) whose ``kind`` picks the builder."""
-    d = _plain(cfg)
-    kind = d.get("kind", "dinov2")
-    if kind not in ENCODERS:
-        raise ValueError(f"encoder.kind={kind!r} is unknown; registered kinds: {sorted(ENCODERS)}")
-    return ENCODERS[kind](d)
-
-
-class ObservationEncoder(nn.Module):
-    """Base of frozen encoders: preprocessing (resize + normalise), bf16 autocast option, frozen eval mode.
-
-    Sub-classes set ``embed_dim``, ``patch_size``, ``image_size``, ``name`` and implement ``features``.
-    """
-
-    MEANS = {"dino_wm": (0.5, 0.5, 0.5), "imagenet": (0.485, 0.456, 0.406)}
-    STDS = {"dino_wm": (0.5, 0.5, 0.5), "imagenet": (0.229, 0.224, 0.225)}
-
-    def __init__(self, image_size: int, patch_size: int, embed_dim: int, normalize: str, dtype: str):
-        super().__init__()
-        if image_size % patch_size:
-            raise ValueError(f"encoder.image_size={image_size} must be a multiple of the patch size {patch_size}")
-        if normalize not in self.MEANS:
-            raise ValueError(f"encoder.normalize={normalize!r}, expected one of {sorted(self.MEANS)}")
-        if dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"encoder.dtype={dtype!r}, expected 'float32' or 'bfloat16'")
-        self.image_size, self.patch_size, self.embed_dim = image_size, patch_size, embed_dim
-        self.num_patches = (image_size // patch_size) ** 2
-        self.normalize, self.dtype = normalize, dtype
-        self.register_buffer("mean", torch.tensor(self.MEANS[normalize]).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(self.STDS[normalize]).view(1, 3, 1, 1), persistent=False)
-        self._weights_hash: str | None = None
-
-    def freeze(self) -> "ObservationEncoder":
-        for p in self.parameters():
-            p.requires_grad_(False)
-        return self.eval()
-
-    def train(self, mode: bool = True):  # frozen: always eval (dropout / drop-path off)
-        return super().train(False)
-
-    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) uint8 or float in [0, 1] -> normalised float (B, 3, S, S)."""
-        if images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"encoder expects (B, 3, H, W) images, got {tuple(images.shape)}")
-        x = images.float() / 255.0 if images.dtype == torch.uint8 else images.float()
-        if x.shape[-2:] != (self.image_size, self.image_size):
-            x = F.interpolate(x, size=(self.image_size,) * 2, mode="bilinear", antialias=True, align_corners=False)
-        return (x - self.mean) / self.std
-
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
-
-    @torch.no_grad()
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """images (B, 3, H, W) uint8|float in [0, 1] -> patch tokens (B, N, embed_dim) float32."""
-        x = self.preprocess(images)
-        ctx = (torch.autocast(x.device.type, dtype=torch.bfloat16) if self.dtype == "bfloat16"
-               else contextlib.nullcontext())
-        with ctx:
-            z = self.features(x)
-        return z.float()
-
-    def cache_key(self) -> str:
-        """Changes whenever the features would: weights (content hash), image size, normalisation, dtype."""
-        if self._weights_hash is None:
-            h = hashlib.sha1()
-            for k, v in sorted(self.state_dict().items()):
-                h.update(k.encode())
-                h.update(v.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
-            self._weights_hash = h.hexdigest()[:16]
-        return f"{self.name}-s{self.image_size}-{self.normalize}-{self.dtype}-{self._weights_hash}"
-
-
-# ---- DINOv2 ------------------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -321,4 +216,3 @@ def _build_dinov2(d: dict) -> DinoV2Encoder:
         names = [f.name for f in dataclasses.fields(DinoV2Config)]
         raise ValueError(f"bad dinov2 encoder config {d}: {e}; fields are {names}") from None
     return DinoV2Encoder(cfg)
-from ddpwm.models import ssl_encoder as _ssl_encoder  # noqa: E402,F401  (registers kind "pretrained")

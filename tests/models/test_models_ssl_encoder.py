@@ -9,7 +9,7 @@ import torch
 
 from ddpwm.envs import env_id
 from ddpwm.models.encoders import build_encoder
-from ddpwm.models.ssl_encoder import (
+from ddpwm.models.encoders.ssl import (
     SSLEncoderConfig,
     SSLViT,
     changed_patches,
