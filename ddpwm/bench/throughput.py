@@ -41,6 +41,7 @@ import torch
 
 from ddpwm.bench.common import changed_patches, machine, paper_models, step_inputs
 from ddpwm.models import DDPWM, WorldModel
+from ddpwm.models.primary import sparse_size
 from ddpwm.utils.io import write_text_atomic
 
 #: fp32; bf16 autocast (weights fp32, cast per op); bf16-weights: the model and its inputs cast to bf16 once
@@ -144,7 +145,7 @@ def k_distribution(counts: np.ndarray, batch: int, k_min: int, draws: int = 200,
     """k = max(k_min, max changed count) over random batches of ``batch`` samples drawn from ``counts``."""
     rng = np.random.default_rng(seed)
     counts = np.asarray(counts)
-    ks = np.array([max(k_min, int(counts[rng.integers(0, len(counts), batch)].max())) for _ in range(draws)])
+    ks = np.array([sparse_size(counts[rng.integers(0, len(counts), batch)], k_min) for _ in range(draws)])
     return {
         "per_sample": {q: float(np.percentile(counts, p)) for q, p in (("p50", 50), ("p90", 90), ("max", 100))},
         "k_batch": {q: int(np.percentile(ks, p)) for q, p in (("p50", 50), ("p90", 90))},
@@ -226,7 +227,7 @@ def format_table(results: dict) -> str:
         for name, v in res.items():
             if name == "dense":
                 continue
-            k = max(v["changed"], r["k_min"])
+            k = sparse_size(np.array([v["changed"]]), r["k_min"])
             raw = f"{', '.join(f'{s:.2f}' for s in d['seconds'])}; {', '.join(f'{s:.2f}' for s in v['seconds'])}" if d else ""
             task = r["task"] + (f" [{r['source']}]" if "source" in r else "")
             lines.append(f"| {task} | {r['batch']} | {r['dtype']} | {d['samples_per_s']:.2f} | "

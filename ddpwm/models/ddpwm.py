@@ -25,6 +25,19 @@ from ddpwm.models.lrm import LowRankCorrection, LRMConfig, assemble
 from ddpwm.models.primary import PrimaryConfig, PrimaryPredictor, select_sparse
 from ddpwm.models.world_model import WorldModel, WorldModelConfig, nested
 
+#: the three training stages of DDP-WM in order, and the sub-modules each one trains (frozen in the later ones)
+STAGE_MODULES = {
+    "localizer": ("proprio_encoder", "action_encoder", "fusion", "localizer"),
+    "primary": ("primary",),
+    "lrm": ("lrm",),
+}
+
+
+def stage_prefixes(*stages: str) -> tuple[str, ...]:
+    """State-dict prefixes of the parameters the given stages train, e.g. ``stage_prefixes("primary")`` ->
+    ``("primary.",)``."""
+    return tuple(f"{name}." for stage in stages for name in STAGE_MODULES[stage])
+
 
 @dataclass
 class DDPWMConfig(WorldModelConfig):
@@ -44,7 +57,7 @@ class DDPWMConfig(WorldModelConfig):
 class DDPWM(WorldModel):
     """DDP-WM (``kind == "ddpwm"``) or, with ``use_lrm=False``, the naive sparse model (``"naive_sparse"``)."""
 
-    STAGES = ("localizer", "primary", "lrm")
+    STAGES = tuple(STAGE_MODULES)
 
     def __init__(self, cfg: DDPWMConfig, encoder: nn.Module | None = None):
         super().__init__(cfg, encoder)
@@ -60,16 +73,12 @@ class DDPWM(WorldModel):
         self.localizer.init_head_prior()
 
     def stage_modules(self, stage: str) -> list[nn.Module]:
-        """Modules trained in a stage: localizer = embeddings + fusion + localizer; primary; lrm."""
-        if stage == "localizer":
-            return [self.proprio_encoder, self.action_encoder, self.fusion, self.localizer]
-        if stage == "primary":
-            return [self.primary]
-        if stage == "lrm":
-            if self.lrm is None:
-                raise ValueError("stage 'lrm' needs use_lrm=True (this is the naive sparse model)")
-            return [self.lrm]
-        raise ValueError(f"stage must be one of {self.STAGES}, got {stage!r}")
+        """Modules trained in a stage (``STAGE_MODULES``): localizer = embeddings + fusion + localizer; primary; lrm."""
+        if stage not in STAGE_MODULES:
+            raise ValueError(f"stage must be one of {self.STAGES}, got {stage!r}")
+        if stage == "lrm" and self.lrm is None:
+            raise ValueError("stage 'lrm' needs use_lrm=True (this is the naive sparse model)")
+        return [getattr(self, name) for name in STAGE_MODULES[stage]]
 
     # ---- stages ------------------------------------------------------------------------------------------
     def fuse(self, tokens: torch.Tensor) -> torch.Tensor:
@@ -85,7 +94,7 @@ class DDPWM(WorldModel):
         return self.localizer.mask(logits)
 
     def select(self, mask: torch.Tensor, generator: torch.Generator | None = None):
-        """Adaptive sparse size: mask (B, N) -> idx (B, k), is_fg (B, k); k = max(k_min, max changed count)."""
+        """Adaptive sparse selection: mask (B, N) -> idx (B, k), is_fg (B, k); k = ``sparse_size`` of the mask."""
         return select_sparse(mask, self.cfg.primary.k_min, generator)
 
     def predict_foreground(self, fused: torch.Tensor, mask: torch.Tensor, generator: torch.Generator | None = None):

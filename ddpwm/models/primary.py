@@ -29,6 +29,13 @@ class PrimaryConfig:
     k_min: int = 32
 
 
+def sparse_size(counts, k_min: int, num_patches: int | None = None) -> int:
+    """The adaptive sparse size (Appendix E): k = max(k_min, max of the per-sample changed ``counts`` over the
+    batch), at most ``num_patches``. ``counts``: a (B,) tensor or array (a tensor costs one host sync)."""
+    k = max(k_min, int(counts.max()))
+    return k if num_patches is None else min(num_patches, k)
+
+
 def select_sparse(
     mask: torch.Tensor, k_min: int, generator: torch.Generator | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -38,7 +45,7 @@ def select_sparse(
     is_fg (B, k) bool (True where idx is a changed patch, False at static padding).
     """
     B, N = mask.shape
-    k = min(N, max(k_min, int(mask.sum(dim=1).max())))  # one host sync: k sets the shape
+    k = sparse_size(mask.sum(dim=1), k_min, N)  # one host sync: k sets the shape
     noise_device = generator.device if generator is not None else mask.device  # a CPU generator may drive CUDA
     scores = torch.rand(B, N, generator=generator, device=noise_device).to(mask.device) + 2.0 * mask  # (B, N)
     idx = scores.topk(k, dim=1).indices  # (B, k)

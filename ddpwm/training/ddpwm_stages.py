@@ -20,11 +20,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ddpwm.models.ddpwm import DDPWM, DDPWMConfig
+from ddpwm.models.ddpwm import DDPWM, DDPWMConfig, stage_prefixes
 from ddpwm.models.embeddings import tile_tokens
 from ddpwm.models.labels import subpatch_change_labels
 from ddpwm.models.lrm import assemble
-from ddpwm.models.primary import gather_tokens
+from ddpwm.models.primary import gather_tokens, sparse_size
 from ddpwm.training.base import StageModule
 from ddpwm.training.metrics import mask_metrics, masked_mse
 
@@ -115,7 +115,7 @@ class DDPWMStageModule(StageModule):
     def log_mask(self, split: str, mask: torch.Tensor, labels: torch.Tensor | None, batch_size: int) -> None:
         """Mask IoU / precision / recall / F1 (epoch-accumulated) and the changed-token counts."""
         counts = mask.sum(1)  # (M,) flagged patches per sample
-        k = min(mask.shape[1], max(self.model.cfg.primary.k_min, int(counts.max())))  # the adaptive sparse size
+        k = sparse_size(counts, self.model.cfg.primary.k_min, mask.shape[1])
         values = {"changed": counts.float().mean(), "k": torch.tensor(float(k))}
         if labels is not None:
             truth = labels.amax(-1) > 0  # (M, N) a patch is changed if any sub-patch is
@@ -160,7 +160,7 @@ class PrimaryModule(DDPWMStageModule):
     """Stage 2: the sparse primary predictor on the frozen localizer's foreground; MSE on foreground tokens."""
 
     stage = "primary"
-    loaded_prefixes = ("proprio_encoder.", "action_encoder.", "fusion.", "localizer.")
+    loaded_prefixes = stage_prefixes("localizer")
     loaded_model_keys = ("fusion", "localizer", "proprio_emb_dim", "action_emb_dim")
 
     def trainable_modules(self) -> list[nn.Module]:
@@ -187,7 +187,7 @@ class LRMModule(DDPWMStageModule):
     """Stage 3: the low-rank correction of the background from the frozen stages 1-2; MSE on background tokens."""
 
     stage = "lrm"
-    loaded_prefixes = ("proprio_encoder.", "action_encoder.", "fusion.", "localizer.", "primary.")
+    loaded_prefixes = stage_prefixes("localizer", "primary")
     loaded_model_keys = ("fusion", "localizer", "primary", "proprio_emb_dim", "action_emb_dim")
 
     def trainable_modules(self) -> list[nn.Module]:
