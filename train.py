@@ -79,8 +79,8 @@ def _train(cfg: DictConfig) -> dict[str, float]:
 def resume_checkpoint(cfg: DictConfig) -> tuple[str | None, dict | None]:
     """The checkpoint ``ckpt_path`` names (``last`` = this stage's ``last.ckpt``), checked to be a readable
     checkpoint of this stage, and its progress (epoch, step) -> ``(path, progress)``; ``(None, None)`` if unset."""
+    from ddpwm.checkpoints import CheckpointError, read_training_checkpoint
     from ddpwm.training.checkpointing import checkpoint_progress
-    from ddpwm.training.checkpoints import CheckpointError, read_training_checkpoint
 
     given = cfg.get("ckpt_path")
     if given is None:
@@ -133,8 +133,8 @@ def stage_finished(cfg: DictConfig) -> bool:
     final state."""
     import json
 
+    from ddpwm.checkpoints import CheckpointError, read_training_checkpoint
     from ddpwm.training.checkpointing import checkpoint_progress
-    from ddpwm.training.checkpoints import CheckpointError, read_training_checkpoint
 
     marker = finished_marker(cfg.paths.output_dir)
     last = Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt"

@@ -23,10 +23,10 @@ import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger, TensorBoardLogger
 
+from ddpwm.checkpoints import PLANNABLE
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.mpc import EncodedModel, MPCEvaluator, check_count
 from ddpwm.planning.video import write_video
-from ddpwm.training.checkpoints import PLANNABLE
 
 log = logging.getLogger(__name__)
 WORKERS = ("main", "spawn")

@@ -95,7 +95,7 @@ def pretrain_encoder(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> 
 def run_stage_chain(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> Path:
     """``train.py experiment=wall_cpu stage=<s>`` for localizer, primary, lrm on the frozen pretrained encoder
     (found in the experiment's encoder folder); returns the best lrm checkpoint."""
-    from ddpwm.training.checkpoints import best_checkpoint, stage_checkpoint_dir
+    from ddpwm.checkpoints import best_checkpoint, stage_checkpoint_dir
 
     common = [*_common(out, data_dir, scale, seed), "++trainer.limit_val_batches=10"]
     if scale.train_batches is not None:

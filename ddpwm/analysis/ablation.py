@@ -15,9 +15,9 @@ import argparse
 import json
 
 from ddpwm.analysis.common import markdown_table, run_dir, write_json
+from ddpwm.checkpoints import load_world_model
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.mpc import MPCEvaluator
-from ddpwm.training.checkpoints import load_world_model
 from ddpwm.utils.io import write_text_atomic
 
 VARIANTS = (("DDP-WM (Ours)", "ddpwm", True), ("", "ddpwm", False), ("", "naive", True), ("Naive Sparse", "naive", False))

@@ -1,4 +1,6 @@
-"""What the paper's analyses share: DDP-WM checkpoints of any stage, seeded validation windows, run folders.
+"""What the paper's analyses share besides the library: run folders, JSON, figures and Markdown tables.
+
+Their checkpoints are read with :mod:`ddpwm.checkpoints` (``load_world_model``, ``load_ddpwm_checkpoint``).
 
 ``validation_windows`` reads windows straight from a dataset folder (``ddpwm.data.TrajectoryDataset``; the
 library does not import ``datamodules``): the validation episodes are chosen as the DataModule chooses them
@@ -17,59 +19,7 @@ import torch
 
 from ddpwm.data import TrajectoryDataset
 from ddpwm.data.split import split_episodes
-from ddpwm.models import build_world_model
-from ddpwm.models.encoders import build_encoder
-from ddpwm.training.checkpoints import CheckpointError, read_checkpoint
 from ddpwm.utils.io import atomic_path, write_text_atomic
-
-#: DDP-WM stages in training order and the parameters each one adds
-STAGE_ORDER = ("localizer", "primary", "lrm")
-STAGE_PREFIXES = {
-    "localizer": ("proprio_encoder.", "action_encoder.", "fusion.", "localizer."),
-    "primary": ("primary.",),
-    "lrm": ("lrm.",),
-}
-
-
-def attach_checkpoint_encoder(model: torch.nn.Module, meta: Mapping[str, Any], path: str | Path) -> None:
-    """Rebuild the frozen encoder from ``meta["encoder"]``, check its ``cache_key`` and attach it."""
-    enc_cfg = {k: v for k, v in meta["encoder"].items() if k not in ("cache_key", "name")}
-    encoder = build_encoder(enc_cfg)
-    if encoder.cache_key() != meta["encoder"].get("cache_key"):
-        raise CheckpointError(f"{path}: the rebuilt encoder ({encoder.cache_key()}) is not the one it was trained on "
-                              f"({meta['encoder'].get('cache_key')})")
-    model.attach_encoder(encoder)
-
-
-def load_ddpwm_checkpoint(path: str | Path, need: str = "localizer", attach_encoder: bool = True):
-    """A DDP-WM checkpoint of stage ``need`` or later -> ``(DDPWM, meta)`` with the trained parts loaded.
-
-    ``need="localizer"`` accepts any DDP-WM stage (the localizer is trained in stage 1 and frozen after);
-    ``"primary"`` a primary or lrm checkpoint. Parts of later stages that the checkpoint has not trained keep
-    their random initialisation and must not be used. Eval mode, gradients off.
-    """
-    path = Path(path)
-    ckpt = read_checkpoint(path)
-    meta = dict(ckpt["hyper_parameters"])
-    stage = meta["stage"]
-    if stage not in STAGE_ORDER or STAGE_ORDER.index(stage) < STAGE_ORDER.index(need):
-        raise CheckpointError(f"{path} is a {stage!r} checkpoint; a DDP-WM checkpoint of stage {need!r} or later "
-                              f"({list(STAGE_ORDER[STAGE_ORDER.index(need):])}) is needed")
-    cfg = {k: v for k, v in meta["model"].items() if k != "kind"}
-    cfg["use_lrm"] = True
-    model = build_world_model("ddpwm", cfg)
-    state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
-    trained = [p for s in STAGE_ORDER[: STAGE_ORDER.index(stage) + 1] for p in STAGE_PREFIXES[s]]
-    own = [k for k in model.state_dict() if k.startswith(tuple(trained))]
-    missing = [k for k in own if k not in state]
-    if missing:
-        raise CheckpointError(f"{path}: stage {stage!r} checkpoint lacks {len(missing)} parameters, e.g. {missing[:3]}")
-    model.load_state_dict({k: v for k, v in state.items() if k.startswith(tuple(trained))}, strict=False)
-    if attach_encoder:
-        attach_checkpoint_encoder(model, meta, path)
-    model.eval().requires_grad_(False)
-    meta.update(path=str(path))
-    return model, meta
 
 
 def validation_windows(

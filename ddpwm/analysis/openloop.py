@@ -25,8 +25,8 @@ import argparse
 import torch
 
 from ddpwm.analysis.common import markdown_table, run_dir, validation_windows, write_json
+from ddpwm.checkpoints import load_decoder, load_world_model
 from ddpwm.models import images_to_target
-from ddpwm.training.checkpoints import load_decoder, load_world_model
 from ddpwm.utils.io import write_text_atomic
 
 

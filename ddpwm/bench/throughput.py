@@ -241,7 +241,8 @@ def format_table(results: dict) -> str:
 
 def localizer_counts(ckpt: str, data: str, samples: int, seed: int) -> np.ndarray:
     """Per-sample changed-patch counts of a trained localizer on the validation split of ``data``."""
-    from ddpwm.analysis.common import load_ddpwm_checkpoint, validation_windows
+    from ddpwm.analysis.common import validation_windows
+    from ddpwm.checkpoints import load_ddpwm_checkpoint
 
     wm, meta = load_ddpwm_checkpoint(ckpt, need="localizer")
     counts = []
@@ -256,7 +257,7 @@ def localizer_counts(ckpt: str, data: str, samples: int, seed: int) -> np.ndarra
 
 def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[Callable[[str], dict], str]:
     """``["dense=CKPT", "ddpwm=CKPT"]`` -> (models_for, task): the trained models of one experiment."""
-    from ddpwm.training.checkpoints import load_world_model
+    from ddpwm.checkpoints import load_world_model
 
     models, envs = {}, set()
     for spec in specs:
@@ -308,7 +309,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.localizer_ckpt:
         if not args.data:
             ap.error("--localizer-ckpt needs --data (the dataset whose validation split it runs on)")
-        from ddpwm.analysis.common import load_ddpwm_checkpoint
+        from ddpwm.checkpoints import load_ddpwm_checkpoint
 
         meta = load_ddpwm_checkpoint(args.localizer_ckpt, need="localizer", attach_encoder=False)[1]
         env = meta["data"]["env_id"].lower()

@@ -1,6 +1,6 @@
 """Evaluate a world-model checkpoint by closed-loop MPC and write ``results.json`` (what plan.py runs).
 
-The checkpoint alone rebuilds the model (``ddpwm.training.checkpoints.load_world_model``); it is checked against
+The checkpoint alone rebuilds the model (``ddpwm.checkpoints.load_world_model``); it is checked against
 the requested task before any episode runs, so a checkpoint of another task or action size fails with a message
 naming both.
 """
@@ -147,7 +147,7 @@ def evaluate_checkpoint(
     :func:`resolve_run_settings` before the checkpoint is read. Writes ``out_dir/results.json`` and
     ``out_dir/videos/*.mp4``; returns the results dict.
     """
-    from ddpwm.training.checkpoints import load_decoder, load_world_model
+    from ddpwm.checkpoints import load_decoder, load_world_model
 
     run = resolve_run_settings(env, episodes, step_budget, dataset)
     model, meta = load_world_model(ckpt, map_location=device)

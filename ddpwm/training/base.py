@@ -15,8 +15,9 @@ import lightning as L
 import torch
 import torch.nn as nn
 
+from ddpwm import checkpoints as ck
 from ddpwm.models.encoders import build_encoder
-from ddpwm.training import checkpoints as ck
+from ddpwm.models.encoders.base import keep_out_of_state_dict
 from ddpwm.utils.config import to_plain
 
 log = logging.getLogger(__name__)
@@ -42,16 +43,6 @@ def data_settings(settings: dict[str, Any], encoder: nn.Module) -> dict[str, Any
         "env_action_dim": int(settings["action_dim"]),
         "proprio_dim": int(settings["proprio_dim"]),
     }
-
-
-def _drop_encoder_keys(module, state_dict, prefix, local_metadata):
-    for key in [k for k in state_dict if k.startswith(prefix + ck.ENCODER_PREFIX)]:
-        del state_dict[key]
-
-
-def _ignore_missing_encoder_keys(module, incompatible_keys):
-    missing = incompatible_keys.missing_keys
-    missing[:] = [k for k in missing if not k.startswith(ck.ENCODER_PREFIX)]
 
 
 class StageModule(L.LightningModule):
@@ -86,8 +77,7 @@ class StageModule(L.LightningModule):
         # the frozen observation model: a submodule (moves with the module) that is never saved, since the
         # ``encoder`` hyperparameters rebuild it and its cache_key proves it is the same
         self.encoder_module = build_encoder(encoder)
-        self.register_state_dict_post_hook(_drop_encoder_keys)
-        self.register_load_state_dict_post_hook(_ignore_missing_encoder_keys)
+        keep_out_of_state_dict(self, ck.ENCODER_PREFIX.rstrip("."))
         self.settings = data_settings(settings, self.encoder_module)
         self.previous_path: str | None = None
         if ck.PREVIOUS_STAGE[self.stage] is not None:
@@ -155,16 +145,7 @@ class StageModule(L.LightningModule):
             encoder_key=self.hparams.encoder["cache_key"],
             model={k: self.hparams.model.get(k) for k in model_keys},
         )
-        state = {
-            k[len("model.") :]: v
-            for k, v in ckpt["state_dict"].items()
-            if k.startswith("model.") and k[len("model.") :].startswith(prefixes)
-        }
-        own = {k: v for k, v in self.model.state_dict().items() if k.startswith(prefixes)}
-        missing = sorted(set(own) - set(state))
-        if missing:
-            raise ck.CheckpointError(f"{path} lacks {len(missing)} parameters of {prefixes}, e.g. {missing[:3]}")
-        self.model.load_state_dict(state, strict=False)
+        ck.load_parts(self.model, ckpt, prefixes, path)
         self.previous_meta = meta
         log.info("Loaded and froze %s from %s", ", ".join(p.rstrip(".") for p in prefixes), path)
         return meta

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from ddpwm.analysis import ablation, bg_pca, cost_landscape, mask_quality, openloop
-from ddpwm.analysis.common import load_ddpwm_checkpoint, split_episodes, validation_windows
-from ddpwm.training.checkpoints import CheckpointError
+from ddpwm.analysis.common import split_episodes, validation_windows
+from ddpwm.checkpoints import CheckpointError, load_ddpwm_checkpoint
 
 
 def test_validation_windows_are_seeded_and_normalised(tiny_world):

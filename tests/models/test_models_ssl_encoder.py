@@ -97,6 +97,34 @@ def test_refuses_foreign_or_missing_checkpoint(tmp_path):
         build_encoder({"kind": "pretrained", "ckpt": None})
 
 
+def test_stage_checkpoints_that_name_the_kind_pretrained_still_load(tmp_path):
+    """The kind was called ``pretrained`` before ``ssl``: the world-model checkpoints trained on it store that name
+    in ``hyper_parameters.encoder`` and must rebuild the same encoder (same cache key) from it."""
+    from models_tiny import tiny_ddpwm
+
+    from ddpwm.checkpoints import load_ddpwm_checkpoint, load_world_model
+    from ddpwm.models import DDPWM
+
+    path = save_encoder_checkpoint(SSLViT(SSLEncoderConfig(**TINY)), tmp_path / "encoder.pt")
+    cfg = {"ckpt": str(path), "image_size": 32, "patch_size": 8, "dtype": "float32"}
+    old, new = build_encoder({"kind": "pretrained", **cfg}), build_encoder({"kind": "ssl", **cfg})
+    assert type(old) is type(new) is SSLViT and old.cache_key() == new.cache_key()
+    torch.manual_seed(0)
+    wm = DDPWM(tiny_ddpwm(visual_dim=old.embed_dim, num_patches=old.num_patches))
+    hp = {"stage": "lrm", "model": {"kind": "ddpwm", **wm.cfg.to_dict()},
+          "encoder": {"kind": "pretrained", **cfg, "cache_key": old.cache_key(), "name": old.name},
+          "data": {"env_id": "ddpwm/Wall-v0", "frameskip": 1, "num_hist": 3, "image_size": 32, "action_dim": 4,
+                   "env_action_dim": 4, "proprio_dim": 3}}
+    ckpt = tmp_path / "lrm.ckpt"
+    torch.save({"hyper_parameters": hp, "state_dict": {f"model.{k}": v for k, v in wm.state_dict().items()}}, ckpt)
+    for loaded, meta in (load_world_model(ckpt), load_ddpwm_checkpoint(ckpt, need="lrm")):
+        assert isinstance(loaded.encoder, SSLViT) and loaded.encoder.cache_key() == old.cache_key()
+        assert meta["encoder"]["kind"] == "pretrained"
+        with torch.no_grad():
+            z = loaded.encode(_images(2 * 3).view(2, 3, 3, 48, 48), torch.zeros(2, 3, 3))
+        assert z["visual"].shape == (2, 3, 16, 32)
+
+
 def test_changed_patches_marks_only_the_moved_patch():
     prev = torch.zeros(1, 3, 32, 32, dtype=torch.uint8)
     nxt = prev.clone()

@@ -53,10 +53,10 @@ def test_plan_rejects_another_env_or_action_dim(smoke_dense_ckpt, tmp_path):
 
 
 def test_video_shows_decoded_imagined_rollout(smoke_dense_ckpt):
+    from ddpwm.checkpoints import load_world_model
     from ddpwm.models.decoder import Decoder, DecoderConfig
     from ddpwm.planning import CEMPlanner, MPCEvaluator
     from ddpwm.planning.evaluate import decoder_fn
-    from ddpwm.training.checkpoints import load_world_model
 
     model, meta = load_world_model(smoke_dense_ckpt)
     torch.manual_seed(0)

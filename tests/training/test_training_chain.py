@@ -7,7 +7,7 @@ import hydra
 import pytest
 import torch
 
-from ddpwm.training import checkpoints as ck
+from ddpwm import checkpoints as ck
 
 STAGES = ("localizer", "primary", "lrm")
 

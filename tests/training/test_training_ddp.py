@@ -7,7 +7,7 @@ import sys
 import pytest
 import torch
 
-from ddpwm.training import checkpoints as ck
+from ddpwm import checkpoints as ck
 
 
 @pytest.mark.slow

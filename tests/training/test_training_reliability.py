@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from ddpwm.training.checkpoints import CheckpointError
+from ddpwm.checkpoints import CheckpointError
 from ddpwm.utils.loggers import keep_row, rewind_csv
 
 #: top-k by the epoch number, lowest first: epoch 0 stays the best, so Lightning alone never rewrites last.ckpt

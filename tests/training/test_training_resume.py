@@ -5,7 +5,7 @@ import csv
 import pytest
 import torch
 
-from ddpwm.training import checkpoints as ck
+from ddpwm import checkpoints as ck
 from ddpwm.utils.instantiators import MLFLOW_RUN_ID_FILE
 
 

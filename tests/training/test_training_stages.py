@@ -2,7 +2,7 @@
 
 import torch
 
-from ddpwm.training import checkpoints as ck
+from ddpwm import checkpoints as ck
 
 
 def test_dense_stage_trains_and_plans(cfg_train, train_script, tmp_path):

@@ -1,4 +1,4 @@
-"""Self-describing stage checkpoints and the chaining of the three DDP-WM training stages.
+"""Self-describing stage checkpoints: read, verify, find and rebuild them (training, planning, analyses, benchmarks).
 
 A stage checkpoint is a Lightning checkpoint whose ``hyper_parameters`` hold everything needed to rebuild the
 model without the config that trained it, as plain dicts/lists/scalars (so ``torch.load(weights_only=True)``
@@ -10,24 +10,28 @@ reads it)::
     data        env_id, frameskip, num_hist, image_size, action_dim (model step), proprio_dim
     stats       action/proprio normalisation of the training split (``TrajectoryDataModule.stats``)
 
-The frozen encoder's weights are not stored: ``encoder`` rebuilds it and its ``cache_key`` proves it is the same.
+The frozen encoder's weights are not stored: ``encoder`` rebuilds it and its ``cache_key`` proves it is the same
+(:func:`checkpoint_encoder`).
 
 Stage N+1 loads stage N from ``init_from=PATH`` or, by default, from the best checkpoint of stage N in the same
 experiment folder (``<experiment_dir>/<stage>/checkpoints``). A checkpoint of the wrong stage, or one trained
-with other settings, is refused with a message naming the setting.
+with other settings, is refused with a message naming the setting. Rebuilt models: :func:`load_world_model`
+(any stage that can plan), :func:`load_ddpwm_checkpoint` (DDP-WM of a given stage or later, for the analyses),
+:func:`load_decoder`. The Lightning side (writing checkpoints, ``last.ckpt``) is ``ddpwm.training.checkpointing``.
 """
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
 
+from ddpwm.models.ddpwm import STAGE_MODULES, stage_prefixes
+from ddpwm.models.decoder import Decoder, DecoderConfig
+from ddpwm.models.encoders import build_encoder
+from ddpwm.models.presets import build_world_model
 from ddpwm.utils.io import UnsafeOrBadFile, safe_torch_load
-
-log = logging.getLogger(__name__)
 
 #: the stage each stage is built on
 PREVIOUS_STAGE = {"localizer": None, "primary": "localizer", "lrm": "primary", "dense": None, "decoder": None}
@@ -49,17 +53,22 @@ class CheckpointError(ValueError):
     """A checkpoint that is missing, not a ddpwm stage checkpoint, of the wrong stage, or incompatible."""
 
 
+def _load(path: Path, what: str) -> tuple[Any, Any]:
+    """The file's contents (``weights_only=True``, on CPU) and its ``hyper_parameters`` (None if it has none)."""
+    try:
+        ckpt = safe_torch_load(path, what=what)
+    except UnsafeOrBadFile as e:
+        raise CheckpointError(str(e)) from None
+    return ckpt, ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+
+
 def read_checkpoint(path: str | Path, what: str = "checkpoint") -> dict[str, Any]:
     """Load a checkpoint file on CPU with ``weights_only=True``; raises ``CheckpointError`` if it is not one.
 
     ``what`` names the setting that pointed at the file (e.g. ``"ckpt_path="``) in the error message.
     """
     path = Path(path)
-    try:
-        ckpt = safe_torch_load(path, what=what)
-    except UnsafeOrBadFile as e:
-        raise CheckpointError(str(e)) from None
-    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    ckpt, hp = _load(path, what)
     if not isinstance(hp, dict) or hp.get("stage") not in STAGES:
         raise CheckpointError(
             f"{path} is not a ddpwm stage checkpoint: expected hyper_parameters.stage in {list(STAGES)}"
@@ -74,11 +83,7 @@ def read_training_checkpoint(path: str | Path, what: str = "checkpoint") -> dict
     """A checkpoint of any training stage (the world-model stages and ``encoder``), loaded with
     ``weights_only=True``: a dict with ``state_dict`` and ``hyper_parameters.stage``; else ``CheckpointError``."""
     path = Path(path)
-    try:
-        ckpt = safe_torch_load(path, what=what)
-    except UnsafeOrBadFile as e:
-        raise CheckpointError(str(e)) from None
-    hp = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    ckpt, hp = _load(path, what)
     if not isinstance(hp, dict) or not isinstance(hp.get("stage"), str) or "state_dict" not in ckpt:
         raise CheckpointError(f"{what} {path} is not a ddpwm training checkpoint (expected a Lightning checkpoint"
                               f" with state_dict and hyper_parameters.stage)")
@@ -186,22 +191,31 @@ def previous_stage_checkpoint(stage: str, init_from: str | Path | None, experime
         ) from e
 
 
-
-def _model_state(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
+def model_state(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:
     """The ``model.`` sub-state of a stage checkpoint, with the prefix removed."""
     return {k[len("model.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
 
 
-def _build_encoder(meta: Mapping[str, Any], path: Path):
-    from ddpwm.models.encoders import build_encoder
+def load_parts(model: torch.nn.Module, ckpt: dict[str, Any], prefixes: tuple[str, ...], path: str | Path) -> None:
+    """Load the parameters of ``model`` under ``prefixes`` from a stage checkpoint; refuse one that lacks any."""
+    state = {k: v for k, v in model_state(ckpt).items() if k.startswith(prefixes)}
+    missing = sorted(k for k in model.state_dict() if k.startswith(prefixes) and k not in state)
+    if missing:
+        raise CheckpointError(f"{path} lacks {len(missing)} parameters of {prefixes}, e.g. {missing[:3]}")
+    model.load_state_dict(state, strict=False)
 
+
+def checkpoint_encoder(meta: Mapping[str, Any], path: str | Path):
+    """The frozen encoder a checkpoint was trained on, rebuilt from ``meta["encoder"]`` and checked against its
+    ``cache_key`` (the weights behind its ``weights`` / ``ckpt`` setting must be the same file content)."""
     enc_cfg = {k: v for k, v in meta["encoder"].items() if k not in ("cache_key", "name")}
     encoder = build_encoder(enc_cfg)
     if encoder.cache_key() != meta["encoder"].get("cache_key"):
+        setting = "ckpt" if "ckpt" in enc_cfg else "weights"
         raise CheckpointError(
             f"{path}: the encoder rebuilt from the checkpoint's config ({encoder.cache_key()}) is not the one it was"
-            f" trained on ({meta['encoder'].get('cache_key')}); the weights at encoder.weights="
-            f"{enc_cfg.get('weights')!r} differ"
+            f" trained on ({meta['encoder'].get('cache_key')}); the weights at encoder.{setting}="
+            f"{enc_cfg.get(setting)!r} differ"
         )
     return encoder
 
@@ -215,8 +229,6 @@ def load_world_model(path: str | Path, attach_encoder: bool = True, map_location
     ``cache_key``) so ``model.encode`` works; without it use ``encode_tokens`` on cached features.
     The model is returned in eval mode with gradients off.
     """
-    from ddpwm.models.presets import build_world_model
-
     path = Path(path)
     ckpt = read_checkpoint(path)
     meta = dict(ckpt["hyper_parameters"])
@@ -231,9 +243,9 @@ def load_world_model(path: str | Path, attach_encoder: bool = True, map_location
     if kind in ("ddpwm", "naive_sparse"):
         cfg["use_lrm"] = kind == "ddpwm"
     model = build_world_model(kind, cfg)
-    state = _model_state(ckpt)
+    state = model_state(ckpt)
     if kind == "naive_sparse":  # the untrained LRM of the earlier stages is not part of this model
-        state = {k: v for k, v in state.items() if not k.startswith("lrm.")}
+        state = {k: v for k, v in state.items() if not k.startswith(stage_prefixes("lrm"))}
     result = model.load_state_dict(state, strict=False)
     if result.missing_keys or result.unexpected_keys:
         raise CheckpointError(
@@ -241,20 +253,44 @@ def load_world_model(path: str | Path, attach_encoder: bool = True, map_location
             f" unexpected {result.unexpected_keys[:5]})"
         )
     if attach_encoder:
-        model.attach_encoder(_build_encoder(meta, path))
+        model.attach_encoder(checkpoint_encoder(meta, path))
     model.to(map_location).eval().requires_grad_(False)
     meta.update(kind=kind, path=str(path))
     return model, meta
 
 
+def load_ddpwm_checkpoint(path: str | Path, need: str = "localizer", attach_encoder: bool = True):
+    """A DDP-WM checkpoint of stage ``need`` or later -> ``(DDPWM, meta)`` with the trained parts loaded.
+
+    ``need="localizer"`` accepts any DDP-WM stage (the localizer is trained in stage 1 and frozen after);
+    ``"primary"`` a primary or lrm checkpoint. Parts of later stages that the checkpoint has not trained keep
+    their random initialisation and must not be used. Eval mode, gradients off.
+    """
+    order = list(STAGE_MODULES)
+    path = Path(path)
+    ckpt = read_checkpoint(path)
+    meta = dict(ckpt["hyper_parameters"])
+    stage = meta["stage"]
+    if stage not in order or order.index(stage) < order.index(need):
+        raise CheckpointError(f"{path} is a {stage!r} checkpoint; a DDP-WM checkpoint of stage {need!r} or later "
+                              f"({order[order.index(need):]}) is needed")
+    cfg = {k: v for k, v in meta["model"].items() if k != "kind"}
+    cfg["use_lrm"] = True
+    model = build_world_model("ddpwm", cfg)
+    load_parts(model, ckpt, stage_prefixes(*order[: order.index(stage) + 1]), path)
+    if attach_encoder:
+        model.attach_encoder(checkpoint_encoder(meta, path))
+    model.eval().requires_grad_(False)
+    meta.update(path=str(path))
+    return model, meta
+
+
 def load_decoder(path: str | Path, map_location: str | torch.device = "cpu"):
     """The pixel decoder of a ``decoder`` stage checkpoint -> ``(Decoder, meta)`` (eval mode)."""
-    from ddpwm.models.decoder import Decoder, DecoderConfig
-
     path = Path(path)
     ckpt = read_checkpoint(path)
     meta = dict(ckpt["hyper_parameters"])
     check_compatible(path, meta, stage="decoder")
     decoder = Decoder(DecoderConfig(**{k: v for k, v in meta["model"].items() if k != "kind"}))
-    decoder.load_state_dict(_model_state(ckpt))
+    decoder.load_state_dict(model_state(ckpt))
     return decoder.to(map_location).eval().requires_grad_(False), meta
