@@ -1,7 +1,7 @@
 # TrajectoryDataModule over an MCAP dataset folder (`python -m ddpwm.data.collect env=... output_dir=DIR`
 # writes one; `python -m ddpwm.data.ingest` converts DINO-WM's). Window = num_hist + num_pred frames taken
 # every frameskip env steps; action/proprio z-scored with the training split's statistics (stats.json).
-_target_: datamodules.TrajectoryDataModule
+_target_: ddpwm.datamodules.TrajectoryDataModule
 data_dir: null            # null: train.py makes a tiny smoke dataset
 num_hist: ${env.num_hist}
 num_pred: 1

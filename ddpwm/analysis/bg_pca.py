@@ -17,8 +17,9 @@ import argparse
 import numpy as np
 import torch
 
-from ddpwm.analysis.common import markdown_table, run_dir, save_figure, validation_windows, write_json
+from ddpwm.analysis.common import markdown_table, run_dir, save_figure, write_json
 from ddpwm.checkpoints import load_ddpwm_checkpoint
+from ddpwm.data.windows import validation_windows
 from ddpwm.utils.io import write_text_atomic
 
 LEVELS = (0.9, 0.95, 0.99)

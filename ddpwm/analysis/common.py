@@ -1,83 +1,16 @@
 """What the paper's analyses share besides the library: run folders, JSON, figures and Markdown tables.
 
-Their checkpoints are read with :mod:`ddpwm.checkpoints` (``load_world_model``, ``load_ddpwm_checkpoint``).
-
-``validation_windows`` reads windows straight from a dataset folder (``ddpwm.data.TrajectoryDataset``; the
-library does not import ``datamodules``): the validation episodes are chosen as the DataModule chooses them
-(seeded permutation, ``val_fraction`` / ``split_seed`` of ``conf/data/default.yaml``), window starts are drawn
-with a fixed seed, actions and proprio are z-scored with the checkpoint's training statistics.
+Their checkpoints are read with :mod:`ddpwm.checkpoints` (``load_world_model``, ``load_ddpwm_checkpoint``) and
+their seeded validation windows with ``ddpwm.data.windows.validation_windows``.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any
 
-import numpy as np
-import torch
-
-from ddpwm.data import TrajectoryDataset
-from ddpwm.data.split import split_episodes
 from ddpwm.utils.io import atomic_path, write_text_atomic
-
-
-def validation_windows(
-    data_dir: str | Path,
-    meta: Mapping[str, Any],
-    num_frames: int,
-    samples: int,
-    seed: int = 0,
-    batch_size: int = 32,
-    val_fraction: float = 0.1,
-    split_seed: int = 42,
-) -> Iterator[dict[str, torch.Tensor]]:
-    """``samples`` seeded windows of ``num_frames`` frames (every ``frameskip`` env steps) from the validation
-    episodes, in batches: ``visual`` (B, T, 3, S, S) uint8, ``proprio`` (B, T, P) and ``action`` (B, T-1, Da)
-    z-scored with ``meta["stats"]``, ``state`` (B, T, state_dim), ``episode`` (B,), ``start`` (B,).
-    """
-    ds = TrajectoryDataset(data_dir)
-    data = meta["data"]
-    if ds.meta.get("env_id") != data["env_id"]:
-        raise ValueError(f"dataset {data_dir} is of {ds.meta.get('env_id')!r}, the checkpoint of {data['env_id']!r}")
-    fs = int(data["frameskip"])
-    stats = meta.get("stats")
-    if not stats:
-        raise ValueError(f"checkpoint {meta.get('path')} holds no normalisation stats (hyper_parameters.stats)")
-    a_mean, a_std = np.asarray(stats["action_mean"]), np.asarray(stats["action_std"])
-    p_mean, p_std = np.asarray(stats["proprio_mean"]), np.asarray(stats["proprio_std"])
-    _, val = split_episodes(len(ds), val_fraction, split_seed)
-    span = (num_frames - 1) * fs + 1
-    lengths = np.asarray(ds.episode_lengths)
-    val = val[lengths[val] >= span]
-    if val.size == 0:
-        raise ValueError(f"{data_dir}: no validation episode has the {span} frames a window of {num_frames} "
-                         f"frames at frameskip {fs} needs")
-    rng = np.random.default_rng(seed)
-    eps = rng.choice(val, size=samples)
-    starts = np.array([rng.integers(0, lengths[e] - span + 1) for e in eps])
-    order = np.argsort(eps, kind="stable")  # decode every episode once
-    rows: list[dict[str, np.ndarray]] = []
-    cached: tuple[int, Any] = (-1, None)
-    for i in order:
-        e, t0 = int(eps[i]), int(starts[i])
-        if cached[0] != e:
-            cached = (e, ds.episode(e))
-        ep = cached[1]
-        frames = t0 + fs * np.arange(num_frames)
-        act = np.stack([ep.actions[f : f + fs].reshape(-1) for f in frames[:-1]]) if num_frames > 1 else \
-            np.zeros((0, fs * len(a_mean)), np.float32)
-        rows.append({
-            "visual": ep.images[frames].transpose(0, 3, 1, 2),  # (T, 3, S, S)
-            "proprio": ((ep.proprio[frames] - p_mean) / p_std).astype(np.float32),
-            "action": ((act - np.tile(a_mean, fs)) / np.tile(a_std, fs)).astype(np.float32),
-            "state": ep.states[frames].astype(np.float32),
-            "episode": np.int64(e),
-            "start": np.int64(t0),
-        })
-    for b in range(0, len(rows), batch_size):
-        chunk = rows[b : b + batch_size]
-        yield {k: torch.from_numpy(np.stack([r[k] for r in chunk])) for k in chunk[0]}
 
 
 def run_dir(path: str | Path) -> Path:

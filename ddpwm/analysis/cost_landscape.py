@@ -26,8 +26,9 @@ import math
 import numpy as np
 import torch
 
-from ddpwm.analysis.common import markdown_table, run_dir, save_figure, validation_windows, write_json
+from ddpwm.analysis.common import markdown_table, run_dir, save_figure, write_json
 from ddpwm.checkpoints import load_world_model
+from ddpwm.data.windows import validation_windows
 from ddpwm.planning.cost import cost_mask, goal_cost
 from ddpwm.utils.io import write_text_atomic
 

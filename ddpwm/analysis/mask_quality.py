@@ -19,8 +19,9 @@ import argparse
 
 import torch
 
-from ddpwm.analysis.common import markdown_table, run_dir, validation_windows, write_json
+from ddpwm.analysis.common import markdown_table, run_dir, write_json
 from ddpwm.checkpoints import load_ddpwm_checkpoint
+from ddpwm.data.windows import validation_windows
 from ddpwm.models import subpatch_change_labels
 from ddpwm.training.metrics import mask_metrics
 from ddpwm.utils.io import write_text_atomic

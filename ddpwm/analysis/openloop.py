@@ -24,8 +24,9 @@ import argparse
 
 import torch
 
-from ddpwm.analysis.common import markdown_table, run_dir, validation_windows, write_json
+from ddpwm.analysis.common import markdown_table, run_dir, write_json
 from ddpwm.checkpoints import load_decoder, load_world_model
+from ddpwm.data.windows import validation_windows
 from ddpwm.models import images_to_target
 from ddpwm.utils.io import write_text_atomic
 

@@ -241,8 +241,8 @@ def format_table(results: dict) -> str:
 
 def localizer_counts(ckpt: str, data: str, samples: int, seed: int) -> np.ndarray:
     """Per-sample changed-patch counts of a trained localizer on the validation split of ``data``."""
-    from ddpwm.analysis.common import validation_windows
     from ddpwm.checkpoints import load_ddpwm_checkpoint
+    from ddpwm.data.windows import validation_windows
 
     wm, meta = load_ddpwm_checkpoint(ckpt, need="localizer")
     counts = []

@@ -80,7 +80,7 @@ def copy_ceiling(batch: int, num_frames: int, tokens: tuple[int, int], seconds: 
 
 
 def bench_loader(data_dir: Path, encoder, workers: int, seconds: float, batch: int) -> list[dict]:
-    from datamodules import TrajectoryDataModule
+    from ddpwm.datamodules import TrajectoryDataModule
 
     rows = []
     common = dict(num_pred=1, frameskip=5, batch_size=batch, progress=False, val_fraction=0.1)

@@ -1,9 +1,20 @@
 """The seeded train/val split of a dataset's episodes and the normalisation statistics of its training part,
-shared by the DataModule and the analyses."""
+shared by the DataModule and the analyses; ``stats.json`` beside the shards records them per split."""
 
 from __future__ import annotations
 
+import errno
+import json
+import logging
+from pathlib import Path
+
 import numpy as np
+
+from ddpwm.data.cache import dataset_fingerprint
+from ddpwm.data.reader import TrajectoryDataset
+from ddpwm.utils.io import atomic_write
+
+log = logging.getLogger(__name__)
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -30,3 +41,29 @@ def normalisation_stats(actions: np.ndarray, proprio: np.ndarray) -> dict[str, l
     am, asd = mean_std(actions)
     pm, psd = mean_std(proprio)
     return {"action_mean": am, "action_std": asd, "proprio_mean": pm, "proprio_std": psd}
+
+
+def store_stats(ds: TrajectoryDataset, train_episodes: np.ndarray, stats: dict[str, list[float]], split_seed: int,
+                val_fraction: float) -> None:
+    """Add the training split's statistics to ``stats.json`` beside the shards (atomically, for the analyses that
+    read it), keyed by dataset fingerprint, split seed and val fraction. Training uses them from memory, so a
+    folder that cannot be written (read-only) only skips the file."""
+    path = Path(ds.folder) / "stats.json"
+    key = f"dataset={dataset_fingerprint(ds)}/split_seed={split_seed}/val_fraction={val_fraction}"
+    entry = {**stats, "train_episodes": [ds.refs[e].index for e in train_episodes]}
+    try:
+        table = json.loads(path.read_text()) if path.exists() else {}
+    except (OSError, ValueError):
+        table = {}
+    if not isinstance(table, dict):
+        table = {}
+    if table.get(key) == entry:
+        return
+    table[key] = entry
+    try:
+        with atomic_write(path) as f:
+            f.write(json.dumps(table, indent=1) + "\n")
+    except OSError as e:
+        read_only = e.errno in (errno.EROFS, errno.EACCES, errno.EPERM)
+        log.log(logging.INFO if read_only else logging.WARNING, "normalisation statistics not stored in %s "
+                "(%s); they are used from memory", path, e.strerror or e)

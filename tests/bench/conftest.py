@@ -59,7 +59,7 @@ def save_stage(path, stage: str, model: torch.nn.Module, model_cfg: dict, encode
 def flag_about_half(wm, enc, data, env_id) -> None:
     """Shift the random localizer's output bias so that it flags about half of the patches of real frames
     (a fresh one flags nearly all: its logits are all close to 0)."""
-    from ddpwm.analysis.common import validation_windows
+    from ddpwm.data.windows import validation_windows
 
     meta = {"data": {"env_id": env_id, "frameskip": 1}, "stats": {"action_mean": [0.0, 0.0], "action_std": [1.0, 1.0],
             "proprio_mean": [0.0, 0.0], "proprio_std": [1.0, 1.0]}}

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from ddpwm.analysis import ablation, bg_pca, cost_landscape, mask_quality, openloop
-from ddpwm.analysis.common import split_episodes, validation_windows
 from ddpwm.checkpoints import CheckpointError, load_ddpwm_checkpoint
+from ddpwm.data.split import split_episodes
+from ddpwm.data.windows import validation_windows
 
 
 def test_validation_windows_are_seeded_and_normalised(tiny_world):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from datamodules import TrajectoryDataModule
+from ddpwm.datamodules import TrajectoryDataModule
 from ddpwm.data import TrajectoryDataset, write_shard
 from ddpwm.data.cache import MemmapCache, cache_root, feature_cache, image_cache
 from ddpwm.data.manifest import build_manifest, write_manifest

@@ -42,7 +42,7 @@ def test_cli_round_trip_equals_env(tmp_path):
     # seeds differ across episodes, so the data do
     assert not np.array_equal(ds.episode(0).actions, ds.episode(1).actions)
     # and the DataModule serves Wall windows (1 + 1 frames, frameskip 5: 5 x 2 = 10 action values per step)
-    from datamodules import TrajectoryDataModule
+    from ddpwm.datamodules import TrajectoryDataModule
 
     dm = TrajectoryDataModule(out, num_hist=1, num_pred=1, frameskip=5, batch_size=2, val_fraction=0.2,
                               progress=False)

@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from datamodules import TrajectoryDataModule, split_episodes, window_index
 from ddpwm.data import Episode, write_shard
 from ddpwm.data.manifest import build_manifest, write_manifest
+from ddpwm.data.split import split_episodes
+from ddpwm.data.windows import window_index
+from ddpwm.datamodules import TrajectoryDataModule
 
 
 def _ramp_dataset(tmp_path, meta, lengths=(12, 9, 15, 11), size=8):

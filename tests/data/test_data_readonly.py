@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from datamodules import TrajectoryDataModule
+from ddpwm.datamodules import TrajectoryDataModule
 from ddpwm.data.collect import collect
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -112,7 +112,7 @@ def test_read_only_mount_trains(tmp_path):
         import warnings
         warnings.simplefilter("error", UserWarning)
         from pathlib import Path
-        from datamodules import TrajectoryDataModule
+        from ddpwm.datamodules import TrajectoryDataModule
         try:
             Path({str(d)!r}, "probe").write_text("x")
             raise SystemExit("the mount is writable")
