@@ -167,7 +167,7 @@ def format_table(results: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m ddpwm.bench.flops", description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", nargs="+", default=["pusht", "wall"])
     ap.add_argument("--changed", nargs="+", type=int, default=None,
                     help="changed patches per sample for DDP-WM (default: k_min, so k = k_min)")

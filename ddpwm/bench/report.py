@@ -1,4 +1,4 @@
-"""Run the efficiency measurements side by side and write the dated ``docs/benchmarks.md``.
+"""Run the efficiency measurements side by side and write the dated page (``--out``, ``docs/benchmarks.md``).
 
     python -m ddpwm.bench.report                                   # everything, at the default sizes
     python -m ddpwm.bench.report --throughput-json a.json b.json   # reuse throughput runs already measured
@@ -7,10 +7,11 @@
 Measurements (each one a command of its own, called here in one process):
 1. FLOPs per forward and sample (``ddpwm.bench.flops``), Push-T and Wall, ours beside the paper's.
 2. Single-step throughput (``ddpwm.bench.throughput``), or the raw JSON of earlier throughput runs.
-3. MPC decision time, DDP-WM vs dense, at the Push-T planner settings (``ddpwm.planning.bench``), when present.
-4. Training samples/s per stage (``ddpwm.training.bench``), when present.
+3. MPC decision time, DDP-WM vs dense, at the Push-T planner settings (``ddpwm.bench.planning``).
+4. Training samples/s per stage (``ddpwm.bench.training``).
 The page lists the machine (``lscpu`` model name, cores, load average before and after: the cores may be
-shared), the exact command, and every raw figure. Written atomically.
+shared), the exact command, and every raw figure. Written atomically to ``--out`` (by default
+``docs/benchmarks.md`` of the working directory: run it from the repository root).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from ddpwm.bench import flops, throughput
 from ddpwm.bench.common import machine
 from ddpwm.utils.io import write_text_atomic
 
-DEFAULT_OUT = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
+#: where the command writes the page by default: the repository's docs/, from the repository root
+DEFAULT_OUT = "docs/benchmarks.md"
 
 
 def optional_bench(module: str, argv: list[str]) -> tuple[Any, str | None]:
@@ -117,21 +119,27 @@ def render(sections: dict, command: str, info: dict, loads: tuple[float, float],
 
 
 def main(argv: list[str] | None = None) -> str:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default=str(DEFAULT_OUT))
+    ap = argparse.ArgumentParser(prog="python -m ddpwm.bench.report", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default=DEFAULT_OUT, help="the page to write (default: %(default)s, from the cwd)")
     ap.add_argument("--tasks", nargs="+", default=["pusht", "wall"])
     ap.add_argument("--batches", nargs="+", type=int, default=[128, 300])
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--throughput-json", nargs="+", default=None, help="reuse these throughput runs")
     ap.add_argument("--mpc-samples", type=int, default=30, help="CEM samples measured (rescaled to 300)")
     ap.add_argument("--mpc-iterations", type=int, default=1, help="CEM iterations measured (rescaled to 30)")
-    ap.add_argument("--mpc-json", default=None, help="reuse a `ddpwm.planning.bench --json` file")
+    ap.add_argument("--mpc-json", default=None, help="reuse a `ddpwm.bench.planning --json` file")
     ap.add_argument("--train-steps", type=int, default=3)
-    ap.add_argument("--train-json", default=None, help="reuse a `ddpwm.training.bench --json` file")
+    ap.add_argument("--train-json", default=None, help="reuse a `ddpwm.bench.training --json` file")
     ap.add_argument("--skip", nargs="*", default=[], choices=["flops", "throughput", "mpc", "train"])
     ap.add_argument("--attach", nargs="*", default=[], help="text files (e.g. `throughput --profile` output) to include")
     args = ap.parse_args(argv)
     command = "python -m ddpwm.bench.report " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    return write_report(args.out, args, command)
+
+
+def write_report(out: str | Path, args: argparse.Namespace, command: str) -> str:
+    """Run the measurements ``args`` (``main``'s options) ask for and write the page to ``out`` atomically;
+    ``command`` is what the page says it was measured with. Returns the page."""
     started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
     load0 = os.getloadavg()[0]
     info = machine()
@@ -161,27 +169,27 @@ def main(argv: list[str] | None = None) -> str:
         if args.mpc_json:
             mpc, why = json.loads(Path(args.mpc_json).read_text()), None
         else:
-            mpc, why = optional_bench("ddpwm.planning.bench", ["--settings", "pusht", "--samples",
+            mpc, why = optional_bench("ddpwm.bench.planning", ["--settings", "pusht", "--samples",
                                                               str(args.mpc_samples), "--iterations",
                                                               str(args.mpc_iterations)])
         raw["mpc"] = mpc
         src = f" (reused from `{args.mpc_json}`)" if args.mpc_json else ""
         sections["MPC decision time (Table 4)"] = why or (
-            f"`python -m ddpwm.planning.bench --settings pusht --samples {args.mpc_samples} --iterations "
+            f"`python -m ddpwm.bench.planning --settings pusht --samples {args.mpc_samples} --iterations "
             f"{args.mpc_iterations}`{src}: one CEM plan, horizon 5; the full-plan column rescales linearly to 300 x 30. "
             "The paper (A5880): Push-T 120 s vs 16 s (7.5x).\n\n" + mpc_table(mpc))
     if "train" not in args.skip:
         if args.train_json:
             tr, why = json.loads(Path(args.train_json).read_text()), None
         else:
-            tr, why = optional_bench("ddpwm.training.bench", ["--steps", str(args.train_steps)])
+            tr, why = optional_bench("ddpwm.bench.training", ["--steps", str(args.train_steps)])
         raw["train"] = tr
         if why:
             sections["Training samples/s"] = why
         else:
             rows = "\n".join(f"| {k} | {v:.2f} |" for k, v in tr["samples_per_s"].items())
             sections["Training samples/s"] = (
-                f"`python -m ddpwm.training.bench --steps {args.train_steps}`"
+                f"`python -m ddpwm.bench.training --steps {args.train_steps}`"
                 f"{f' (reused from `{args.train_json}`)' if args.train_json else ''}: {tr['config']}, batch {tr['batch']}, "
                 f"median of timed steps.\n\n| stage | samples/s |\n|---|---|\n{rows}\n\n(localizer + primary) / dense "
                 f"cost per sample: {json.dumps(tr.get('cost_ratio_localizer_plus_primary_over_dense'))}")
@@ -190,7 +198,7 @@ def main(argv: list[str] | None = None) -> str:
     finished = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M")
     sections["Raw figures"] = "```json\n" + json.dumps(raw, default=float) + "\n```"
     text = render(sections, command, info, (load0, os.getloadavg()[0]), started, finished)
-    write_text_atomic(args.out, text)
+    write_text_atomic(out, text)
     print(text)
     return text
 

@@ -279,7 +279,7 @@ def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[C
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m ddpwm.bench.throughput", description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", nargs="+", default=["pusht", "wall"])
     ap.add_argument("--batches", nargs="+", type=int, default=[128, 300])
     ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=list(DTYPES))

@@ -1,11 +1,12 @@
-"""The planar tasks' tools: vectorised stepping, the gallery demo and the benchmark script (tiny settings)."""
+"""The planar tasks' tools: vectorised stepping and the gallery demo (tiny settings); the benchmark script is
+tested in tests/bench/test_bench_envs.py."""
 
 import cv2
 import gymnasium as gym
 import numpy as np
 
 import ddpwm.envs  # noqa: F401  (registers the ids)
-from ddpwm.envs import bench, gallery
+from ddpwm.envs import gallery
 
 PLANAR = ["pusht", "pointmaze", "wall"]
 
@@ -34,11 +35,3 @@ def test_gallery_writes_a_picture_grid(tmp_path):
     row = cv2.imread(written["wall"])
     assert row.shape == (32 + 8, 3 * (32 + 4) + 4, 3)
 
-
-def test_bench_measures_each_env(tmp_path):
-    out = tmp_path / "bench.json"
-    res = bench.main(["--steps", "20", "--num-envs", "0", "--image-size", "32", "--json", str(out)])
-    assert set(res["envs"]) == set(PLANAR)
-    for r in res["envs"].values():
-        assert r["step_per_s"] > 0 and r["policy_step_per_s"] > 0
-    assert out.exists()

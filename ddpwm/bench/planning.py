@@ -1,7 +1,7 @@
 """MPC decision time: one full CEM plan with DDP-WM and with the dense baseline, side by side in one run.
 
-    python -m ddpwm.planning.bench                                  # Push-T and CPU-demo settings
-    python -m ddpwm.planning.bench --settings pusht --samples 30 --iterations 2    # a shorter measurement
+    python -m ddpwm.bench.planning                                  # Push-T and CPU-demo settings
+    python -m ddpwm.bench.planning --settings pusht --samples 30 --iterations 2    # a shorter measurement
 
 A decision is what ``MPCEvaluator`` does per re-plan after encoding: ``CEMPlanner.plan`` over
 ``rollout_cost`` (all episodes x samples in one batched rollout, last-frame goal cost with the sparse cost
@@ -104,7 +104,7 @@ def decision_time(wm, s: Setting, samples: int, iterations: int, seed: int = 0) 
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(prog="python -m ddpwm.planning.bench", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m ddpwm.bench.planning", description=__doc__.split("\n")[0])
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--samples", type=int, default=None, help="override the setting's CEM samples")
     parser.add_argument("--iterations", type=int, default=None, help="override the setting's CEM iterations")

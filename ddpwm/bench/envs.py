@@ -1,6 +1,6 @@
 """Speed of the planar tasks: env steps per second with rendering, one process and vectorised.
 
-``python -m ddpwm.envs.bench`` prints, for Push-T, PointMaze and Wall at ``--image-size`` (224):
+``python -m ddpwm.bench.envs`` prints, for Push-T, PointMaze and Wall at ``--image-size`` (224):
 
 * ``step/s``: ``env.step`` alone, in one process pinned to one core, replaying the actions of the task's data
   policy (recorded in an untimed first pass from the same seed, so the timed pass sees the data distribution);
@@ -71,7 +71,7 @@ def vectorised(name: str, steps: int, image_size: int, num_envs: int, seed: int)
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m ddpwm.bench.envs", description=__doc__.split("\n\n")[0])
     parser.add_argument("--envs", nargs="+", default=list(PLANAR), choices=PLANAR)
     parser.add_argument("--steps", type=int, default=3000, help="timed steps per env in one process")
     parser.add_argument("--image-size", type=int, default=224)
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"ddpwm.envs.bench: image_size {args.image_size}, {args.steps} steps per env, "
+    print(f"ddpwm.bench.envs: image_size {args.image_size}, {args.steps} steps per env, "
           f"{os.cpu_count()} CPUs, load average {load:.2f} (other processes slow these figures down)")
     results: dict = {"image_size": args.image_size, "steps": args.steps, "cpu_count": os.cpu_count(),
                      "load_average": load, "envs": {}}

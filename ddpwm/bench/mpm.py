@@ -1,7 +1,7 @@
 """Benchmark of the MPM tasks: kernel compile time and env steps per second with rendering.
 
-    python -m ddpwm.envs.mpm.bench                      # rope and granular, 224 px, 2 CPU threads
-    python -m ddpwm.envs.mpm.bench --envs rope --steps 50 --arch cuda
+    python -m ddpwm.bench.mpm                      # rope and granular, 224 px, 2 CPU threads
+    python -m ddpwm.bench.mpm --envs rope --steps 50 --arch cuda
 
 Each env runs in a fresh ``spawn``-ed process (Taichi initialises once per process and a forked child of an
 initialised process hangs), twice: first with an empty kernel cache (the first-ever compile), then with the
@@ -76,7 +76,8 @@ def _measure(env_name: str, steps: int, image_size: int, arch: str, threads: int
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m ddpwm.bench.mpm", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["rope", "granular"], choices=["rope", "granular"])
     parser.add_argument("--steps", type=int, default=30, help="timed env steps per env and run")
     parser.add_argument("--image-size", type=int, default=224)

@@ -1,4 +1,4 @@
-"""Data-layer throughput: ``python -m ddpwm.data.bench``.
+"""Data-layer throughput: ``python -m ddpwm.bench.data``.
 
 Prints (and writes as JSON with ``--out``) what it measured:
 
@@ -160,7 +160,7 @@ def bench_collection(tasks, episodes: int, workers: int, image_size: int, tmp: P
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="python -m ddpwm.data.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m ddpwm.bench.data", description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=40, help="Wall episodes (50 steps) in the loader dataset")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=2, help="DataLoader / collection workers")

@@ -1,4 +1,4 @@
-"""Training throughput of every stage at the Push-T paper config: ``python -m ddpwm.training.bench``.
+"""Training throughput of every stage at the Push-T paper config: ``python -m ddpwm.bench.training``.
 
 Measures training samples/s (forward + backward + AdamW step of a stage's ``shared_step``, no data loading) on
 *synthetic* batches shaped like Push-T at the paper's scale: windows of num_hist + 1 = 4 frames of 196 DINOv2
@@ -16,7 +16,7 @@ cost). The stage's history mode matters: ``history=all`` (the reference) trains 
 localizer / primary passes per sample, like the dense baseline's three teacher-forced targets; ``history=last``
 trains h = 3 only.
 
-    python -m ddpwm.training.bench [--batch 8] [--steps 5] [--history all last] [--json out.json]
+    python -m ddpwm.bench.training [--batch 8] [--steps 5] [--history all last] [--json out.json]
 """
 
 from __future__ import annotations
@@ -103,7 +103,7 @@ def build_chain(history: str, tmp: Path):
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m ddpwm.bench.training", description=__doc__.split("\n")[0])
     p.add_argument("--batch", type=int, default=8, help="windows per step (paper: 64; samples/s hardly depends on it)")
     p.add_argument("--steps", type=int, default=5, help="timed steps per stage (median reported)")
     p.add_argument("--history", nargs="+", default=["all", "last"], choices=["all", "last"])
