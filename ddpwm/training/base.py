@@ -110,6 +110,15 @@ class StageModule(L.LightningModule):
             "num_hist": self.settings["num_hist"],
         }
 
+    def model_config(self, kind: str, what: str) -> dict[str, Any]:
+        """The ``model`` hyperparameters without their ``kind``, which must be ``kind`` (``what`` this stage
+        trains, for the message)."""
+        cfg = dict(self.hparams.model)
+        found = cfg.pop("kind", kind)
+        if found != kind:
+            raise ValueError(f"stage {self.stage!r} trains {what}: model.kind must be {kind!r}, got {found!r}")
+        return cfg
+
     def trainable_modules(self) -> list[nn.Module]:
         """Modules this stage trains; every other parameter is frozen (and its module kept in eval mode)."""
         raise NotImplementedError

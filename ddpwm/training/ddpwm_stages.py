@@ -52,10 +52,7 @@ class DDPWMStageModule(StageModule):
         labels = dict({"mode": "pixel", "threshold": None, "granularity": "subpatch"}, **(labels or {}))
         super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir,
                          history=history, labels=labels, **stage_args)
-        cfg = dict(self.hparams.model)
-        kind = cfg.pop("kind", "ddpwm")
-        if kind != "ddpwm":
-            raise ValueError(f"stage {self.stage!r} trains DDP-WM: model.kind must be 'ddpwm', got {kind!r}")
+        cfg = self.model_config("ddpwm", "DDP-WM")
         self.model = DDPWM(DDPWMConfig(**{**cfg, **self.model_sizes()}))
         self.hparams["model"] = {"kind": "ddpwm", **self.model.cfg.to_dict()}
         if self.loaded_prefixes:

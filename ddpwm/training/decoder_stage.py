@@ -22,10 +22,7 @@ class DecoderModule(StageModule):
                  init_from: str | None = None, experiment_dir: str | None = None, latent_weight: float = 0.0):
         super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir,
                          latent_weight=latent_weight)
-        cfg = dict(self.hparams.model)
-        kind = cfg.pop("kind", "decoder")
-        if kind != "decoder":
-            raise ValueError(f"stage 'decoder' trains the pixel decoder: model.kind must be 'decoder', got {kind!r}")
+        cfg = self.model_config("decoder", "the pixel decoder")
         self.model = Decoder(DecoderConfig(**{**cfg, "in_dim": int(self.encoder_module.embed_dim)}))
         self.hparams["model"] = {"kind": "decoder", **self.model.cfg.to_dict()}
         self.freeze_all_but_trainable()

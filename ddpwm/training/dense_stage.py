@@ -27,10 +27,7 @@ class DenseModule(StageModule):
                  init_from: str | None = None, experiment_dir: str | None = None, label_threshold: float | None = None):
         super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir,
                          label_threshold=label_threshold)
-        cfg = dict(self.hparams.model)
-        kind = cfg.pop("kind", "dense")
-        if kind != "dense":
-            raise ValueError(f"stage 'dense' trains the dense baseline: model.kind must be 'dense', got {kind!r}")
+        cfg = self.model_config("dense", "the dense baseline")
         self.model = DenseWM(DenseConfig(**{**cfg, **self.model_sizes()}))
         self.hparams["model"] = {"kind": "dense", **self.model.cfg.to_dict()}
         self.freeze_all_but_trainable()
