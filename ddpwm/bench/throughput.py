@@ -41,6 +41,7 @@ import torch
 
 from ddpwm.bench.common import changed_patches, machine, paper_models, step_inputs
 from ddpwm.models import DDPWM, WorldModel
+from ddpwm.models.primary import sparse_size
 from ddpwm.utils.io import write_text_atomic
 
 #: fp32; bf16 autocast (weights fp32, cast per op); bf16-weights: the model and its inputs cast to bf16 once
@@ -144,7 +145,7 @@ def k_distribution(counts: np.ndarray, batch: int, k_min: int, draws: int = 200,
     """k = max(k_min, max changed count) over random batches of ``batch`` samples drawn from ``counts``."""
     rng = np.random.default_rng(seed)
     counts = np.asarray(counts)
-    ks = np.array([max(k_min, int(counts[rng.integers(0, len(counts), batch)].max())) for _ in range(draws)])
+    ks = np.array([sparse_size(counts[rng.integers(0, len(counts), batch)], k_min) for _ in range(draws)])
     return {
         "per_sample": {q: float(np.percentile(counts, p)) for q, p in (("p50", 50), ("p90", 90), ("max", 100))},
         "k_batch": {q: int(np.percentile(ks, p)) for q, p in (("p50", 50), ("p90", 90))},
@@ -226,7 +227,7 @@ def format_table(results: dict) -> str:
         for name, v in res.items():
             if name == "dense":
                 continue
-            k = max(v["changed"], r["k_min"])
+            k = sparse_size(np.array([v["changed"]]), r["k_min"])
             raw = f"{', '.join(f'{s:.2f}' for s in d['seconds'])}; {', '.join(f'{s:.2f}' for s in v['seconds'])}" if d else ""
             task = r["task"] + (f" [{r['source']}]" if "source" in r else "")
             lines.append(f"| {task} | {r['batch']} | {r['dtype']} | {d['samples_per_s']:.2f} | "
@@ -240,7 +241,8 @@ def format_table(results: dict) -> str:
 
 def localizer_counts(ckpt: str, data: str, samples: int, seed: int) -> np.ndarray:
     """Per-sample changed-patch counts of a trained localizer on the validation split of ``data``."""
-    from ddpwm.analysis.common import load_ddpwm_checkpoint, validation_windows
+    from ddpwm.checkpoints import load_ddpwm_checkpoint
+    from ddpwm.data.windows import validation_windows
 
     wm, meta = load_ddpwm_checkpoint(ckpt, need="localizer")
     counts = []
@@ -255,7 +257,7 @@ def localizer_counts(ckpt: str, data: str, samples: int, seed: int) -> np.ndarra
 
 def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[Callable[[str], dict], str]:
     """``["dense=CKPT", "ddpwm=CKPT"]`` -> (models_for, task): the trained models of one experiment."""
-    from ddpwm.training.checkpoints import load_world_model
+    from ddpwm.checkpoints import load_world_model
 
     models, envs = {}, set()
     for spec in specs:
@@ -277,7 +279,7 @@ def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[C
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m ddpwm.bench.throughput", description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", nargs="+", default=["pusht", "wall"])
     ap.add_argument("--batches", nargs="+", type=int, default=[128, 300])
     ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=list(DTYPES))
@@ -307,7 +309,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.localizer_ckpt:
         if not args.data:
             ap.error("--localizer-ckpt needs --data (the dataset whose validation split it runs on)")
-        from ddpwm.analysis.common import load_ddpwm_checkpoint
+        from ddpwm.checkpoints import load_ddpwm_checkpoint
 
         meta = load_ddpwm_checkpoint(args.localizer_ckpt, need="localizer", attach_encoder=False)[1]
         env = meta["data"]["env_id"].lower()

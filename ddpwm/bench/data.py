@@ -1,4 +1,4 @@
-"""Data-layer throughput: ``python -m ddpwm.data.bench``.
+"""Data-layer throughput: ``python -m ddpwm.bench.data``.
 
 Prints (and writes as JSON with ``--out``) what it measured:
 
@@ -80,7 +80,7 @@ def copy_ceiling(batch: int, num_frames: int, tokens: tuple[int, int], seconds: 
 
 
 def bench_loader(data_dir: Path, encoder, workers: int, seconds: float, batch: int) -> list[dict]:
-    from datamodules import TrajectoryDataModule
+    from ddpwm.datamodules import TrajectoryDataModule
 
     rows = []
     common = dict(num_pred=1, frameskip=5, batch_size=batch, progress=False, val_fraction=0.1)
@@ -160,7 +160,7 @@ def bench_collection(tasks, episodes: int, workers: int, image_size: int, tmp: P
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="python -m ddpwm.data.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m ddpwm.bench.data", description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=40, help="Wall episodes (50 steps) in the loader dataset")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=2, help="DataLoader / collection workers")
