@@ -1,43 +1,107 @@
 """Evaluate a world-model checkpoint by closed-loop MPC (CEM + the sparse MPC cost mask).
 
-    python plan.py ckpt=PATH env=pusht episodes=50
-    python plan.py ckpt=PATH env=wall planner=gradient
+    python plan.py ckpt=PATH                                   # the task and image size come from the checkpoint
+    python plan.py ckpt=PATH eval.episodes=50 planner=gradient
     python plan.py ckpt=PATH env=pusht dataset=DATA/pusht_val decoder_ckpt=DECODER.ckpt
 
 Writes ``results.json`` (success rate or Chamfer distance with its spread, per-episode outcomes, decision times,
 every setting) and ``videos/`` to the run folder (``outputs/plan/<env>/<time>``).
 
-``episodes`` and ``step_budget`` are integers >= 1 or null (the task's default); ``dataset`` is read only by
-goal_horizon tasks (Push-T) and is an error elsewhere. Both are checked before the checkpoint is read
+The evaluation's settings are the ``eval`` node (conf/eval/default.yaml, shared with the training callback).
+Without ``env=`` the env config is conf/env/<task>.yaml of the checkpoint's task, rendering at its image size;
+``env=<task>`` uses that config as it is (override its keys as ``env.kwargs.image_size=64``), and a task other
+than the checkpoint's is an error. ``eval.episodes`` and ``eval.step_budget`` are integers >= 1 or null (the
+task's default); ``dataset`` is read only by goal_horizon tasks (Push-T) and is an error elsewhere
 (``ddpwm.planning.evaluate.resolve_run_settings``).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
+import sys
 from pathlib import Path
+from typing import Any, Sequence
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
+from ddpwm.envs import ENV_IDS
+from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.planning.evaluate import evaluate_checkpoint, summary
 
 log = logging.getLogger("plan")
+CONF = Path(__file__).resolve().parent / "conf"
+
+#: plan.py keys that moved: old -> new. ``history`` is the old name of the plan-time frame count, which clashed
+#: with the training option ``history: all``.
+RENAMED = {"history": "eval.context_frames", "eval.history": "eval.context_frames",
+           **{k: f"eval.{k}" for k in ("episodes", "seed", "step_budget", "n_exec", "alpha", "cost_mask",
+                                         "batch_episodes", "max_rollout_batch", "record_videos", "progress")}}
+
+
+def renamed(keys: Sequence[str]) -> str | None:
+    """The message for the first old key among ``keys`` (overrides like ``history=2``, or config keys), naming
+    its new name; None when there is none."""
+    for raw in keys:
+        key = raw.split("=", 1)[0].lstrip("+~")
+        old = next((k for k in RENAMED if key == k or key.startswith(k + ".")), None)
+        if old is None:
+            continue
+        new = RENAMED[old] + key[len(old):]
+        if old.endswith("history"):
+            return (f"plan.py: {key} was renamed {new} (the observed frames given to the model at plan time; "
+                    f"'history' is the training option history: all | last)")
+        return f"plan.py: {key} is now {new} (the evaluation settings are the eval node, conf/eval/default.yaml)"
+    return None
+
+
+@functools.lru_cache(maxsize=4)
+def checkpoint_data(ckpt: str) -> dict[str, Any]:
+    """The checkpoint's data settings (``hyper_parameters.data``: env_id, image_size, frameskip, ...)."""
+    from ddpwm.training.checkpoints import read_checkpoint
+
+    return dict(read_checkpoint(ckpt, what="ckpt=")["hyper_parameters"]["data"])
+
+
+def checkpoint_env(ckpt: str) -> dict[str, Any]:
+    """conf/env/<task>.yaml of the checkpoint's task, rendering at the checkpoint's image size."""
+    data = checkpoint_data(str(ckpt))
+    env_id = resolve_env_id(str(data["env_id"]))
+    name = {v: k for k, v in ENV_IDS.items()}[env_id]
+    env = OmegaConf.to_container(OmegaConf.load(CONF / "env" / f"{name}.yaml"), resolve=True)
+    env["kwargs"] = {**(env.get("kwargs") or {}), "image_size": int(data["image_size"])}
+    return env
+
+
+def _plan_task(env_name: str | None, ckpt: str) -> str:
+    """The run folder's task name: ``env.name``, else the checkpoint's (an unreadable one is reported by plan)."""
+    if env_name:
+        return env_name
+    try:
+        return {v: k for k, v in ENV_IDS.items()}[resolve_env_id(str(checkpoint_data(str(ckpt))["env_id"]))]
+    except Exception:  # noqa: BLE001 - plan() raises the real error with its message
+        return "unknown"
+
+
+OmegaConf.register_new_resolver("plan_task", _plan_task, replace=True)
 
 
 def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     """Run the evaluation of ``cfg`` into ``out_dir``; returns the results dict."""
+    message = renamed(list(cfg.keys()) + [f"eval.{k}" for k in cfg.eval.keys()])
+    if message:
+        raise ValueError(message)
+    eval_cfg = hydra.utils.instantiate(cfg.eval)
+    if cfg.get("env") is None:
+        with open_dict(cfg):
+            cfg.env = checkpoint_env(cfg.ckpt)
+        log.info("env=%s (%s px) from the checkpoint", cfg.env.name, cfg.env.kwargs.image_size)
     planner = hydra.utils.instantiate(cfg.planner)
     env = OmegaConf.to_container(cfg.env, resolve=True)
-    results = evaluate_checkpoint(
-        cfg.ckpt, env, planner, out_dir,
-        episodes=cfg.episodes, seed=cfg.seed, step_budget=cfg.step_budget, n_exec=cfg.n_exec,
-        history=cfg.history, alpha=cfg.alpha, cost_mask=OmegaConf.to_container(cfg.cost_mask),
-        batch_episodes=cfg.batch_episodes, max_rollout_batch=cfg.max_rollout_batch,
-        record_videos=cfg.record_videos, dataset=cfg.dataset, decoder_ckpt=cfg.decoder_ckpt,
-        device=cfg.device, progress=cfg.progress,
-    )
+    results = evaluate_checkpoint(cfg.ckpt, env, planner, out_dir, eval_cfg, dataset=cfg.dataset,
+                                  decoder_ckpt=cfg.decoder_ckpt, device=cfg.device)
     log.info("%s: %s", env["name"], summary(results))
     log.info("results: %s", Path(out_dir) / "results.json")
     if results["videos"]:
@@ -52,4 +116,6 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    if message := renamed([a for a in sys.argv[1:] if "=" in a and not a.startswith("-")]):
+        sys.exit(message)  # before Hydra, whose own error would only say the key is not in the config
     main()

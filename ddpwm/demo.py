@@ -118,6 +118,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     from ddpwm.data.collect import collect
     from ddpwm.planning.cem import CEMPlanner
+    from ddpwm.planning.config import EvalConfig
     from ddpwm.planning.evaluate import evaluate_checkpoint, summary
 
     scale = QUICK if args.quick else DemoScale()
@@ -145,12 +146,13 @@ def main(argv: list[str] | None = None) -> dict:
     env = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / "env" / "wall.yaml"), resolve=True)
     env["kwargs"]["image_size"] = scale.image_size
     env["goal_horizon"] = scale.goal_horizon
+    settings = EvalConfig.default(episodes=scale.plan_episodes, step_budget=scale.step_budget,
+                                  batch_episodes=scale.plan_episodes, max_rollout_batch=None, record_videos=3,
+                                  progress=True)
     planner = CEMPlanner(horizon=5, num_samples=scale.num_samples, num_elites=scale.num_elites,
-                         iterations=scale.iterations, seed=99)
+                         iterations=scale.iterations, seed=settings.seed)
     plan_dir = out / "plan"
-    results = evaluate_checkpoint(ckpt, env, planner, plan_dir, episodes=scale.plan_episodes, seed=99,
-                                  step_budget=scale.step_budget, batch_episodes=scale.plan_episodes,
-                                  record_videos=3, dataset=heldout_dir, progress=True)
+    results = evaluate_checkpoint(ckpt, env, planner, plan_dir, settings, dataset=heldout_dir)
     minutes = (time.perf_counter() - t_start) / 60
     print(f"\n[demo] Wall, DDP-WM ({results['encoder']} encoder, CPU demo scale): {summary(results)}")
     print(f"[demo] results: {plan_dir / 'results.json'}")

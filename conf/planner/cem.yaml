@@ -5,4 +5,4 @@ num_samples: 300
 num_elites: 30
 iterations: ${env.planner.iterations}
 init_std: 1.0
-seed: ${seed}
+seed: ${..eval.seed}          # its default generator; the evaluator gives each episode its own (seed * n + 1)

@@ -5,4 +5,4 @@ num_samples: 16
 iterations: 100
 lr: 0.1
 init_std: 1.0
-seed: ${seed}
+seed: ${..eval.seed}          # its default generator; the evaluator gives each episode its own (seed * n + 1)

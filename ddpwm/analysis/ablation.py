@@ -16,14 +16,15 @@ import json
 
 from ddpwm.analysis.common import markdown_table, run_dir, write_json
 from ddpwm.planning.cem import CEMPlanner
-from ddpwm.planning.mpc import MPCEvaluator
+from ddpwm.planning.config import EvalConfig
+from ddpwm.planning.evaluator import MPCEvaluator
 from ddpwm.training.checkpoints import load_world_model
 from ddpwm.utils.io import write_text_atomic
 
 VARIANTS = (("DDP-WM (Ours)", "ddpwm", True), ("", "ddpwm", False), ("", "naive", True), ("Naive Sparse", "naive", False))
 
 
-def run(ddpwm: str, naive: str, episodes: int = 50, seed: int = 99, step_budget: int = 50, horizon: int = 5,
+def run(ddpwm: str, naive: str, episodes: int = 50, seed: int | None = None, step_budget: int = 50, horizon: int = 5,
         num_samples: int = 300, num_elites: int = 30, iterations: int = 30, init_std: float = 1.0,
         alpha: float = 1.0, batch_episodes: int = 10, env_kwargs: dict | None = None, goal_data: str | None = None,
         goal_steps: int | None = None, n_exec: int | None = None, progress: bool = False) -> dict:
@@ -39,11 +40,13 @@ def run(ddpwm: str, naive: str, episodes: int = 50, seed: int = 99, step_budget:
     rows = []
     for label, key, mask in VARIANTS:
         wm, meta = models[key]
-        planner = CEMPlanner(horizon, num_samples, num_elites, iterations, init_std, seed=seed)
-        ev = MPCEvaluator(meta["data"]["env_id"], planner, meta["stats"], int(meta["data"]["frameskip"]),
-                          episodes=episodes, seed=seed, step_budget=step_budget, n_exec=n_exec or horizon, alpha=alpha, use_cost_mask=mask,
-                          batch_episodes=batch_episodes, record_videos=0, env_kwargs=env_kwargs, dataset=dataset,
-                          goal_steps=goal_steps, progress=progress)
+        settings = EvalConfig.default(episodes=episodes, step_budget=step_budget, n_exec=n_exec or horizon,
+                                      alpha=alpha, cost_mask={"enabled": mask}, batch_episodes=batch_episodes,
+                                      max_rollout_batch=None, record_videos=0, progress=progress,
+                                      **({} if seed is None else {"seed": seed}))
+        planner = CEMPlanner(horizon, num_samples, num_elites, iterations, init_std, seed=settings.seed)
+        ev = MPCEvaluator(meta["data"]["env_id"], planner, meta["stats"], int(meta["data"]["frameskip"]), settings,
+                          env_kwargs=env_kwargs, dataset=dataset, goal_steps=goal_steps)
         res = ev.run(wm)
         rows.append({"variant": label, "model": key, "lrm": key == "ddpwm", "cost_mask": mask,
                      "metrics": res["metrics"], "settings": res["settings"], "episodes": res["episodes"]})
@@ -56,7 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--naive", required=True, help="naive sparse checkpoint (stage primary of the same chain)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=99)
+    ap.add_argument("--seed", type=int, default=None, help="default: conf/eval/default.yaml's (99)")
     ap.add_argument("--step-budget", type=int, default=50, help="env steps per episode")
     ap.add_argument("--horizon", type=int, default=5)
     ap.add_argument("--samples", type=int, default=300)
@@ -80,7 +83,7 @@ def main(argv: list[str] | None = None) -> dict:
              r["metrics"]["decision_time_s"]] for r in res["rows"]]
     table = markdown_table(["variant", "LRM", "cost mask", "success rate", "decision time (s)"], rows)
     write_text_atomic(out / "ablation.md", f"# LRM x cost-mask ablation (Table 6)\n\n{table}\n\n"
-                      f"{args.episodes} episodes, seed {args.seed}, step budget {args.step_budget} env steps, CEM "
+                      f"{args.episodes} episodes, seed {res['rows'][0]['settings']['seed']}, step budget {args.step_budget} env steps, CEM "
                       f"{args.samples}/{args.elites}/{args.iterations}\n")
     print(table)
     return res

@@ -11,16 +11,17 @@ rollout steps copies of the simulator and encodes the frames it renders. Its suc
 world model trained on that encoder with that planner budget; ``--cost state`` replaces the encoder cost by the
 true state MSE (the ceiling of the planner budget alone).
 
-The model is privileged (``uses_true_state``): ``MPCEvaluator`` hands it the simulator state of each observed
-frame, so it works on every task whose env has ``set_state`` (Push-T's block pose is not in its proprio). Called
-without states (by hand), it rebuilds them from proprio where that fixes the state (Wall with its fixed layout,
-PointMaze). ``--cost state`` scores ``state_features`` (positions; Push-T adds the T's angle). Writes
+The model is privileged: it implements the evaluator's ``observe(infos)`` hook, so ``MPCEvaluator`` hands it
+the env's info dict (the simulator state) of each frame it encodes, and it works on every task whose env has
+``set_state`` (Push-T's block pose is not in its proprio). Called without states (by hand), it rebuilds them
+from proprio where that fixes the state (Wall with its fixed layout, PointMaze). ``--cost state`` scores ``state_features`` (positions; Push-T adds the T's angle). Writes
 ``<out>/<name>/results.json`` per setting and ``<out>/summary.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -31,7 +32,10 @@ import torch
 
 from ddpwm.models.encoders import build_encoder
 from ddpwm.planning.cem import CEMPlanner
-from ddpwm.planning.mpc import MPCEvaluator, Normalizer, make_env
+from ddpwm.planning.config import EvalConfig
+from ddpwm.planning.evaluator import MPCEvaluator
+from ddpwm.planning.instances import make_env
+from ddpwm.planning.normalize import Normalizer
 from ddpwm.utils.io import write_text_atomic
 
 
@@ -46,7 +50,7 @@ def state_from_proprio(env_name: str, env: Any) -> Callable[[np.ndarray], np.nda
     if name == "pointmaze":
         return lambda p: np.asarray(p, dtype=np.float64)
     raise ValueError(f"oracle_plan: env {env_name!r} ({name}): its proprio does not fix the simulator state "
-                     "(rebuilt only for wall, pointmaze); pass state= (MPCEvaluator does)")
+                     "(rebuilt only for wall, pointmaze); pass state= (MPCEvaluator does, through observe)")
 
 
 def state_features(env_name: str, states: np.ndarray) -> np.ndarray:
@@ -70,14 +74,14 @@ def state_features(env_name: str, states: np.ndarray) -> np.ndarray:
 class SimulatorWorldModel:
     """The ``WorldModel`` interface over the true simulator, scored in an encoder's token space.
 
-    ``encode`` keeps the frames' simulator states beside the tokens (given by ``MPCEvaluator``, which sees
-    ``uses_true_state``; rebuilt from proprio when called without them); ``rollout`` sets an env copy to each
-    row's state, executes the de-normalised, clipped actions and encodes the rendered frame of every model step
-    (``cost="state"``: a single token holding ``state_features``, so the goal cost is their MSE).
+    ``encode`` keeps the frames' simulator states beside the tokens: those of ``state=``, else those ``observe``
+    was just given (``MPCEvaluator`` calls it with the frames' env infos before each ``encode``), else rebuilt
+    from proprio. ``rollout`` sets an env copy to each row's state, executes the de-normalised, clipped actions
+    and encodes the rendered frame of every model step (``cost="state"``: a single token holding
+    ``state_features``, so the goal cost is their MSE).
     """
 
     kind = "simulator"
-    uses_true_state = True
 
     def __init__(self, env_id: str, env_kwargs: dict, stats: dict, frameskip: int, encoder: torch.nn.Module | None,
                  cost: str = "encoder", batch: int = 256) -> None:
@@ -102,6 +106,11 @@ class SimulatorWorldModel:
         self.num_hist = 1
         self.sim_seconds = 0.0
         self.encode_seconds = 0.0
+        self._observed: np.ndarray | None = None  # (B, T, state_dim) of the frames the next encode gets
+
+    def observe(self, infos: list[list[dict]]) -> None:
+        """The evaluator's hook: the env info dicts (B lists of T) of the frames the next ``encode`` call gets."""
+        self._observed = np.array([[np.asarray(i["state"], dtype=np.float64) for i in frames] for frames in infos])
 
     @torch.no_grad()
     def _tokens(self, images: np.ndarray) -> torch.Tensor:
@@ -119,6 +128,11 @@ class SimulatorWorldModel:
                state: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """(B, T, 3, S, S) frames, (B, T, P) normalised proprio, optional (B, T, state_dim) states -> z."""
         B, T = visual.shape[:2]
+        observed, self._observed = self._observed, None
+        if state is None and observed is not None:
+            if observed.shape[:2] != (B, T):
+                raise ValueError(f"observe got the states of {observed.shape[:2]} frames, encode {(B, T)}")
+            state = observed
         if state is not None:
             states = np.asarray(state, dtype=np.float64).reshape(B, T, -1)  # (B, T, state_dim)
         elif self.state_of is None:
@@ -192,7 +206,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--data", required=True, help="training dataset folder: the action/proprio scaling (dataset_stats)")
     p.add_argument("--frameskip", type=int, default=None, help="default: the env config's")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed", type=int, default=99)
+    defaults = EvalConfig.default()
+    p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--samples", type=int, default=100)
     p.add_argument("--elites", type=int, default=10)
     p.add_argument("--iterations", type=int, default=5)
@@ -238,11 +253,12 @@ def main(argv: list[str] | None = None) -> dict:
             model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=cost)
             planner = CEMPlanner(horizon=5, num_samples=args.samples, num_elites=args.elites,
                                  iterations=args.iterations, seed=args.seed)
-            ev = MPCEvaluator(args.env, planner, stats, frameskip, episodes=args.episodes, seed=args.seed,
-                              step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
-                              use_cost_mask=(cost == "encoder" and not args.no_mask),
-                              batch_episodes=args.episodes, record_videos=0, env_kwargs=env_kwargs, progress=False,
-                              dataset=goal_ds, goal_steps=frameskip * args.goal_horizon if goal_ds else None)
+            settings = defaults.replace(
+                episodes=args.episodes, seed=args.seed, step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
+                cost_mask=dataclasses.replace(defaults.cost_mask, enabled=cost == "encoder" and not args.no_mask),
+                batch_episodes=args.episodes, max_rollout_batch=None, record_videos=0, progress=False)
+            ev = MPCEvaluator(args.env, planner, stats, frameskip, settings, env_kwargs=env_kwargs, dataset=goal_ds,
+                              goal_steps=frameskip * args.goal_horizon if goal_ds else None)
             t0 = time.perf_counter()
             res = ev.run(model, out_dir=out / name)
             write_text_atomic(out / name / "results.json", json.dumps(

@@ -35,7 +35,7 @@ from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
 from ddpwm.planning.cem import CEMPlanner
-from ddpwm.planning.mpc import rollout_cost
+from ddpwm.planning.rollout import rollout_cost
 from ddpwm.utils.io import write_text_atomic
 
 

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from ddpwm.envs import env_id as resolve_env_id
-from ddpwm.planning.mpc import MPCEvaluator, check_count
+from ddpwm.planning.config import EvalConfig, check_count
+from ddpwm.planning.evaluator import MPCEvaluator
 from ddpwm.utils.io import write_text_atomic
 
 log = logging.getLogger(__name__)
@@ -63,14 +64,13 @@ def decoder_fn(decoder: torch.nn.Module):
     return decode
 
 
-def resolve_run_settings(
-    env: Mapping[str, Any], episodes: Any = None, step_budget: Any = None, dataset: Any = None
-) -> dict[str, Any]:
-    """plan.py's ``episodes``, ``step_budget`` and ``dataset`` checked against the task, before any model loads.
+def resolve_run_settings(env: Mapping[str, Any], config: EvalConfig, dataset: Any = None) -> dict[str, Any]:
+    """plan.py's ``eval`` settings and ``dataset`` checked against the task, before any model loads.
 
-    ``null`` (None) means the task's default: ``env.eval_episodes`` episodes (50 where the env config has
-    none) and ``env.planner.step_budget`` env steps. 0, negative or non-integer counts raise ``ValueError``
-    naming the setting, the value and the allowed range (they are never read as "unset").
+    ``null`` (None) ``eval.episodes``, ``eval.step_budget`` and ``eval.alpha`` mean the task's defaults:
+    ``env.eval_episodes`` episodes (50 where the env config has none), ``env.planner.step_budget`` env steps and
+    ``env.planner.alpha``. 0, negative or non-integer counts raise ``ValueError`` naming the setting, the value
+    and the allowed range (they are never read as "unset").
 
     ``dataset`` (held-out trajectories) is read only by tasks whose goals replay a trajectory segment (an env
     config with ``goal_horizon``, i.e. Push-T). For those it is opened here: a path that is not a dataset
@@ -79,17 +79,23 @@ def resolve_run_settings(
     ``env.sample_start_goal``) a given dataset would go unused, so it raises ``ValueError`` saying so: whoever
     passes one expects their goals to come from it, and they would not.
 
-    Returns ``{"episodes", "step_budget", "dataset"}`` (the dataset as a ``TrajectoryDataset`` or None).
+    Returns ``{"config": the EvalConfig with the task's defaults filled in and checked, "dataset": a
+    TrajectoryDataset or None}``.
     """
     default_episodes = 50 if env.get("eval_episodes") is None else env["eval_episodes"]
-    default_budget = (env.get("planner") or {}).get("step_budget")
-    if default_budget is None:
-        raise ValueError(f"env={env.get('name')} config has no planner.step_budget: set step_budget=N")
+    planner = env.get("planner") or {}
+    default_budget = planner.get("step_budget")
+    if default_budget is None and config.step_budget is None:
+        raise ValueError(f"env={env.get('name')} config has no planner.step_budget: set eval.step_budget=N")
+    episodes = check_count("eval.episodes", default_episodes if config.episodes is None else config.episodes,
+                           null_means=f"the task's default (env.eval_episodes = {default_episodes})")
+    step_budget = check_count("eval.step_budget", default_budget if config.step_budget is None else config.step_budget,
+                              null_means=f"the task's default (env.planner.step_budget = {default_budget})")
+    alpha = planner.get("alpha") if config.alpha is None else config.alpha
+    if alpha is None:
+        raise ValueError(f"env={env.get('name')} config has no planner.alpha: set eval.alpha=X")
     resolved = {
-        "episodes": check_count("episodes", default_episodes if episodes is None else episodes,
-                                null_means=f"the task's default (env.eval_episodes = {default_episodes})"),
-        "step_budget": check_count("step_budget", default_budget if step_budget is None else step_budget,
-                                   null_means=f"the task's default (env.planner.step_budget = {default_budget})"),
+        "config": config.replace(episodes=episodes, step_budget=step_budget, alpha=float(alpha)).checked("eval."),
         "dataset": None,
     }
     if dataset is None or dataset == "":
@@ -124,38 +130,26 @@ def evaluate_checkpoint(
     env: Mapping[str, Any],
     planner: Any,
     out_dir: str | Path,
+    config: EvalConfig,
     *,
-    episodes: int | None = None,
-    seed: int = 99,
-    step_budget: int | None = None,
-    n_exec: int = 5,
-    history: int = 1,
-    alpha: float | None = None,
-    cost_mask: Mapping[str, Any] | None = None,
-    batch_episodes: int = 10,
-    max_rollout_batch: int | None = None,
-    record_videos: int = 3,
     dataset: str | Path | None = None,
     decoder_ckpt: str | Path | None = None,
     device: str = "cpu",
-    progress: bool = True,
 ) -> dict[str, Any]:
-    """Plan ``episodes`` seeded episodes of ``env`` (a ``conf/env`` mapping) with the checkpoint's model.
+    """Plan ``config.episodes`` seeded episodes of ``env`` (a ``conf/env`` mapping) with the checkpoint's model.
 
-    Unset (None) ``episodes``, ``step_budget`` and ``alpha`` come from the env config (``eval_episodes``,
-    ``planner.step_budget``, ``planner.alpha``); ``episodes``, ``step_budget`` and ``dataset`` are checked by
-    :func:`resolve_run_settings` before the checkpoint is read. Writes ``out_dir/results.json`` and
-    ``out_dir/videos/*.mp4``; returns the results dict.
+    Unset (None) ``episodes``, ``step_budget`` and ``alpha`` of ``config`` come from the env config
+    (:func:`resolve_run_settings`, which also checks them and ``dataset`` before the checkpoint is read).
+    Writes ``out_dir/results.json`` and ``out_dir/videos/*.mp4``; returns the results dict.
     """
     from ddpwm.training.checkpoints import load_decoder, load_world_model
 
-    run = resolve_run_settings(env, episodes, step_budget, dataset)
+    run = resolve_run_settings(env, config, dataset)
     model, meta = load_world_model(ckpt, map_location=device)
     data = meta["data"]
     check_checkpoint_env(ckpt, data, env)
     if not meta.get("stats"):
         raise ValueError(f"checkpoint {ckpt} has no normalisation stats (hyper_parameters.stats); it cannot plan")
-    mask_cfg = {"enabled": True, "threshold": 0.1, "dilation": 1, **dict(cost_mask or {})}
     decoder = None
     if decoder_ckpt:
         dec, dec_meta = load_decoder(decoder_ckpt, map_location=device)
@@ -174,28 +168,9 @@ def evaluate_checkpoint(
             log.warning("%s goals come from held-out trajectories (dataset=PATH); none given: using "
                         "env.sample_start_goal instead", env["name"])
     evaluator = MPCEvaluator(
-        env["id"],
-        planner,
-        meta["stats"],
-        frameskip=int(data["frameskip"]),
-        episodes=run["episodes"],
-        seed=seed,
-        step_budget=run["step_budget"],
-        n_exec=n_exec,
-        history=history,
-        alpha=float(env["planner"]["alpha"] if alpha is None else alpha),
-        use_cost_mask=bool(mask_cfg["enabled"]),
-        mask_threshold=float(mask_cfg["threshold"]),
-        mask_dilation=int(mask_cfg["dilation"]),
-        batch_episodes=batch_episodes,
-        max_rollout_batch=max_rollout_batch,
-        record_videos=record_videos,
-        env_kwargs=dict(env.get("kwargs") or {}),
-        dataset=ds,
-        goal_steps=goal_steps if ds is not None else None,
-        decoder=decoder,
-        device=device,
-        progress=progress,
+        env["id"], planner, meta["stats"], int(data["frameskip"]), run["config"],
+        env_kwargs=dict(env.get("kwargs") or {}), dataset=ds, goal_steps=goal_steps if ds is not None else None,
+        decoder=decoder, device=device,
     )
     out = evaluator.run(model, out_dir=out_dir)
     metrics = out["metrics"]

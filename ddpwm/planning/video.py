@@ -1,7 +1,9 @@
-"""Episode videos: side-by-side panels written with OpenCV's VideoWriter, atomically."""
+"""Episode videos: real | goal [| imagined] panels, each upscaled to a visible size, written with OpenCV's
+VideoWriter, atomically."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Sequence
 
@@ -9,6 +11,16 @@ import cv2
 import numpy as np
 
 from ddpwm.utils.io import atomic_path
+
+#: the smallest panel side of a video frame (the envs render 16-224 px)
+MIN_PANEL_PX = 256
+
+
+def upscale(img: np.ndarray, min_size: int = MIN_PANEL_PX) -> np.ndarray:
+    """(H, W, 3) -> nearest-neighbour upscaled by the smallest integer factor that makes both sides >= min_size
+    (pixels stay sharp squares; a panel already that large is returned as it is)."""
+    factor = max(1, math.ceil(min_size / min(img.shape[:2])))
+    return img if factor == 1 else img.repeat(factor, axis=0).repeat(factor, axis=1)
 
 
 def side_by_side(panels: Sequence[np.ndarray], height: int | None = None) -> np.ndarray:
@@ -22,6 +34,13 @@ def side_by_side(panels: Sequence[np.ndarray], height: int | None = None) -> np.
             p = cv2.resize(p, (round(p.shape[1] * h / p.shape[0]), h), interpolation=cv2.INTER_NEAREST)
         out.append(p)
     return np.concatenate(out, axis=1)
+
+
+def episode_frame(panels: Sequence[np.ndarray], min_size: int = MIN_PANEL_PX) -> np.ndarray:
+    """One video frame: the panels (real, goal, optionally the decoded imagined frame) each upscaled to at least
+    ``min_size`` px, side by side at the height of the first."""
+    big = [upscale(p, min_size) for p in panels]
+    return side_by_side(big, height=big[0].shape[0])
 
 
 def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: int = 10) -> Path:

@@ -13,8 +13,8 @@ if str(ROOT) not in sys.path:
 SMOKE_MPC = [
     "callbacks=mpc_eval",
     "callbacks.mpc_eval.every_n_epochs=1",
-    "callbacks.mpc_eval.episodes=2",
-    "callbacks.mpc_eval.step_budget=10",
+    "callbacks.mpc_eval.eval.episodes=2",
+    "callbacks.mpc_eval.eval.step_budget=10",
     "callbacks.mpc_eval.planner.num_samples=8",
     "callbacks.mpc_eval.planner.num_elites=2",
     "callbacks.mpc_eval.planner.iterations=1",
@@ -46,6 +46,21 @@ def smoke_dense_run(tmp_path_factory):
 @pytest.fixture(scope="session")
 def smoke_dense_ckpt(smoke_dense_run) -> Path:
     cfg, _ = smoke_dense_run
+    path = Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt"
+    assert path.is_file()
+    return path
+
+
+@pytest.fixture(scope="session")
+def smoke_decoder_ckpt(smoke_dense_run) -> Path:
+    """A tiny decoder stage on the same smoke data and encoder as the dense checkpoint (one epoch of 2 batches)."""
+    import train
+
+    dense_cfg, _ = smoke_dense_run
+    cfg = compose("train", ["stage=decoder", "debug=smoke", f"paths.output_root={dense_cfg.paths.output_root}",
+                            "trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=1",
+                            "callbacks.progress_bar.refresh_rate=0"])
+    train.train(cfg)
     path = Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt"
     assert path.is_file()
     return path

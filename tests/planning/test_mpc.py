@@ -7,7 +7,10 @@ import torch
 from oracle_model import OracleWorldModel
 
 from ddpwm.planning.cem import CEMPlanner
-from ddpwm.planning.mpc import MPCEvaluator, Normalizer, episode_seed, make_env, sample_instance
+from ddpwm.planning.config import EvalConfig
+from ddpwm.planning.evaluator import MPCEvaluator
+from ddpwm.planning.instances import episode_seed, make_env, sample_instance
+from ddpwm.planning.normalize import Normalizer
 
 WALL_STATS = {"action_mean": [0.0, 0.0], "action_std": [0.577, 0.577], "proprio_mean": [32.0, 32.0],
               "proprio_std": [15.0, 15.0]}
@@ -19,12 +22,17 @@ def wall_oracle():
                             env_kwargs={"image_size": 16})
 
 
-def wall_evaluator(**kw):
-    args = dict(planner=CEMPlanner(horizon=5, num_samples=100, num_elites=10, iterations=5), stats=WALL_STATS,
-                frameskip=5, episodes=4, seed=1, step_budget=75, alpha=0.0, use_cost_mask=False, batch_episodes=4,
-                record_videos=0, env_kwargs={"image_size": 16}, progress=False)
-    args.update(kw)
-    return MPCEvaluator("wall", **args)
+def eval_config(**kw) -> EvalConfig:
+    """conf/eval/default.yaml with one rollout call per decision and no progress bars, plus ``kw``."""
+    return EvalConfig.default(**{"max_rollout_batch": None, "progress": False, **kw})
+
+
+def wall_evaluator(planner=None, **kw):
+    planner = planner or CEMPlanner(horizon=5, num_samples=100, num_elites=10, iterations=5)
+    settings = dict(episodes=4, seed=1, step_budget=75, alpha=0.0, cost_mask={"enabled": False}, batch_episodes=4,
+                    record_videos=0)
+    settings.update(kw)
+    return MPCEvaluator("wall", planner, WALL_STATS, 5, eval_config(**settings), env_kwargs={"image_size": 16})
 
 
 def test_oracle_state_matches_env():
@@ -56,7 +64,7 @@ def test_mpc_with_true_simulator_solves_wall_and_is_seeded(tmp_path):
 
     cap = cv2.VideoCapture(out["videos"][0])
     ok, frame = cap.read()
-    assert ok and frame.shape == (16, 32, 3)  # real | goal side by side
+    assert ok and frame.shape == (256, 512, 3)  # real | goal side by side, each 16 px upscaled x 16
     # same seed -> same executed actions, also for episodes planned in another batch (each has its own
     # generator); the first decision (25 env steps) suffices to compare
     again = wall_evaluator(episodes=2, step_budget=25).run(wall_oracle())
@@ -95,7 +103,7 @@ def test_mpc_bad_input():
     with pytest.raises(ValueError, match="n_exec"):
         wall_evaluator(n_exec=6)
     # 0 is refused, not read as "the default"
-    for setting, value in [("episodes", 0), ("step_budget", 0), ("step_budget", -2), ("history", 0),
+    for setting, value in [("episodes", 0), ("step_budget", 0), ("step_budget", -2), ("context_frames", 0),
                            ("batch_episodes", 0), ("max_rollout_batch", 0), ("record_videos", -1)]:
         with pytest.raises(ValueError, match=rf"^{setting}={value} is invalid: {setting} must be an integer >="):
             wall_evaluator(**{setting: value})
@@ -108,9 +116,9 @@ POINTMAZE_STATS = {"action_mean": [0.0, 0.0], "action_std": [0.577, 0.577], "pro
 
 
 def pointmaze_evaluator(planner):
-    return MPCEvaluator("pointmaze", planner, POINTMAZE_STATS, frameskip=5, episodes=3, seed=99, step_budget=50,
-                        alpha=0.0, use_cost_mask=False, batch_episodes=3, record_videos=0,
-                        env_kwargs={"image_size": 16}, progress=False)
+    settings = eval_config(episodes=3, seed=99, step_budget=50, alpha=0.0, cost_mask={"enabled": False},
+                           batch_episodes=3, record_videos=0)
+    return MPCEvaluator("pointmaze", planner, POINTMAZE_STATS, 5, settings, env_kwargs={"image_size": 16})
 
 
 def test_mpc_with_true_simulator_solves_pointmaze():
@@ -128,15 +136,17 @@ def test_mpc_with_true_simulator_solves_pointmaze():
     assert zero.run(oracle)["metrics"]["success_rate"] == 0.0
 
 
-def test_mpc_history_feeds_observed_frames_and_executed_actions():
+def test_mpc_context_frames_feed_observed_frames_and_executed_actions():
     oracle = OracleWorldModel("wall", WALL_STATS, frameskip=5, state_of=lambda p: np.array([p[0], p[1], *WALL_LAYOUT]),
                               env_kwargs={"image_size": 16}, num_hist=2)
-    ev = wall_evaluator(episodes=1, history=2, step_budget=50,
+    ev = wall_evaluator(episodes=1, context_frames=2, step_budget=50,
                         planner=CEMPlanner(horizon=5, num_samples=4, num_elites=2, iterations=1))
     ev.run(oracle)
     assert oracle.hist_shapes and oracle.hist_shapes[0] == (4, 1, 10)  # 1 episode x 4 samples, h - 1 = 1 action
     with pytest.raises(ValueError, match="num_hist"):
-        wall_evaluator(episodes=1, history=3).run(oracle)
+        wall_evaluator(episodes=1, context_frames=3).run(oracle)
+    with pytest.raises(ValueError, match=r"history=2: the plan-time frame count is now called context_frames"):
+        wall_evaluator(history=2)  # the old name
 
 
 def test_pusht_goal_from_replayed_dataset_segment(tmp_path):

@@ -6,7 +6,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from callbacks.mpc_eval import MPCEvalCallback, _frame_grid
+from ddpwm.callbacks.mpc_eval import MPCEvalCallback, _frame_grid
+from ddpwm.planning.cem import CEMPlanner
+from ddpwm.planning.config import EvalConfig
+
+
+def callback(**eval_settings) -> MPCEvalCallback:
+    """The callback with conf/eval/default.yaml's settings, as the training config sets them, and ``eval_settings``."""
+    settings = {"episodes": 5, "step_budget": 50, "alpha": 1.0, **eval_settings}
+    every = settings.pop("every_n_epochs", 10)
+    return MPCEvalCallback(eval=EvalConfig.default(**settings), planner=CEMPlanner(), every_n_epochs=every)
 
 
 def test_callback_logs_success_rate_and_video(smoke_dense_run):
@@ -29,12 +38,14 @@ def test_callback_disabled_or_bad_settings():
     with pytest.raises(ValueError, match="worker"):
         MPCEvalCallback(worker="thread")
     # refused when the callback is built, not at the first evaluation after an epoch of training
-    for setting, value in [("step_budget", 0), ("step_budget", -5), ("episodes", 0), ("every_n_epochs", 0),
-                           ("step_budget", None), ("record_videos", -1)]:
-        low = 0 if setting == "record_videos" else 1
+    for setting, value in [("eval.step_budget", 0), ("eval.step_budget", -5), ("eval.episodes", 0),
+                           ("every_n_epochs", 0), ("eval.step_budget", None), ("eval.record_videos", -1)]:
+        low = 0 if setting == "eval.record_videos" else 1
         with pytest.raises(ValueError, match=rf"^callbacks.mpc_eval.{setting}={value} is invalid: "
                                              rf"callbacks.mpc_eval.{setting} must be an integer >= {low}$"):
-            MPCEvalCallback(**{setting: value})
+            callback(**{setting.removeprefix("eval."): value})
+    with pytest.raises(ValueError, match="needs eval"):
+        MPCEvalCallback()
 
 
 def test_frame_grid():
@@ -71,8 +82,8 @@ def test_video_to_tensorboard_without_moviepy_is_an_image_grid(tmp_path, caplog,
     tb = TensorBoardLogger(save_dir=str(tmp_path), name="tb", version="")
     trainer = types.SimpleNamespace(loggers=[tb], global_step=3, current_epoch=0)
     frames = np.zeros((6, 8, 16, 3), np.uint8)
-    with caplog.at_level("WARNING", logger="callbacks.mpc_eval"):
-        MPCEvalCallback()._log_video(trainer, frames, "mpc/episode_000")
+    with caplog.at_level("WARNING", logger="ddpwm.callbacks.mpc_eval"):
+        callback()._log_video(trainer, frames, "mpc/episode_000")
     tb.experiment.flush()
     assert "moviepy is not installed" in caplog.text
     assert list((tmp_path / "tb").glob("events.out.tfevents.*"))

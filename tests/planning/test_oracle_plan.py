@@ -11,7 +11,7 @@ import torch
 from ddpwm.analysis import oracle_plan as op
 from ddpwm.data.collect import collect
 from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
-from ddpwm.planning.mpc import make_env
+from ddpwm.planning.instances import make_env
 
 
 def _dataset(tmp_path_factory, env: str, episodes: int):
@@ -63,18 +63,22 @@ def pusht_data(tmp_path_factory):
 
 
 def test_mpc_hands_the_true_states_to_the_simulator_model_on_pusht(pusht_data):
-    # Push-T's proprio (agent position, velocity) does not fix the T's pose: the evaluator passes the states
+    # Push-T's proprio (agent position, velocity) does not fix the T's pose: the evaluator passes the env infos
+    # (with the states) to the model's observe hook before each encode
     from ddpwm.data import TrajectoryDataset
     from ddpwm.planning.cem import CEMPlanner
-    from ddpwm.planning.mpc import MPCEvaluator, sample_instance
+    from ddpwm.planning.config import EvalConfig
+    from ddpwm.planning.evaluator import MPCEvaluator
+    from ddpwm.planning.instances import sample_instance
 
     stats = op.dataset_stats(pusht_data)
     seen = []
 
     class Spy(op.SimulatorWorldModel):
         def encode(self, visual, proprio, state=None):
-            seen.append(None if state is None else state.clone())
-            return super().encode(visual, proprio, state)
+            z = super().encode(visual, proprio, state)
+            seen.append(z["state"].clone())  # the states the model encoded the frames with
+            return z
 
     model = Spy("pusht", {"image_size": 16}, stats, frameskip=5, encoder=None, cost="state")
     with pytest.raises(ValueError, match="pass state="):  # by hand, without states: a clear error
@@ -82,8 +86,9 @@ def test_mpc_hands_the_true_states_to_the_simulator_model_on_pusht(pusht_data):
     seen.clear()
     ds = TrajectoryDataset(pusht_data)
     planner = CEMPlanner(horizon=2, num_samples=6, num_elites=2, iterations=1, seed=0)
-    ev = MPCEvaluator("pusht", planner, stats, 5, episodes=1, seed=3, step_budget=10, n_exec=1,
-                      env_kwargs={"image_size": 16}, dataset=ds, goal_steps=10, record_videos=0, progress=False)
+    settings = EvalConfig.default(episodes=1, seed=3, step_budget=10, n_exec=1, alpha=1.0, max_rollout_batch=None,
+                                  record_videos=0, progress=False)
+    ev = MPCEvaluator("pusht", planner, stats, 5, settings, env_kwargs={"image_size": 16}, dataset=ds, goal_steps=10)
     res = ev.run(model)
     inst = sample_instance(make_env("pusht", {"image_size": 16}), 0, 3, ds, 10)
     assert all(s is not None and s.shape[-1] == 7 for s in seen)

@@ -6,8 +6,8 @@ import pytest
 import torch
 from conftest import compose
 
-PLAN_SMALL = ["episodes=2", "step_budget=10", "planner.num_samples=8", "planner.num_elites=2",
-              "planner.iterations=1", "env.kwargs.image_size=56", "progress=false", "record_videos=1"]
+PLAN_SMALL = ["eval.episodes=2", "eval.step_budget=10", "planner.num_samples=8", "planner.num_elites=2",
+              "planner.iterations=1", "env.kwargs.image_size=56", "eval.progress=false", "eval.record_videos=1"]
 
 
 def run_plan(ckpt, out_dir, extra=()):
@@ -54,28 +54,29 @@ def test_plan_rejects_another_env_or_action_dim(smoke_dense_ckpt, tmp_path):
 
 def test_video_shows_decoded_imagined_rollout(smoke_dense_ckpt):
     from ddpwm.models.decoder import Decoder, DecoderConfig
-    from ddpwm.planning import CEMPlanner, MPCEvaluator
+    from ddpwm.planning import CEMPlanner, EvalConfig, MPCEvaluator
     from ddpwm.planning.evaluate import decoder_fn
     from ddpwm.training.checkpoints import load_world_model
 
     model, meta = load_world_model(smoke_dense_ckpt)
     torch.manual_seed(0)
     decoder = Decoder(DecoderConfig(in_dim=model.visual_dim, channel=8, res_blocks=1, res_channel=4)).eval()
-    ev = MPCEvaluator("wall", CEMPlanner(horizon=5, num_samples=4, num_elites=2, iterations=1), meta["stats"],
-                      frameskip=5, episodes=1, step_budget=10, record_videos=1, env_kwargs={"image_size": 56},
-                      decoder=decoder_fn(decoder), progress=False)
+    settings = EvalConfig.default(episodes=1, step_budget=10, alpha=1.0, record_videos=1, max_rollout_batch=None,
+                                  progress=False)
+    ev = MPCEvaluator("wall", CEMPlanner(horizon=5, num_samples=4, num_elites=2, iterations=1), meta["stats"], 5,
+                      settings, env_kwargs={"image_size": 56}, decoder=decoder_fn(decoder))
     frames = ev.run(model)["video_frames"][0]
     assert len(frames) == 11  # the start frame and one per env step
-    assert all(f.shape == (56, 3 * 56, 3) for f in frames)  # real | goal | imagined
-    assert frames[0][:, 112:].max() == 0 and frames[1][:, 112:].max() > 0  # imagined panel filled once planned
+    assert all(f.shape == (280, 3 * 280, 3) for f in frames)  # real | goal | imagined, 56 px upscaled x 5
+    assert frames[0][:, 560:].max() == 0 and frames[1][:, 560:].max() > 0  # imagined panel filled once planned
 
 
 def test_plan_with_the_gradient_planner(smoke_dense_ckpt, tmp_path):
     import plan
 
     cfg = compose("plan", [f"ckpt={smoke_dense_ckpt}", "env=wall", "planner=gradient", "planner.num_samples=2",
-                           "planner.iterations=2", "episodes=1", "step_budget=5", "env.kwargs.image_size=56",
-                           "progress=false", "record_videos=0"])
+                           "planner.iterations=2", "eval.episodes=1", "eval.step_budget=5", "env.kwargs.image_size=56",
+                           "eval.progress=false", "eval.record_videos=0"])
     res = plan.plan(cfg, tmp_path)
     assert res["settings"]["planner"]["type"] == "GradientPlanner"
     assert res["episodes_detail"][0]["env_steps"] == 5
@@ -88,15 +89,16 @@ NEVER_READ = "/nonexistent/never_read.ckpt"
 def plan_with(env, *extra, ckpt=NEVER_READ, tmp=None):
     import plan
 
-    cfg = compose("plan", [f"ckpt={ckpt}", f"env={env}", "progress=false", "record_videos=0",
+    cfg = compose("plan", [f"ckpt={ckpt}", f"env={env}", "eval.progress=false", "eval.record_videos=0",
                            "env.kwargs.image_size=56", *extra])
     return plan.plan(cfg, tmp)
 
 
 @pytest.mark.parametrize("setting,value,default", [
-    ("episodes", "0", r"env.eval_episodes = 50"), ("episodes", "-3", r"env.eval_episodes = 50"),
-    ("episodes", "2.5", r"env.eval_episodes = 50"),
-    ("step_budget", "0", r"env.planner.step_budget = 50"), ("step_budget", "-1", r"env.planner.step_budget = 50"),
+    ("eval.episodes", "0", r"env.eval_episodes = 50"), ("eval.episodes", "-3", r"env.eval_episodes = 50"),
+    ("eval.episodes", "2.5", r"env.eval_episodes = 50"),
+    ("eval.step_budget", "0", r"env.planner.step_budget = 50"),
+    ("eval.step_budget", "-1", r"env.planner.step_budget = 50"),
 ])
 def test_plan_refuses_zero_or_negative_counts(tmp_path, setting, value, default):
     """0 is not "unset": it used to run the task's default (50 episodes / 50 steps) without a word."""
@@ -106,7 +108,8 @@ def test_plan_refuses_zero_or_negative_counts(tmp_path, setting, value, default)
 
 
 def test_null_counts_are_the_tasks_defaults(smoke_dense_ckpt, tmp_path):
-    res = plan_with("wall", "episodes=null", "step_budget=null", "env.eval_episodes=1", "env.planner.step_budget=5",
+    res = plan_with("wall", "eval.episodes=null", "eval.step_budget=null", "env.eval_episodes=1",
+                    "env.planner.step_budget=5",
                     "planner.num_samples=4", "planner.num_elites=2", "planner.iterations=1",
                     ckpt=smoke_dense_ckpt, tmp=tmp_path)
     assert res["episodes"] == 1 and res["settings"]["episodes"] == 1
@@ -145,12 +148,85 @@ def test_plan_refuses_a_goal_dataset_that_is_not_one(tmp_path):
 
 def test_resolve_run_settings_opens_a_goal_dataset_of_the_task(tmp_path):
     from ddpwm.data.collect import collect
+    from ddpwm.planning.config import EvalConfig
     from ddpwm.planning.evaluate import resolve_run_settings
 
     collect(env="pusht", episodes=1, output_dir=tmp_path, episode_length=5, env_kwargs={"image_size": 16},
             workers=0, seed=0, progress=False)
     env = {"name": "pusht", "id": "ddpwm/PushT-v0", "goal_horizon": 5, "eval_episodes": 50,
-           "planner": {"step_budget": 50}}
-    run = resolve_run_settings(env, None, 7, str(tmp_path))
-    assert (run["episodes"], run["step_budget"], len(run["dataset"])) == (50, 7, 1)
-    assert resolve_run_settings(env)["dataset"] is None
+           "planner": {"step_budget": 50, "alpha": 1.0}}
+    settings = EvalConfig.default()
+    run = resolve_run_settings(env, settings.replace(step_budget=7), str(tmp_path))
+    assert (run["config"].episodes, run["config"].step_budget, len(run["dataset"])) == (50, 7, 1)
+    assert resolve_run_settings(env, settings)["dataset"] is None
+
+
+# ---- the task from the checkpoint, renamed keys, the videos' panels, the command line itself
+SMALL_NO_ENV = ["eval.episodes=1", "eval.step_budget=5", "planner.num_samples=4", "planner.num_elites=2",
+                "planner.iterations=1", "eval.progress=false"]
+
+
+def test_plan_without_env_takes_the_task_and_image_size_from_the_checkpoint(smoke_dense_ckpt, tmp_path):
+    import plan
+
+    res = plan.plan(compose("plan", [f"ckpt={smoke_dense_ckpt}", "eval.record_videos=0", *SMALL_NO_ENV]),
+                    tmp_path / "auto")
+    assert res["settings"]["env_id"] == "ddpwm/Wall-v0" and res["settings"]["env_kwargs"]["image_size"] == 56
+    # the same run as naming the task and the size by hand: same episodes, same actions
+    named = plan.plan(compose("plan", [f"ckpt={smoke_dense_ckpt}", "env=wall", "env.kwargs.image_size=56",
+                                       "eval.record_videos=0", *SMALL_NO_ENV]), tmp_path / "named")
+    assert res["episodes_detail"] == named["episodes_detail"] and res["settings"] == named["settings"]
+
+
+def test_plan_refuses_the_old_keys_naming_the_new(smoke_dense_ckpt, tmp_path):
+    import plan
+
+    with pytest.raises(ValueError, match=r"history was renamed eval.context_frames \(the observed frames given to "
+                                         r"the model at plan time"):
+        plan.plan(compose("plan", [f"ckpt={smoke_dense_ckpt}", "+history=2", *SMALL_NO_ENV]), tmp_path)
+    with pytest.raises(ValueError, match=r"eval.history was renamed eval.context_frames"):
+        plan.plan(compose("plan", [f"ckpt={smoke_dense_ckpt}", "+eval.history=2", *SMALL_NO_ENV]), tmp_path)
+    assert plan.renamed(["episodes=50"]) == ("plan.py: episodes is now eval.episodes (the evaluation settings are "
+                                             "the eval node, conf/eval/default.yaml)")
+    assert "cost_mask.enabled is now eval.cost_mask.enabled" in plan.renamed(["cost_mask.enabled=false"])
+    assert plan.renamed(["eval.episodes=50", "env=wall", "hydra.run.dir=x"]) is None
+
+
+def test_video_panels_are_large_and_the_decoder_adds_the_imagined_frames(smoke_dense_ckpt, smoke_decoder_ckpt,
+                                                                         tmp_path):
+    import cv2
+
+    res = run_plan(smoke_dense_ckpt, tmp_path, [f"decoder_ckpt={smoke_decoder_ckpt}"])
+    assert res["decoder_checkpoint"] == str(smoke_decoder_ckpt) and len(res["videos"]) == 1
+    cap = cv2.VideoCapture(res["videos"][0])
+    frames = []
+    while (got := cap.read())[0]:
+        frames.append(got[1])
+    cap.release()
+    assert len(frames) == 11 and all(f.shape == (280, 3 * 280, 3) for f in frames)  # 56 px panels x 5, 3 panels
+    # real | goal | imagined: black before the first plan, the decoded predicted frame from then on
+    assert frames[0][:, 560:].mean() < 5 and frames[1][:, 560:].mean() > 20
+    without = run_plan(smoke_dense_ckpt, tmp_path / "plain")
+    cap = cv2.VideoCapture(without["videos"][0])
+    ok, frame = cap.read()
+    assert ok and frame.shape == (280, 2 * 280, 3)  # real | goal
+
+
+def test_plan_command_line_without_env(smoke_dense_ckpt, tmp_path):
+    """``python plan.py ckpt=PATH``: no env=, the run folder named after the checkpoint's task; the old
+    ``history=`` stops before Hydra with the new name."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, str(ROOT / "plan.py"), f"ckpt={smoke_dense_ckpt}", "eval.record_videos=1", *SMALL_NO_ENV]
+    done = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = list((tmp_path / "outputs" / "plan" / "wall").glob("*/results.json"))
+    assert len(results) == 1 and json.loads(results[0].read_text())["settings"]["env_id"] == "ddpwm/Wall-v0"
+    assert list(results[0].parent.glob("videos/*.mp4"))
+    old = subprocess.run(cmd[:3] + ["history=2"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert old.returncode != 0 and "history was renamed eval.context_frames" in old.stderr

@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from lightning.pytorch.loggers import MLFlowLogger, TensorBoardLogger
 
-from ddpwm.planning.cem import CEMPlanner
-from ddpwm.planning.mpc import EncodedModel, MPCEvaluator, check_count
+from ddpwm.planning.config import EvalConfig, check_count
+from ddpwm.planning.evaluator import MPCEvaluator
 from ddpwm.planning.video import write_video
 from ddpwm.training.checkpoints import PLANNABLE
 
@@ -40,18 +40,18 @@ def _evaluate(model: Any, evaluator_kwargs: dict[str, Any], episodes: int) -> di
 
 
 class MPCEvalCallback(L.Callback):
-    """Every ``every_n_epochs`` epochs, ``episodes`` seeded closed-loop MPC episodes with the model in training.
+    """Every ``every_n_epochs`` epochs, ``eval.episodes`` seeded closed-loop MPC episodes with the model in training.
 
     Args:
+        eval: the evaluation's settings (``EvalConfig``, conf/eval/default.yaml as ``callbacks.mpc_eval.eval``):
+            as plan.py, but ``episodes``, ``step_budget`` (env steps) and ``alpha`` must be set (0 or null raise
+            ``ValueError`` here); ``record_videos`` episodes are recorded, the first is logged as a video (or as
+            an image grid, see below).
+        planner: a ``CEMPlanner``/``GradientPlanner`` (conf/planner/cem.yaml, smaller).
         every_n_epochs: evaluation period (after the train epoch's validation).
-        episodes, seed, step_budget, n_exec, alpha: as plan.py (``step_budget`` in env steps), but required:
-            ``episodes`` and ``step_budget`` must be integers >= 1 (0 or null raise ``ValueError`` here).
-        planner: a ``CEMPlanner``/``GradientPlanner`` (default: a small CEM, 100 samples, 10 elites, 5 iterations).
-        cost_mask: ``{"enabled", "threshold", "dilation"}`` (Eq. 4).
         env_kwargs: passed to the task (e.g. ``image_size``); the task itself is the one the model was trained on.
-        record_videos: episodes recorded; the first is logged as a video (or as an image grid, see below).
         worker: "main" or "spawn".
-        enabled: false -> the callback is inert.
+        enabled: false -> the callback is inert (``eval`` and ``planner`` may then be left out).
 
     TensorBoard's ``add_video`` needs moviepy; without it the video is logged as an image grid of frames
     (a warning says so). MLflow gets the mp4 as an artifact; other loggers (CSV) get it in their log_dir.
@@ -59,44 +59,25 @@ class MPCEvalCallback(L.Callback):
 
     def __init__(
         self,
-        every_n_epochs: int = 10,
-        episodes: int = 5,
-        seed: int = 99,
-        step_budget: int = 50,
+        eval: EvalConfig | None = None,
         planner: Any | None = None,
-        n_exec: int = 5,
-        alpha: float = 1.0,
-        cost_mask: Mapping[str, Any] | None = None,
+        every_n_epochs: int = 10,
         env_kwargs: Mapping[str, Any] | None = None,
-        batch_episodes: int = 5,
-        record_videos: int = 1,
         worker: str = "main",
         enabled: bool = True,
-        video_fps: int = 10,
     ) -> None:
         super().__init__()
         if worker not in WORKERS:
             raise ValueError(f"mpc_eval.worker must be one of {WORKERS}, got {worker!r}")
         # checked here, not at the first evaluation after an epoch of training; null has no meaning here
-        every_n_epochs, episodes, step_budget, batch_episodes = (
-            check_count(f"callbacks.mpc_eval.{name}", v)
-            for name, v in (("every_n_epochs", every_n_epochs), ("episodes", episodes),
-                            ("step_budget", step_budget), ("batch_episodes", batch_episodes)))
-        record_videos = check_count("callbacks.mpc_eval.record_videos", record_videos, minimum=0)
-        self.every_n_epochs = every_n_epochs
-        self.episodes = episodes
-        self.seed = seed
-        self.step_budget = step_budget
-        self.planner = planner if planner is not None else CEMPlanner(num_samples=100, num_elites=10, iterations=5)
-        self.n_exec = n_exec
-        self.alpha = alpha
-        self.cost_mask = {"enabled": True, "threshold": 0.1, "dilation": 1, **dict(cost_mask or {})}
+        self.every_n_epochs = check_count("callbacks.mpc_eval.every_n_epochs", every_n_epochs)
+        if enabled and (eval is None or planner is None):
+            raise ValueError("callbacks.mpc_eval needs eval (an EvalConfig) and planner when enabled")
+        self.eval_cfg = eval.checked("callbacks.mpc_eval.eval.") if eval is not None else None
+        self.planner = planner
         self.env_kwargs = dict(env_kwargs or {})
-        self.batch_episodes = batch_episodes
-        self.record_videos = record_videos
         self.worker = worker
         self.enabled = enabled
-        self.video_fps = video_fps
         self.active = False
         self.last_metrics: dict[str, float] | None = None
         self._pool: ProcessPoolExecutor | None = None
@@ -132,49 +113,51 @@ class MPCEvalCallback(L.Callback):
         stats = pl_module.hparams.get("stats")
         if not stats:
             raise ValueError("mpc_eval: the module has no normalisation stats (hparams.stats is set from the datamodule)")
-        return dict(
-            env_id=settings["env_id"], planner=self.planner, stats=stats, frameskip=int(settings["frameskip"]),
-            episodes=self.episodes, seed=self.seed, step_budget=self.step_budget, n_exec=self.n_exec,
-            alpha=self.alpha, use_cost_mask=bool(self.cost_mask["enabled"]),
-            mask_threshold=float(self.cost_mask["threshold"]), mask_dilation=int(self.cost_mask["dilation"]),
-            batch_episodes=self.batch_episodes, record_videos=self.record_videos, env_kwargs=self.env_kwargs,
-            device=device, progress=False, video_fps=self.video_fps,
-        )
+        return dict(env_id=settings["env_id"], planner=self.planner, stats=stats, frameskip=int(settings["frameskip"]),
+                    config=self.eval_cfg, env_kwargs=self.env_kwargs, device=device)
 
     @contextlib.contextmanager
     def _planning_model(self, pl_module: L.LightningModule):
-        """The module's world model with its encoder; the primary stage plans as naive sparse (no LRM)."""
+        """The module's world model with its frozen encoder attached (``WorldModel.attach_encoder``); the
+        primary stage plans as naive sparse (no LRM). Everything is put back afterwards, the train/eval modes
+        of the module's parts included."""
         model = pl_module.model
         naive = pl_module.hparams["stage"] == "primary" and getattr(model, "lrm", None) is not None
         lrm = model.lrm if naive else None
+        attach = getattr(model, "encoder", None) is None
+        was_training = pl_module.training
         if naive:
             model.lrm = None
+        if attach:
+            model.attach_encoder(pl_module.encoder_module)
         try:
-            yield model if getattr(model, "encoder", None) is not None else EncodedModel(model, pl_module.encoder_module)
+            yield model
         finally:
+            if attach:
+                del model.encoder  # back to the plain ``encoder = None`` of a model without one
+                model.encoder = None
             if naive:
                 model.lrm = lrm
+            pl_module.train(was_training)  # frozen parts back in eval mode (StageModule.train)
 
     def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> dict[str, float]:
         """Run the episodes now and log them; returns the metrics."""
+        episodes = self.eval_cfg.episodes
         with self._planning_model(pl_module) as model:
             if self._pool is not None:
                 import copy
 
-                cpu_model = copy.deepcopy(model)
-                for m in (getattr(cpu_model, "model", cpu_model), getattr(cpu_model, "encoder", None)):
-                    if isinstance(m, torch.nn.Module):
-                        m.cpu()
-                out = self._pool.submit(_evaluate, cpu_model, self.evaluator_kwargs(pl_module, "cpu"), self.episodes).result()
+                cpu_model = copy.deepcopy(model).cpu()  # the attached encoder comes along
+                out = self._pool.submit(_evaluate, cpu_model, self.evaluator_kwargs(pl_module, "cpu"), episodes).result()
             else:
-                out = _evaluate(model, self.evaluator_kwargs(pl_module, pl_module.device), self.episodes)
+                out = _evaluate(model, self.evaluator_kwargs(pl_module, pl_module.device), episodes)
         metrics = {f"mpc/{k}": float(v) for k, v in out["metrics"].items()}
         for lg in trainer.loggers:
             lg.log_metrics(metrics, step=trainer.global_step)
         self.last_metrics = metrics
         primary = "mpc/chamfer_mean" if "mpc/chamfer_mean" in metrics else "mpc/success_rate"
         log.info("mpc_eval epoch %d: %s = %.4f over %d episodes (step budget %d)", trainer.current_epoch, primary,
-                 metrics[primary], self.episodes, self.step_budget)
+                 metrics[primary], episodes, self.eval_cfg.step_budget)
         frames = out["video_frames"]
         if frames:
             first = min(frames)
@@ -183,13 +166,13 @@ class MPCEvalCallback(L.Callback):
 
     def _log_video(self, trainer: L.Trainer, frames: np.ndarray, tag: str) -> None:
         """frames (T, H, W, 3) uint8 -> each configured logger."""
-        step = trainer.global_step
+        step, fps = trainer.global_step, self.eval_cfg.video_fps
         name = f"{tag.replace('/', '_')}_epoch{trainer.current_epoch:03d}.mp4"
         for lg in trainer.loggers:
             if isinstance(lg, TensorBoardLogger):
                 if importlib.util.find_spec("moviepy") is not None:
                     video = torch.from_numpy(frames).permute(0, 3, 1, 2)[None]  # (1, T, 3, H, W)
-                    lg.experiment.add_video(tag, video, step, fps=self.video_fps)
+                    lg.experiment.add_video(tag, video, step, fps=fps)
                 else:
                     if not self._warned_moviepy:
                         log.warning("mpc_eval: moviepy is not installed, so TensorBoard gets the episode as an image "
@@ -198,10 +181,10 @@ class MPCEvalCallback(L.Callback):
                     lg.experiment.add_image(tag, _frame_grid(frames), step, dataformats="HWC")
             elif isinstance(lg, MLFlowLogger):
                 with tempfile.TemporaryDirectory() as tmp:
-                    path = write_video(Path(tmp) / name, list(frames), self.video_fps)
+                    path = write_video(Path(tmp) / name, list(frames), fps)
                     lg.experiment.log_artifact(lg.run_id, str(path), artifact_path="mpc_videos")
             elif getattr(lg, "log_dir", None):
-                write_video(Path(lg.log_dir) / "mpc_videos" / name, list(frames), self.video_fps)
+                write_video(Path(lg.log_dir) / "mpc_videos" / name, list(frames), fps)
 
 
 def _frame_grid(frames: np.ndarray, columns: int = 8) -> np.ndarray:

@@ -1,0 +1,117 @@
+"""The settings of one closed-loop evaluation, shared by plan.py and the training callback.
+
+Their values live in one place, the Hydra node ``conf/eval/default.yaml`` (``_target_: EvalConfig``):
+plan.py composes it as ``eval`` (``python plan.py ckpt=PATH eval.episodes=10``) and
+``conf/callbacks/mpc_eval.yaml`` as ``callbacks.mpc_eval.eval``, overriding the few values a training-time
+signal needs. Python callers start from the same file with ``EvalConfig.default(**overrides)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import InitVar, dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+#: the node holding every default (read by ``EvalConfig.default``)
+DEFAULT_NODE = Path(__file__).resolve().parents[2] / "conf" / "eval" / "default.yaml"
+
+
+def check_count(name: str, value: Any, minimum: int = 1, null_means: str | None = None) -> int:
+    """``value`` as an ``int >= minimum``, else a ``ValueError`` naming the setting, the value and the range.
+
+    The one check of the evaluation's counts (episodes, step budget, context frames, ...). ``null_means`` (e.g.
+    ``"the task's default (env.eval_episodes = 50)"``) adds to the message what ``null`` gives, for settings
+    where ``null`` is allowed: 0 and negative values are refused, never read as "unset". Integral
+    floats (``2.0``) are accepted; fractions, booleans and text are not.
+    """
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        value, ok = int(value), True
+    if not ok or value < minimum:
+        alt = f", or null for {null_means}" if null_means else ""
+        raise ValueError(f"{name}={value!r} is invalid: {name} must be an integer >= {minimum}{alt}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class CostMask:
+    """The sparse MPC cost mask of Eq. 4 (``ddpwm.planning.cost.cost_mask``)."""
+
+    enabled: bool
+    threshold: float  # sqrt(mean ||delta rgb||^2) per patch, RGB in [0, 1]
+    dilation: int  # patches
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Seeds, budgets and cost of a closed-loop evaluation (the values: ``conf/eval/default.yaml``).
+
+    ``episodes``, ``step_budget`` and ``alpha`` may be None (null) in the config: plan.py fills them with the
+    task's defaults (``ddpwm.planning.evaluate.resolve_run_settings``); ``MPCEvaluator`` needs them set.
+    ``history`` is the old name of ``context_frames`` and is refused with a message saying so.
+    """
+
+    episodes: int | None  # episode n is seeded seed * n + 1 (DINO-WM)
+    seed: int
+    step_budget: int | None  # env steps per episode
+    n_exec: int  # model steps executed per decision
+    context_frames: int  # observed frames given to the model at each decision (DINO-WM: 1, the current frame)
+    alpha: float | None  # proprio weight of the goal cost
+    cost_mask: CostMask
+    batch_episodes: int  # episodes planned at once (episodes x samples in one rollout)
+    max_rollout_batch: int | None  # rows per rollout call; None: one call
+    record_videos: int  # the first this many episodes are recorded
+    video_fps: int
+    progress: bool
+    history: InitVar[Any] = None
+
+    def __post_init__(self, history: Any) -> None:
+        if history is not None:
+            raise ValueError(
+                f"history={history!r}: the plan-time frame count is now called context_frames (eval.context_frames="
+                f"{history!r}); 'history' names the training option (history: all | last of the DDP-WM stages)"
+            )
+        if not isinstance(self.cost_mask, CostMask):
+            object.__setattr__(self, "cost_mask", CostMask(**dict(self.cost_mask)))
+
+    @classmethod
+    def default(cls, **overrides: Any) -> "EvalConfig":
+        """The settings of ``conf/eval/default.yaml`` with ``overrides`` (``cost_mask`` may be a partial dict)."""
+        from omegaconf import OmegaConf
+
+        if not DEFAULT_NODE.is_file():
+            raise FileNotFoundError(f"the evaluation defaults {DEFAULT_NODE} are missing (conf/ of the repository)")
+        values = OmegaConf.to_container(OmegaConf.load(DEFAULT_NODE), resolve=True)
+        values.pop("_target_", None)
+        mask = overrides.pop("cost_mask", None)
+        if isinstance(mask, Mapping):
+            values["cost_mask"] = {**values["cost_mask"], **mask}
+        elif mask is not None:
+            values["cost_mask"] = mask
+        return cls(**{**values, **overrides})
+
+    def replace(self, **changes: Any) -> "EvalConfig":
+        return dataclasses.replace(self, **changes)
+
+    def checked(self, prefix: str = "") -> "EvalConfig":
+        """This config with every count checked for a run (none may be null but ``max_rollout_batch``); errors
+        name the setting as ``prefix + field`` (e.g. ``callbacks.mpc_eval.eval.step_budget``)."""
+        counts = {name: check_count(prefix + name, getattr(self, name), minimum)
+                  for name, minimum in (("episodes", 1), ("step_budget", 1), ("n_exec", 1), ("context_frames", 1),
+                                        ("batch_episodes", 1), ("record_videos", 0), ("video_fps", 1))}
+        if self.max_rollout_batch is not None:
+            counts["max_rollout_batch"] = check_count(prefix + "max_rollout_batch", self.max_rollout_batch,
+                                                      null_means="one rollout call")
+        if self.alpha is None:
+            raise ValueError(f"{prefix}alpha is null: give the proprio weight of the cost (the task's is "
+                             f"env.planner.alpha)")
+        if self.cost_mask.dilation < 0:
+            raise ValueError(f"{prefix}cost_mask.dilation={self.cost_mask.dilation} is invalid: it must be >= 0")
+        return self.replace(alpha=float(self.alpha), **counts)
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)

@@ -1,0 +1,79 @@
+"""The evaluation's tasks and episodes: the bare env the MPC loop acts in, and DINO-WM's seeded instances."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import gymnasium as gym
+import numpy as np
+
+from ddpwm.envs import env_id as resolve_env_id
+from ddpwm.envs.base import TaskEnv
+
+
+def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None) -> TaskEnv:
+    """The bare ddpwm task (no gymnasium wrappers: the planner needs ``get_state``/``set_state``)."""
+    env = gym.make(resolve_env_id(env_id), disable_env_checker=True, **dict(env_kwargs or {})).unwrapped
+    if not isinstance(env, TaskEnv):
+        raise TypeError(f"{env_id} is not a ddpwm TaskEnv (got {type(env).__name__})")
+    return env
+
+
+@dataclass
+class Instance:
+    """One evaluation episode: where it starts, what it must reach, and the goal observation."""
+
+    index: int
+    seed: int
+    start_state: np.ndarray
+    goal_state: np.ndarray
+    goal_visual: np.ndarray  # (S, S, 3) uint8
+    goal_proprio: np.ndarray  # (P,)
+    goal_info: dict[str, Any] = field(default_factory=dict)  # the env's info dict at the goal (its full state)
+
+
+def episode_seed(seed: int, n: int) -> int:
+    """DINO-WM's per-episode seed: ``seed * n + 1`` for episode n.
+
+    That rule gives every episode the same seed when ``seed`` is 0, so seed 0 is refused rather than silently
+    evaluating one instance ``episodes`` times.
+    """
+    if seed == 0:
+        raise ValueError("planning seed 0 makes every episode seed 1 (DINO-WM's seed * n + 1): use a seed >= 1")
+    return seed * n + 1
+
+
+def sample_instance(
+    env: TaskEnv, index: int, seed: int, dataset: Any | None = None, goal_steps: int | None = None
+) -> Instance:
+    """Episode ``index`` of an evaluation seeded with ``seed``.
+
+    With ``dataset`` (a ``ddpwm.data.TrajectoryDataset`` of held-out trajectories) and ``goal_steps``
+    (= frameskip * goal_H, 25 for Push-T): a random segment of ``goal_steps + 1`` frames, its first state is the
+    start and the state reached by replaying its actions in the env is the goal (DINO-WM's Push-T protocol).
+    Otherwise ``env.sample_start_goal`` (PointMaze/Wall random states, Rope/Granular goal shapes).
+    """
+    ep_seed = episode_seed(seed, index)
+    rng = np.random.default_rng(ep_seed)
+    if dataset is not None and goal_steps:
+        lengths = np.asarray(dataset.episode_lengths)
+        eligible = np.flatnonzero(lengths >= goal_steps + 1)
+        if eligible.size == 0:
+            raise ValueError(
+                f"dataset has no episode with >= {goal_steps + 1} frames for goal_steps={goal_steps} "
+                f"(longest: {int(lengths.max()) if lengths.size else 0})"
+            )
+        ep = dataset.episode(int(rng.choice(eligible)))
+        t0 = int(rng.integers(0, len(ep.images) - goal_steps))
+        start = np.asarray(ep.states[t0], dtype=np.float64)
+        env.reset(seed=ep_seed, options={"state": start})
+        for a in ep.actions[t0 : t0 + goal_steps]:
+            env.step(np.asarray(a, dtype=np.float64))
+        goal = env.get_state()
+    else:
+        start, goal = env.sample_start_goal(rng)
+    obs, info = env.reset(seed=ep_seed, options={"state": goal})
+    goal = env.get_state()
+    return Instance(index, ep_seed, np.asarray(start), goal, obs["visual"].copy(), np.asarray(obs["proprio"]).copy(),
+                    dict(info))
