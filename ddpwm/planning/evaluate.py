@@ -40,7 +40,8 @@ def check_checkpoint_env(ckpt: str | Path, data: Mapping[str, Any], env: Mapping
     if have_id != want_id:
         raise ValueError(
             f"checkpoint {ckpt} was trained on {have_id}, but env={env['name']} ({want_id}) was requested: "
-            f"plan with env={Path(have_id).name.split('-')[0].lower()} or give a checkpoint of that task"
+            f"leave env= out (the task then comes from the checkpoint), plan with "
+            f"env={Path(have_id).name.split('-')[0].lower()}, or give a checkpoint of that task"
         )
     fs = int(data["frameskip"])
     expected = fs * int(env["action_dim"])
