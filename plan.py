@@ -33,6 +33,7 @@ from ddpwm.planning.evaluate import evaluate_checkpoint, summary
 
 log = logging.getLogger("plan")
 CONF = Path(__file__).resolve().parent / "conf"
+TASKS = {v: k for k, v in ENV_IDS.items()}  # gymnasium id -> task name (conf/env/<name>.yaml)
 
 #: plan.py keys that moved: old -> new. ``history`` is the old name of the plan-time frame count, which clashed
 #: with the training option ``history: all``.
@@ -68,8 +69,7 @@ def checkpoint_data(ckpt: str) -> dict[str, Any]:
 def checkpoint_env(ckpt: str) -> dict[str, Any]:
     """conf/env/<task>.yaml of the checkpoint's task, rendering at the checkpoint's image size."""
     data = checkpoint_data(str(ckpt))
-    env_id = resolve_env_id(str(data["env_id"]))
-    name = {v: k for k, v in ENV_IDS.items()}[env_id]
+    name = TASKS[resolve_env_id(str(data["env_id"]))]
     env = OmegaConf.to_container(OmegaConf.load(CONF / "env" / f"{name}.yaml"), resolve=True)
     env["kwargs"] = {**(env.get("kwargs") or {}), "image_size": int(data["image_size"])}
     return env
@@ -80,7 +80,7 @@ def _plan_task(env_name: str | None, ckpt: str) -> str:
     if env_name:
         return env_name
     try:
-        return {v: k for k, v in ENV_IDS.items()}[resolve_env_id(str(checkpoint_data(str(ckpt))["env_id"]))]
+        return TASKS[resolve_env_id(str(checkpoint_data(str(ckpt))["env_id"]))]
     except Exception:  # noqa: BLE001 - plan() raises the real error with its message
         return "unknown"
 
