@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ddpwm.planning.video import side_by_side, write_video
+from ddpwm.planning.video import MIN_PANEL_PX, episode_frame, side_by_side, upscale, write_video
 
 
 def frames(n, h=16, w=24):
@@ -35,3 +35,22 @@ def test_a_failed_write_keeps_the_old_video_and_no_temp_files(tmp_path):
 def test_side_by_side_resizes_to_a_common_height():
     out = side_by_side([np.zeros((16, 16, 3), np.uint8), np.zeros((8, 12, 3), np.uint8)])
     assert out.shape == (16, 16 + 24, 3)
+
+
+def test_panels_are_upscaled_by_an_integer_factor_to_at_least_256_px():
+    assert MIN_PANEL_PX == 256
+    for side, factor in [(16, 16), (56, 5), (64, 4), (224, 2), (256, 1), (300, 1)]:
+        img = np.random.default_rng(side).integers(0, 255, (side, side, 3), dtype=np.uint8)
+        big = upscale(img)
+        assert big.shape == (side * factor, side * factor, 3)
+        assert np.array_equal(big[::factor, ::factor], img)  # nearest neighbour: each pixel a factor x factor block
+        assert np.array_equal(big[factor - 1 :: factor, factor - 1 :: factor], img)
+
+
+def test_episode_frame_real_goal_and_imagined_panels():
+    real, goal = np.full((64, 64, 3), 10, np.uint8), np.full((64, 64, 3), 20, np.uint8)
+    assert episode_frame([real, goal]).shape == (256, 512, 3)
+    imagined = np.full((56, 56, 3), 30, np.uint8)  # a decoder may decode at another size: brought to the same height
+    frame = episode_frame([real, goal, imagined])
+    assert frame.shape == (256, 768, 3)
+    assert (frame[:, :256] == 10).all() and (frame[:, 256:512] == 20).all() and (frame[:, 512:] == 30).all()
