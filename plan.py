@@ -21,6 +21,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from ddpwm.conf import config_dir
 from ddpwm.planning.evaluate import evaluate_checkpoint, summary
 
 log = logging.getLogger("plan")
@@ -45,7 +46,7 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     return results
 
 
-@hydra.main(version_base="1.3", config_path="conf", config_name="plan")
+@hydra.main(version_base="1.3", config_path=str(config_dir()), config_name="plan")
 def main(cfg: DictConfig) -> float:
     results = plan(cfg, HydraConfig.get().runtime.output_dir)
     return results["chamfer_mean"] if results["primary_metric"] == "chamfer" else results["success_rate"]

@@ -26,6 +26,7 @@ import lightning as L
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, open_dict
 
+from ddpwm.conf import config_dir
 from ddpwm.utils.config import save_config, torch_threads
 from ddpwm.utils.hparams import log_hyperparameters
 from ddpwm.utils.instantiators import instantiate_callbacks, instantiate_loggers
@@ -33,7 +34,6 @@ from ddpwm.utils.io import write_json_atomic
 from ddpwm.utils.loggers import rewind_loggers
 
 log = logging.getLogger("train")
-CONF_DIR = Path(__file__).resolve().parent / "conf"
 FINISHED_FILE = "finished.json"
 
 
@@ -156,7 +156,7 @@ def compose_stage(overrides: list[str], stage: str) -> DictConfig:
     overrides = [o for o in overrides if not o.lstrip("+~").startswith("stage=")] + [f"stage={stage}"]
     if GlobalHydra.instance().is_initialized():
         return hydra.compose(config_name="train", overrides=overrides)
-    with hydra.initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with hydra.initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         return hydra.compose(config_name="train", overrides=overrides)
 
 
@@ -183,7 +183,7 @@ def run(cfg: DictConfig, overrides: list[str]) -> dict[str, float]:
     return metrics
 
 
-@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+@hydra.main(version_base="1.3", config_path=str(config_dir()), config_name="train")
 def main(cfg: DictConfig) -> float | None:
     from hydra.core.hydra_config import HydraConfig
 

@@ -116,6 +116,7 @@ def main(argv: list[str] | None = None) -> dict:
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
+    from ddpwm.conf import config_dir
     from ddpwm.data.collect import collect
     from ddpwm.planning.cem import CEMPlanner
     from ddpwm.planning.evaluate import evaluate_checkpoint, summary
@@ -142,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"[demo] 4/4 plan {scale.plan_episodes} Wall episodes with CEM ({scale.num_samples} samples, "
           f"{scale.iterations} iterations, horizon 5, step budget {scale.step_budget} env steps; goals "
           f"{scale.goal_horizon} model steps along held-out trajectories)", flush=True)
-    env = OmegaConf.to_container(OmegaConf.load(REPO / "conf" / "env" / "wall.yaml"), resolve=True)
+    env = OmegaConf.to_container(OmegaConf.load(config_dir() / "env" / "wall.yaml"), resolve=True)
     env["kwargs"]["image_size"] = scale.image_size
     env["goal_horizon"] = scale.goal_horizon
     planner = CEMPlanner(horizon=5, num_samples=scale.num_samples, num_elites=scale.num_elites,

@@ -23,8 +23,10 @@ def _cache_dir(tmp_path_factory, monkeypatch):
 import importlib.util  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from ddpwm.conf import config_dir  # noqa: E402
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
-CONF_DIR = REPO_ROOT / "conf"
+CONF_DIR = config_dir()
 
 
 def _compose_train(overrides=()):

@@ -12,6 +12,7 @@ from omegaconf import OmegaConf
 from scipy.stats import spearmanr
 
 from ddpwm.analysis import landscape as ls
+from ddpwm.conf import config_dir
 from ddpwm.models.ssl_encoder import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
 
 
@@ -61,7 +62,7 @@ def test_pixel_baseline_tokens_are_patch_pixels():
 
 
 def test_same_state_rendered_twice_costs_zero():
-    cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "conf" / "env" / "wall.yaml")
+    cfg = OmegaConf.load(config_dir() / "env" / "wall.yaml")
     probe = ls.TaskProbe(cfg, image_size=32, seed=0)
     states = probe.sample_states(np.random.default_rng(0), 3)
     frames = probe.render_states(np.concatenate([states, states[:1]]))

@@ -37,10 +37,10 @@ from omegaconf import DictConfig, OmegaConf
 from scipy.stats import spearmanr
 from torch import nn
 
+from ddpwm.conf import config_dir
 from ddpwm.models.ssl_encoder import changed_patches, preprocess
 from ddpwm.utils.io import write_text_atomic
 
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 DEFAULT_ENCODER = "pretrained"  # the encoder group option of conf/landscape.yaml's defaults
 
 
@@ -273,7 +273,7 @@ def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:
     from ddpwm.utils.config import register_resolvers
 
     register_resolvers()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         cfg = hydra_compose(config_name="landscape", overrides=overrides)
         encoders: dict[str, Any] = {}
         for name in cfg.baselines:

@@ -210,7 +210,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     from omegaconf import OmegaConf
 
-    conf = Path(__file__).resolve().parents[2] / "conf" / "env" / f"{args.env}.yaml"
+    from ddpwm.conf import config_dir
+
+    conf = config_dir() / "env" / f"{args.env}.yaml"
     if not conf.is_file():
         raise SystemExit(f"--env {args.env!r}: no config {conf}")
     env_cfg = OmegaConf.to_container(OmegaConf.load(conf), resolve=True)

@@ -117,7 +117,9 @@ def bench_collection(tasks, episodes: int, workers: int, image_size: int, tmp: P
     from ddpwm.data.collect import collect, make_env, rollout
     from ddpwm.envs import env_id
 
-    conf_dir = Path(__file__).resolve().parents[2] / "conf" / "env"
+    from ddpwm.conf import config_dir
+
+    conf_dir = config_dir() / "env"
     rows = []
     for task in tasks:
         cfg = OmegaConf.load(conf_dir / f"{task}.yaml")

@@ -224,7 +224,9 @@ def main() -> None:
     import hydra
     from omegaconf import DictConfig, OmegaConf
 
-    conf_dir = str(Path(__file__).resolve().parents[2] / "conf")
+    from ddpwm.conf import config_dir
+
+    conf_dir = str(config_dir())
 
     @hydra.main(version_base="1.3", config_path=conf_dir, config_name="collect")
     def _run(cfg: DictConfig) -> None:

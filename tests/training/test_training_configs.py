@@ -6,7 +6,9 @@ import hydra
 import pytest
 from omegaconf import OmegaConf
 
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+from ddpwm.conf import config_dir
+
+CONF_DIR = config_dir()
 
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
 STAGES = ("localizer", "primary", "lrm", "dense", "decoder", "all")
