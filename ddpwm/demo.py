@@ -6,23 +6,19 @@
 Steps, each the command a user would run (``experiment=wall_cpu``, docs/reproduction.md):
   1. ``ddpwm.data.collect``: random-policy Wall episodes (DINO-WM's Wall data, fewer of them) -> MCAP shards,
      and a few held-out episodes the goals come from;
-  2. ``train.py experiment=wall_cpu stage=encoder``: the project's self-supervised ViT patch encoder on the
-     collected frames and actions only, written as ``encoder.pt`` (DINOv2's weights cannot be downloaded here);
+  2. ``pretrain.py experiment=wall_cpu``: the project's self-supervised ViT patch encoder on the collected
+     frames and actions only, written as ``encoder.pt`` (DINOv2's weights cannot be downloaded here);
   3. ``train.py experiment=wall_cpu stage=<s>`` for localizer -> primary -> lrm, each loading and freezing the
      previous one, on the frozen encoder;
   4. ``ddpwm.planning.evaluate_checkpoint`` (what plan.py runs): seeded closed-loop CEM episodes whose goal is
      the state 5 model steps (25 env steps) along a held-out trajectory (DINO-WM's Push-T protocol), results.json
      and videos.
 
-Scale, so that it finishes on a CPU: the encoder at 64 px (8 x 8 patches), 800 steps; the world model of
-``conf/scale/cpu.yaml`` trained 2 / 3 / 2 epochs (the reproduction: 8 each); CEM 100 samples x 5 iterations
-instead of 300 x 10; a 50-env-step budget (2 decisions). Measured with ``OMP_NUM_THREADS=1 python -m ddpwm.demo``
-(seed 0, 2-core CPU carrying three other jobs, load 4): **1/10** successes in 25.8 min (encoder 738 s, localizer
-190 s, primary 242 s, lrm 131 s, 2 decisions of ~109 s); the failed episodes ended 4.0-18.7 px from their goals
-(radius 4.5 px). The same planner with the true dynamics and this encoder's cost solves 10/10 of such goals
-(``ddpwm.analysis.oracle_plan``), and the reproduction's model, trained 8 epochs per stage, 19/30: the demo's
-short training is what limits it. Its encoder measured Spearman 0.970 on Wall (``ddpwm.analysis.landscape``).
-The printed success rate is for these settings; it is not the paper's number.
+Scale, so that it finishes on a CPU (``DemoScale``): the encoder at 64 px (8 x 8 patches), 800 steps; the world
+model of ``experiment=wall_cpu`` trained 2 / 3 / 2 epochs (the reproduction: 8 each); CEM 100 samples x 5
+iterations instead of 300 x 10; a 50-env-step budget (2 decisions). The short training is what limits the
+success rate (a measured run, and the ceiling of the same planner with the true dynamics: docs/reproduction.md,
+"The demo"). The printed success rate is for these settings; it is not the paper's number.
 """
 
 from __future__ import annotations
@@ -42,13 +38,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 @dataclass
 class DemoScale:
-    """Sizes of one demo run (the model itself is experiment=wall_cpu's: conf/scale/cpu.yaml)."""
+    """Sizes of one demo run (the model itself is experiment=wall_cpu's: ddpwm/conf/experiment/cpu.yaml)."""
 
     train_episodes: int = 300
     heldout_episodes: int = 20  # goals come from these (never trained on)
     episode_length: int = 50
     image_size: int = 64  # the pretrained encoder's input (8 x 8 patches of 8 px)
-    encoder_steps: int = 800  # self-supervised encoder pretraining (stage=encoder)
+    encoder_steps: int = 800  # self-supervised encoder pretraining (pretrain.py)
     epochs: tuple[int, int, int] = (2, 3, 2)  # localizer, primary, lrm (experiment=wall_cpu: 8 each)
     train_batches: int | None = None  # per epoch; None: the whole training split (~190 batches of 32)
     plan_episodes: int = 10
@@ -63,15 +59,16 @@ QUICK = DemoScale(train_episodes=16, heldout_episodes=4, episode_length=30, enco
                   train_batches=3, plan_episodes=2, num_samples=16, num_elites=4, iterations=2, step_budget=25)
 
 
-def _train(stage: str, args: list[str], label: str) -> None:
-    """One ``train.py stage=<stage>`` process, as a user runs it; its output is shown only if it fails."""
+def _run(script: str, args: list[str], what: str, label: str) -> None:
+    """One ``<script> <args>`` process (train.py or pretrain.py), as a user runs it; its output is shown only if
+    it fails."""
     t0 = time.perf_counter()
-    print(f"[demo] train {stage} ({label}) ...", flush=True)
-    cmd = [sys.executable, str(REPO / "train.py"), f"stage={stage}", *args]
+    print(f"[demo] {what} ({label}) ...", flush=True)
+    cmd = [sys.executable, str(REPO / script), *args]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     if proc.returncode != 0:
         sys.stderr.write(proc.stdout[-4000:] + proc.stderr[-8000:])
-        raise RuntimeError(f"train.py stage={stage} failed (exit {proc.returncode}); command: {' '.join(cmd)}")
+        raise RuntimeError(f"{script} ({what}) failed (exit {proc.returncode}); command: {' '.join(cmd)}")
     print(f"[demo]   done in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
@@ -85,10 +82,10 @@ def _common(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> list[str]
 
 
 def pretrain_encoder(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> Path:
-    """``train.py experiment=wall_cpu stage=encoder``: the self-supervised ViT patch encoder on the collected
-    frames and actions (conf/stage/encoder.yaml); returns its ``encoder.pt``."""
-    _train("encoder", [*_common(out, data_dir, scale, seed), f"trainer.max_steps={scale.encoder_steps}",
-                       "++trainer.limit_val_batches=5"], f"{scale.encoder_steps} steps")
+    """``pretrain.py experiment=wall_cpu``: the self-supervised ViT patch encoder on the collected frames and
+    actions (ddpwm/conf/pretrain.yaml); returns its ``encoder.pt``."""
+    _run("pretrain.py", [*_common(out, data_dir, scale, seed), f"trainer.max_steps={scale.encoder_steps}",
+                         "++trainer.limit_val_batches=5"], "pretrain the encoder", f"{scale.encoder_steps} steps")
     return out / "train" / "demo_wall" / "encoder" / "encoder.pt"
 
 
@@ -102,7 +99,8 @@ def run_stage_chain(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> P
         common.append(f"++trainer.limit_train_batches={scale.train_batches}")
     for stage, epochs in zip(("localizer", "primary", "lrm"), scale.epochs):
         batches = "all" if scale.train_batches is None else scale.train_batches
-        _train(stage, [*common, f"trainer.max_epochs={epochs}"], f"{epochs} epochs x {batches} batches")
+        _run("train.py", [f"stage={stage}", *common, f"trainer.max_epochs={epochs}"], f"train {stage}",
+             f"{epochs} epochs x {batches} batches")
     return best_checkpoint(stage_checkpoint_dir(out / "train" / "demo_wall", "lrm"))
 
 

@@ -29,8 +29,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 CONF_DIR = config_dir()
 
 
-def _compose_train(overrides=()):
-    """The composed ``conf/train.yaml`` under ``overrides`` (Hydra's global state is cleared before and after)."""
+def _compose(config_name, overrides=()):
+    """The composed ``ddpwm/conf/<config_name>.yaml`` under ``overrides`` (Hydra's global state cleared first)."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
@@ -38,7 +38,17 @@ def _compose_train(overrides=()):
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose(config_name="train", overrides=list(overrides))
+        return compose(config_name=config_name, overrides=list(overrides))
+
+
+def _compose_train(overrides=()):
+    """The composed ``train.yaml`` (train.py) under ``overrides``."""
+    return _compose("train", overrides)
+
+
+def _compose_pretrain(overrides=()):
+    """The composed ``pretrain.yaml`` (pretrain.py) under ``overrides``."""
+    return _compose("pretrain", overrides)
 
 
 def _smoke_overrides(output_root, smoke_data_root, *extra):
@@ -49,8 +59,14 @@ def _smoke_overrides(output_root, smoke_data_root, *extra):
 # Test modules take these as fixtures: ``from conftest import ...`` is ambiguous with several conftest.py files.
 @pytest.fixture(scope="session")
 def compose_train():
-    """``compose_train(overrides) -> DictConfig`` of ``conf/train.yaml``."""
+    """``compose_train(overrides) -> DictConfig`` of ``train.yaml``."""
     return _compose_train
+
+
+@pytest.fixture(scope="session")
+def compose_pretrain():
+    """``compose_pretrain(overrides) -> DictConfig`` of ``pretrain.yaml``."""
+    return _compose_pretrain
 
 
 @pytest.fixture(scope="session")
@@ -86,5 +102,16 @@ def cfg_train(tmp_path, smoke_data_root):
     def make(*extra, output_root=None):
         overrides = _smoke_overrides(output_root or tmp_path, smoke_data_root, *extra)
         return _compose_train(overrides), overrides
+
+    return make
+
+
+@pytest.fixture
+def cfg_pretrain(tmp_path, smoke_data_root):
+    """``cfg_pretrain(*overrides) -> (cfg, overrides)`` of a smoke encoder pretraining under this test's tmp_path."""
+
+    def make(*extra, output_root=None):
+        overrides = _smoke_overrides(output_root or tmp_path, smoke_data_root, *extra)
+        return _compose_pretrain(overrides), overrides
 
     return make

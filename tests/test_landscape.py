@@ -1,4 +1,4 @@
-"""The cost-landscape measurement (issue 8): hand-made cases for each metric and the command end to end."""
+"""The cost-landscape measurement: hand-made cases for each metric and the command end to end."""
 
 from __future__ import annotations
 
@@ -78,12 +78,12 @@ def test_landscape_command_end_to_end(tmp_path, capsys):
     )
     out = tmp_path / "landscape.json"
     result = ls.main([
-        "env=wall", "encoder=pretrained", f"ckpt={ckpt}", "encoder.image_size=32", "baselines=[pixels]",
+        "env=wall", "encoder=ssl", f"ckpt={ckpt}", "encoder.image_size=32", "baselines=[pixels]",
         "pixels.image_size=32", "image_size=32", "num_states=16", "num_pairs=40", "num_probes=8",
         "num_transitions=4", f"output={out}",
     ])
     saved = json.loads(out.read_text())
-    assert saved["env"] == "wall" and set(saved["encoders"]) == {"pixels", "pretrained"}
+    assert saved["env"] == "wall" and set(saved["encoders"]) == {"pixels", "ssl"}  # labelled by the group option
     for row in result["encoders"].values():
         assert row["cost_identical"] == 0.0
         assert -1.0 <= row["spearman"] <= 1.0 and 0.0 <= row["flat_share"] <= 1.0

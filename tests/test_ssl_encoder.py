@@ -1,4 +1,4 @@
-"""The self-supervised patch encoder (issue 8): interface, checkpoints, refusal of other sizes, the objective."""
+"""The self-supervised patch encoder (encoder=ssl): interface, checkpoints, refusal of other sizes, the objective."""
 
 from __future__ import annotations
 

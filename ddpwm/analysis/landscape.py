@@ -41,7 +41,7 @@ from ddpwm.conf import config_dir
 from ddpwm.models.ssl_encoder import changed_patches, preprocess
 from ddpwm.utils.io import write_text_atomic
 
-DEFAULT_ENCODER = "pretrained"  # the encoder group option of conf/landscape.yaml's defaults
+DEFAULT_ENCODER = "ssl"  # the encoder group option of conf/landscape.yaml's defaults
 
 
 class PixelPatches(nn.Module):

@@ -1,11 +1,11 @@
 # Root config of `python -m ddpwm.analysis.landscape`: an encoder's cost landscape on a task.
-#   python -m ddpwm.analysis.landscape env=wall encoder=pretrained ckpt=outputs/wall/encoder/encoder.pt
+#   python -m ddpwm.analysis.landscape env=wall encoder=ssl ckpt=outputs/wall/encoder/encoder.pt
 defaults:
   - _self_
   - env: wall
-  - encoder: pretrained
+  - encoder: ssl
 
-# checkpoint of encoder=pretrained (short form of encoder.ckpt=...)
+# checkpoint of encoder=ssl (short form of encoder.ckpt=...)
 ckpt: null
 seed: 0
 image_size: ${env.kwargs.image_size}   # render size; every encoder resizes to its own input size

@@ -110,7 +110,7 @@ def _instantiate_module(compose_train, overrides):
         ("encoder.image_size=28", "image_size"),
         ("encoder.seed=1", "encoder"),
         ("env.action_dim=3", "action_dim"),
-        ("model.localizer.depth=2", "model.localizer.depth"),
+        ("model.ddpwm.localizer.depth=2", "model.localizer.depth"),  # the checkpoint names its own model config
     ],
 )
 def test_incompatible_previous_stage_is_refused(chain, smoke_data_root, tmp_path, override, setting, compose_train,

@@ -1,4 +1,4 @@
-"""Every experiment config composes with every stage (compose and resolve only, no training)."""
+"""Every experiment config composes with every stage and with pretraining (compose and resolve only, no training)."""
 
 from pathlib import Path
 
@@ -12,6 +12,16 @@ CONF_DIR = config_dir()
 
 EXPERIMENTS = sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
 STAGES = ("localizer", "primary", "lrm", "dense", "decoder", "all")
+GROUPS = sorted(p.name for p in CONF_DIR.iterdir() if p.is_dir() and any(p.glob("*.yaml")))
+
+
+def task_of(experiment):
+    """The env an experiment selects: <task> and <task>_cpu; ``cpu`` alone keeps the default task (pusht)."""
+    return "pusht" if experiment == "cpu" else experiment.removesuffix("_cpu")
+
+
+def is_cpu(experiment):
+    return experiment == "cpu" or experiment.endswith("_cpu")
 MODULES = {"localizer": "LocalizerModule", "primary": "PrimaryModule", "lrm": "LRMModule", "dense": "DenseModule",
            "decoder": "DecoderModule"}
 
@@ -24,7 +34,7 @@ def test_every_task_has_a_paper_and_a_cpu_experiment():
 def check_composed(cfg, experiment, stage):
     resolved = OmegaConf.to_container(cfg, resolve=True)
     assert resolved["paths"]["output_dir"].endswith(f"{cfg.experiment_name}/{stage}")
-    assert cfg.env.name == experiment.removesuffix("_cpu") and cfg.module.settings.env_id == cfg.env.id
+    assert cfg.env.name == task_of(experiment) and cfg.module.settings.env_id == cfg.env.id
     assert resolved["optimizer"] == {"_target_": "torch.optim.AdamW", "_partial_": True, "lr": 7e-4,
                                      "weight_decay": 0.01}
     assert resolved["scheduler"] is None  # constant learning rate
@@ -33,8 +43,8 @@ def check_composed(cfg, experiment, stage):
         return
     assert cfg.module._target_.endswith(MODULES[stage])
     hydra.utils.get_class(cfg.module._target_)  # importable
-    assert cfg.model.kind == {"dense": "dense", "decoder": "decoder"}.get(stage, "ddpwm")
-    if experiment.endswith("_cpu"):
+    assert cfg.module.model.kind == {"dense": "dense", "decoder": "decoder"}.get(stage, "ddpwm")
+    if is_cpu(experiment):
         # no DINOv2 weights on a CPU machine: the random stand-in or our self-supervised encoder
         assert cfg.data.use_cache and cfg.encoder.image_size <= 112
         assert cfg.encoder.kind in ("random", "pretrained") and not cfg.encoder.get("pretrained", False)
@@ -43,42 +53,70 @@ def check_composed(cfg, experiment, stage):
         assert cfg.encoder.image_size == 196 and cfg.encoder.pretrained is True
 
 
-# Composition costs ~0.5-2 s here, so every experiment is composed once and every stage with one experiment.
+@pytest.mark.parametrize("stage", STAGES)
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
-def test_every_experiment_composes(experiment, compose_train):
-    check_composed(compose_train([f"experiment={experiment}"]), experiment, "localizer")
+def test_every_experiment_composes_with_every_stage(experiment, stage, compose_train):
+    check_composed(compose_train([f"experiment={experiment}", f"stage={stage}"]), experiment, stage)
 
 
-@pytest.mark.parametrize("stage", ["primary", "lrm", "dense", "decoder", "all"])
-def test_every_stage_composes_with_an_experiment(stage, compose_train):
-    check_composed(compose_train(["experiment=pusht", f"stage={stage}"]), "pusht", stage)
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_experiment_composes_for_pretraining(experiment, compose_pretrain, compose_train):
+    cfg = compose_pretrain([f"experiment={experiment}"])
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    assert resolved["paths"]["output_dir"].endswith(f"{cfg.experiment_name}/encoder")
+    assert cfg.env.name == task_of(experiment) and cfg.module.settings.env_id == cfg.env.id
+    assert cfg.module._target_.endswith("EncoderPretrainModule") and "model" not in cfg.module
+    hydra.utils.get_class(cfg.module._target_)
+    assert cfg.encoder.kind == "pretrained" and "init_from" not in cfg
+    # pretraining's own settings, whatever the experiment sets for the world-model stages
+    assert (cfg.data.batch_size, cfg.data.use_cache, cfg.data.num_pred) == (16, False, 5)
+    assert resolved["optimizer"]["lr"] == 2e-3 and cfg.trainer.max_steps == 800
+    if is_cpu(experiment):  # where train.py experiment=<task>_cpu reads it
+        train = compose_train([f"experiment={experiment}"])
+        assert train.encoder.ckpt == f"{resolved['paths']['output_dir']}/encoder.pt"
+        assert cfg.encoder.image_size == train.encoder.image_size == 64 and cfg.torch_threads == 1
 
 
-def test_cpu_experiment_composes_with_the_dense_baseline(compose_train):
-    check_composed(compose_train(["experiment=pusht_cpu", "stage=dense"]), "pusht_cpu", "dense")
+def test_no_group_is_chosen_by_a_composed_name():
+    # every default is a plain option (or null): a setting's source is one file away from the defaults list
+    for name in ("train", "pretrain", "plan", "collect", "landscape"):
+        for entry in OmegaConf.load(CONF_DIR / f"{name}.yaml").get("defaults", []):
+            assert "${" not in str(entry), (name, entry)
+    for path in CONF_DIR.glob("*/*.yaml"):
+        for entry in OmegaConf.load(path).get("defaults", []) or []:
+            assert "${" not in str(entry) and "optional" not in str(entry), (path, entry)
 
 
-def test_experiment_model_scale_sizes_each_model_kind(compose_train):
-    # conf/model_scale/<experiment>_<model>.yaml: one experiment, a size per model kind
+def test_every_group_is_described_in_the_readme(repo_root):
+    readme = (repo_root / "README.md").read_text()
+    config_part = readme[readme.index("## Configuration"):]
+    for group in GROUPS:
+        assert f"| `{group}` |" in config_part, group
+    assert len(GROUPS) <= 11, GROUPS
+
+
+def test_cpu_experiments_size_each_model_kind(compose_train, compose_pretrain):
+    # conf/experiment/cpu.yaml: one experiment, a size per model kind (model.ddpwm / model.dense / model.decoder)
     ddpwm = compose_train(["experiment=wall_cpu", "stage=primary"])
-    assert (ddpwm.model.primary.depth, ddpwm.model.primary.k_min, ddpwm.model.localizer.proj_dim) == (3, 8, 64)
+    model = ddpwm.module.model
+    assert (model.primary.depth, model.primary.k_min, model.localizer.proj_dim) == (3, 8, 64)
     assert ddpwm.encoder.kind == "pretrained" and ddpwm.encoder.ckpt.endswith("wall_cpu/encoder/encoder.pt")
-    dense = compose_train(["experiment=wall_cpu", "stage=dense"]).model
+    dense = compose_train(["experiment=wall_cpu", "stage=dense"]).module.model
     assert (dense.kind, dense.depth, dense.heads, dense.mlp_dim) == ("dense", 3, 4, 512)
-    assert compose_train(["experiment=wall", "stage=dense"]).model.depth == 6  # no scale file: paper size
-    # the encoder stage's own settings win over the scale's: no feature cache of the encoder it is training
-    enc = compose_train(["experiment=wall_cpu", "stage=encoder"])
+    assert compose_train(["experiment=wall", "stage=dense"]).module.model.depth == 6  # paper size
+    # pretraining's own settings win over the CPU scale's: no feature cache of the encoder it is training
+    enc = compose_pretrain(["experiment=wall_cpu"])
     assert enc.data.use_cache is False and enc.data.batch_size == 16 and enc.encoder.image_size == 64
 
 
 def test_paper_model_dims(compose_train):
     cfg = compose_train(["experiment=pusht", "stage=localizer"])
-    loc, prim = cfg.model.localizer, cfg.model.primary
+    loc, prim = cfg.module.model.localizer, cfg.module.model.primary
     assert (loc.proj_dim, loc.depth, loc.mlp_ratio) == (192, 6, 4.0)
     assert (prim.depth, prim.heads, prim.head_dim, prim.mlp_dim, prim.k_min) == (6, 16, 64, 2048, 32)
     assert cfg.module.pos_weight == 10.0 and cfg.module.history == "all"
     assert (cfg.data.num_hist, cfg.data.frameskip) == (3, 5)
-    dense = compose_train(["experiment=pusht", "stage=dense"]).model
+    dense = compose_train(["experiment=pusht", "stage=dense"]).module.model
     assert (dense.depth, dense.heads, dense.head_dim, dense.mlp_dim) == (6, 16, 64, 2048)
 
 
@@ -86,12 +124,13 @@ def test_paper_model_dims(compose_train):
 def test_smoke_shrinks_every_model_kind(stage, compose_train):
     cfg = compose_train(["debug=smoke", f"stage={stage}"])
     assert cfg.data.data_dir is None and cfg.smoke_data.env == "wall" and cfg.trainer.limit_train_batches == 4
+    model = cfg.module.model
     if stage in ("localizer", "primary", "lrm"):
-        assert cfg.model.primary.depth == 1 and cfg.model.localizer.depth == 1
+        assert model.primary.depth == 1 and model.localizer.depth == 1
     elif stage == "dense":
-        assert cfg.model.depth == 1
+        assert model.depth == 1
     elif stage == "decoder":
-        assert cfg.model.stages == 1
+        assert model.stages == 1
 
 
 @pytest.mark.parametrize(
@@ -115,29 +154,31 @@ def test_callbacks_checkpoint_top_k_and_last(compose_train):
     assert not compose_train(["callbacks=none"]).get("callbacks")
 
 
-def test_cpu_experiments_bound_the_encoder_stage_by_steps_not_their_epochs(compose_train):
-    # conf/stage_scale/encoder_cpu.yaml: an experiment's max_epochs is for the world-model stages; the encoder's
-    # budget is max_steps (Rope's small dataset would otherwise stop it after 3 epochs = 36 steps)
+def test_experiments_bound_pretraining_by_steps_not_their_epochs(compose_train, compose_pretrain):
+    # an experiment's max_epochs is for the world-model stages; pretraining's budget is max_steps (Rope's small
+    # dataset would otherwise stop it after 3 epochs = 36 steps)
     for task in ("rope", "pusht", "wall"):
-        enc = compose_train([f"experiment={task}_cpu", "stage=encoder"])
+        enc = compose_pretrain([f"experiment={task}_cpu"])
         assert enc.trainer.max_epochs == -1 and enc.trainer.max_steps == 800
         loc = compose_train([f"experiment={task}_cpu", "stage=localizer"])
         assert loc.trainer.max_epochs == compose_train([f"experiment={task}_cpu", "stage=dense"]).trainer.max_epochs > 0
-    assert compose_train(["experiment=rope_cpu", "stage=encoder", "trainer.max_epochs=2"]).trainer.max_epochs == 2
-    assert compose_train(["stage=encoder", "env=rope"]).trainer.max_epochs == 100  # no scale: the stage's own
+    assert compose_pretrain(["experiment=rope_cpu", "trainer.max_epochs=2"]).trainer.max_epochs == 2
+    # without an experiment: pretrain.yaml's own (train.py stage=encoder had 100 epochs here; max_steps bounds it)
+    assert compose_pretrain(["env=rope"]).trainer.max_epochs == -1
+    assert compose_pretrain(["experiment=rope"]).trainer.max_epochs == -1
 
 
-def test_stage_env_sets_the_pointmaze_encoder_stage_only(compose_train):
-    # conf/stage_env/encoder_pointmaze.yaml: frames one env step apart and the warmed-up multi-frame sparse term
-    # for stage=encoder on PointMaze (also via its CPU experiment); other stages and tasks keep their settings
-    for overrides in (["stage=encoder", "env=pointmaze"], ["experiment=pointmaze_cpu", "stage=encoder"]):
-        cfg = compose_train(overrides)
+def test_env_pretrain_settings_apply_to_pointmaze_pretraining_only(compose_train, compose_pretrain):
+    # conf/env/pointmaze.yaml `pretrain:`: frames one env step apart and the warmed-up multi-frame sparse term
+    # for pretraining on PointMaze (also via its CPU experiment); the world-model stages and other tasks keep theirs
+    for overrides in (["env=pointmaze"], ["experiment=pointmaze_cpu"]):
+        cfg = compose_pretrain(overrides)
         m = cfg.module
         assert cfg.data.frameskip == 1 and cfg.module.settings.frameskip == 1 and cfg.trainer.max_steps == 800
         assert (m.sparse_weight, m.sparse_start_step, m.sparse_ramp_steps, m.sparse_max_offset) == (2.0, 400, 200, 5)
-    wall = compose_train(["stage=encoder", "env=wall"])
+    wall = compose_pretrain(["env=wall"])
     assert wall.data.frameskip == wall.env.frameskip == 5
     assert (wall.module.sparse_weight, wall.module.sparse_start_step, wall.module.sparse_max_offset) == (1.0, 0, 1)
     localizer = compose_train(["stage=localizer", "env=pointmaze"])
     assert localizer.data.frameskip == 5 and "sparse_weight" not in localizer.module
-    assert compose_train(["stage=encoder", "env=pointmaze", "data.frameskip=2"]).data.frameskip == 2  # CLI wins
+    assert compose_pretrain(["env=pointmaze", "data.frameskip=2"]).data.frameskip == 2  # CLI wins

@@ -1,7 +1,8 @@
 # @package _global_
 # Shrinks any run to seconds (what the tests use): Wall task, a tiny random-init DINOv2 at 56 px (4 x 4 patches),
-# a tiny model (conf/debug_model/smoke_<model>.yaml), a self-made dataset of a few short episodes, a few steps.
+# tiny models of every kind (`model` below), a self-made dataset of a few short episodes, a few steps.
 #   python train.py stage=all debug=smoke
+#   python pretrain.py debug=smoke        (the encoder at pretrain.yaml's size, on the same tiny dataset)
 defaults:
   - override /env: wall
   - override /logger: csv
@@ -36,3 +37,13 @@ trainer:
 callbacks:
   progress_bar:
     refresh_rate: 0
+model:                  # tiny models, one per kind
+  ddpwm:
+    fusion: {heads: 2, dropout: 0.0}
+    # prior 0.5 (zero head bias): a dozen steps cannot lift the head from the sparse default prior (0.01), and
+    # stages primary and lrm only train where the localizer flags patches
+    localizer: {proj_dim: 16, depth: 1, heads: 2, head_dim: 8, dropout: 0.0, prior: 0.5}
+    primary: {depth: 1, heads: 2, head_dim: 8, mlp_dim: 32, dropout: 0.0, k_min: 4}
+    lrm: {heads: 2}
+  dense: {depth: 1, heads: 2, head_dim: 8, mlp_dim: 32, dropout: 0.0}
+  decoder: {channel: 16, res_blocks: 1, res_channel: 8, stages: 1}

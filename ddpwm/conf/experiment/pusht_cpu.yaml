@@ -1,15 +1,15 @@
 # @package _global_
-# Push-T at CPU scale; shared CPU settings (self-supervised encoder at 64 px, shrunk models) in conf/scale/cpu.yaml.
+# Push-T at CPU scale; the settings every CPU-scale experiment shares are in conf/experiment/cpu.yaml.
 #   python -m ddpwm.data.collect env=pusht episodes=300 episode_length=100 env.kwargs.image_size=64 output_dir=data/pusht_cpu
-#   python train.py experiment=pusht_cpu stage=encoder     # self-supervised encoder -> outputs/pusht_cpu/encoder/encoder.pt
-#   python train.py experiment=pusht_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
-#   python train.py experiment=pusht_cpu stage=dense       # the DINO-WM baseline, same data and encoder
+#   python pretrain.py experiment=pusht_cpu             # self-supervised encoder -> outputs/pusht_cpu/encoder/encoder.pt
+#   python train.py experiment=pusht_cpu stage=all      # DDP-WM: localizer -> primary -> lrm
+#   python train.py experiment=pusht_cpu stage=dense    # the DINO-WM baseline, same data and encoder
 # Data: 300 episodes of 100 steps, a window every 4 env steps; 3 epochs per stage (trainer.max_epochs=8 for
-# primary, lrm and dense was the better run). Run here, with held-out goal data (plan.py dataset=...): results
+# primary, lrm and dense was the better run). Planned with held-out goal data (plan.py dataset=...): results
 # in docs/reproduction.md (Push-T).
 defaults:
+  - cpu
   - override /env: pusht
-  - override /scale: cpu
 experiment_name: pusht_cpu
 tags: [pusht, cpu]
 data:

@@ -1,14 +1,14 @@
 # @package _global_
-# Rope at CPU scale; shared CPU settings (self-supervised encoder at 64 px, shrunk models) in conf/scale/cpu.yaml.
+# Rope at CPU scale; the settings every CPU-scale experiment shares are in conf/experiment/cpu.yaml.
 #   python -m ddpwm.data.collect env=rope episodes=200 episode_length=5 env.kwargs.image_size=64 output_dir=data/rope_cpu
-#   python train.py experiment=rope_cpu stage=encoder     # self-supervised encoder -> outputs/rope_cpu/encoder/encoder.pt
-#   python train.py experiment=rope_cpu stage=all         # DDP-WM: localizer -> primary -> lrm
-#   python train.py experiment=rope_cpu stage=dense       # the DINO-WM baseline, same data and encoder
-# Data: 200 episodes of 5 steps (1,000 transitions, 2.5 min to collect), a window every env step; 30 epochs per
-# stage (~28 steps each: 3 epochs left the localizer untrained). Run here: results in docs/reproduction.md (Rope).
+#   python pretrain.py experiment=rope_cpu             # self-supervised encoder -> outputs/rope_cpu/encoder/encoder.pt
+#   python train.py experiment=rope_cpu stage=all      # DDP-WM: localizer -> primary -> lrm
+#   python train.py experiment=rope_cpu stage=dense    # the DINO-WM baseline, same data and encoder
+# Data: 200 episodes of 5 steps (1,000 transitions), a window every env step; 30 epochs per stage (3 epochs
+# left the localizer untrained). Results: docs/reproduction.md (Rope).
 defaults:
+  - cpu
   - override /env: rope
-  - override /scale: cpu
 experiment_name: rope_cpu
 tags: [rope, cpu]
 data:

@@ -1,12 +1,11 @@
 # @package _global_
 # Pixel decoder on detached frozen encoder features (DINO-WM): MSE to the frames (+ latent_weight x latent loss).
-defaults:
-  - override /model: decoder
 stage:
   name: decoder
   monitor: val/loss
 module:
   _target_: ddpwm.training.DecoderModule
+  model: ${model.decoder}
   latent_weight: 0.0
 data:
   num_pred: 1

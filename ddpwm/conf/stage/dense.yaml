@@ -1,13 +1,12 @@
 # @package _global_
 # The DINO-WM dense baseline: frame-causal ViT over num_hist x N tokens, teacher forcing, MSE on all channels
 # but the action's. Its checkpoint plans as model kind "dense".
-defaults:
-  - override /model: dense
 stage:
   name: dense
   monitor: val/loss
 module:
   _target_: ddpwm.training.DenseModule
+  model: ${model.dense}
   label_threshold: null   # pixel threshold of the fg/bg MSE split in the logs (0.1)
 data:
   num_pred: 1

@@ -1,6 +1,7 @@
 # @package _global_
-# Stage 1 of DDP-WM: HistoryFusion + DynamicLocalizer (+ the action/proprio embeddings), trained jointly with
-# BCE-with-logits (pos_weight 10) on the (B, N, 4) sub-patch change labels, over every history length 1..num_hist.
+# DDP-WM training stage 1 (localizer): HistoryFusion + DynamicLocalizer (+ the action/proprio embeddings),
+# trained jointly with BCE-with-logits (pos_weight 10) on the (B, N, 4) sub-patch change labels, over every
+# history length 1..num_hist.
 stage:
   name: localizer
   monitor: val/loss

@@ -1,6 +1,7 @@
 # @package _global_
-# Stage 2 of DDP-WM: loads and freezes stage 1 (init_from or the best localizer checkpoint of this experiment);
-# trains the sparse PrimaryPredictor with MSE on the foreground tokens (visual + proprio dims).
+# DDP-WM training stage 2 (primary): loads and freezes the localizer stage (init_from or the best localizer
+# checkpoint of this experiment); trains the sparse PrimaryPredictor with MSE on the foreground tokens (visual +
+# proprio dims).
 stage:
   name: primary
   monitor: val/loss
