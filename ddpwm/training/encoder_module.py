@@ -1,9 +1,10 @@
 """Stage ``encoder``: self-supervised pretraining of the observation model on a task's frames and actions.
 
-``python train.py stage=encoder env=wall data.data_dir=...`` trains a :class:`~ddpwm.models.ssl_encoder.SSLViT`
-from the dataset's images and actions only -- no simulator state, since a real robot log has none -- and
-writes the frozen encoder as ``<output_dir>/encoder.pt`` (after every epoch, atomically), selectable afterwards
-as ``encoder=pretrained ckpt=<output_dir>/encoder.pt``.
+``python pretrain.py env=wall data.data_dir=...`` trains a :class:`~ddpwm.models.ssl_encoder.SSLViT` from the
+dataset's images and actions only -- no simulator state, since a real robot log has none -- and writes the frozen
+encoder as ``<output_dir>/encoder.pt`` (after every epoch, atomically), selectable afterwards as
+``encoder=ssl ckpt=<output_dir>/encoder.pt``. Settings: ``ddpwm/conf/pretrain.yaml``; the measurements behind
+the choices below, with their commands: docs/encoder.md.
 
 Objective (the chosen one is the default; the others stay selectable for comparison). A batch holds windows of
 T frames of one episode each (the datamodule's ``num_hist + num_pred`` frames, ``frameskip`` env steps apart).
@@ -25,69 +26,24 @@ T frames of one episode each (the datamodule's ``num_hist + num_pred`` frames, `
   (``sparse_start_step``, ``sparse_ramp_steps``: no sparse term until then, then a linear ramp) and frame pairs
   up to ``sparse_max_offset`` frames apart instead of consecutive frames only.
 
-Which one, by measurement. ViT 64 px / 8 px patches (64 tokens), dim 96 x 3 layers, 16 windows of 6 frames per
-step, AdamW 2e-3; datasets of random-policy episodes at 64 px (Wall 400 x 50 steps, PointMaze 300 x 100). Numbers
-of ``python -m ddpwm.analysis.landscape`` (seed 0): Spearman of cost vs true distance / share of flat far pairs /
-share of the one-step change energy in the patches whose pixels changed (7.6 % of the patches on Wall, 7.4 % on
-PointMaze: what an even spread would give). 2 CPU cores shared with other jobs throughout.
+Why the default is tc + idm + sparse (weight 1 each, ``idm_scale`` 0.25). tc alone learns to find the agent and
+a sharp local metric but leaves far pairs flat: its negatives lie mostly beyond the few pixels a random walk
+covers in a window, and InfoNCE does not order them. idm alone gives the far-field order in principle but learns
+nothing until something finds the agent. Together the coordinate appears after a few hundred steps, as a sudden
+drop of the idm loss -- but not in every run: check that ``train/idm`` fell before using an encoder, and train
+longer or reseed if not (without it the cost has far less long-range order). The sparse term then costs no
+long-range order and brings the change back into the moved patches.
 
-    Wall       pixels 0.17 / 0.69 / 1.00    random DINOv2 stand-in (196 px) 0.23 / 0.47 / 1.00
-               random-init ViT (this one)   0.05 / 0.52 / 1.00
-               tc alone, 200 steps          0.23 / 0.61 / 0.97
-               idm alone, 200 steps         0.09 / 0.54 / 0.65   (the readout never found the agent)
-               tc + idm, 200 steps          0.34 / 0.43 / 0.91
-               tc + idm, 600 steps          0.90 / 0.19 / 0.39   (the idm readout alone: 0.95)
-               tc + idm + sparse, 600 steps 0.93 / 0.14 / 0.85
-               the default, train.py, 800   0.94 / 0.15 / 0.87   (14 min wall-clock, shared)
-      the default again on 300 x 50 episodes (2026-12-13, 2 shared cores; same objective and 800 steps):
-               experiment=wall_cpu, seed 0 (the demo)            0.97 / 0.17 / 0.89   (12.3 min, load 4)
-               experiment=wall_cpu, seed 42, at step 657         0.93 / 0.23 / 0.90   (idm loss dropped ~300)
-               stage=encoder env=wall, seed 0, window_stride 1   0.42 / 0.50 / 0.97   (5.0 min; the idm loss
-                                                                   never dropped: no coordinate formed)
-               the same, 1600 steps                              0.85 / 0.32 / 0.92   (19.3 min, load 4; the idm
-                                                                   loss dropped between steps 1400 and 1500)
-    PointMaze  pixels 0.26 / 0.45 / 1.00    random DINOv2 stand-in (196 px) 0.27 / 0.46 / 1.00
-               tc + idm, frameskip 5, 800   0.83 / 0.50 / 0.10
-               tc + idm, frameskip 1, 500   0.89 / 0.24 / 0.26
-               the default, frameskip 1, 600 (train.py, 11 min)  0.63 / 0.47 / 0.99
-               sparse 0.2, frameskip 1, 500 (train.py, 7 min)    0.86 / 0.35 / 0.28
-               sparse 0.5, frameskip 1, 500, seed 0 (5.6 min)    0.86 / 0.39 / 0.82
-               the same, seed 1 (4.6 min)                        0.59 / 0.45 / 0.99   (no coordinate formed)
-      frameskip 1, 800 steps, seed 1, the sparse term off until step 400, then ramped up over 200 steps to
-               weight 0.5                                        0.85 / 0.32 / 0.26   (5.3 min)
-               0.5, over frame pairs 1..5 apart                  0.96 / 0.19 / 0.36   (5.1 min)
-               2.0, over frame pairs 1..5 apart                  0.92 / 0.42 / 0.93   (5.7 min)
-               the same, seed 0                                  0.89 / 0.41 / 0.91   (5.3 min)
-               2.0, consecutive frames only                      0.82 / 0.41 / 0.95   (4.5 min)
-               2.0, frame pairs 1..5 apart, no warm-up           0.62 / 0.45 / 1.00   (5.6 min)
-               the default (conf/stage_env), train.py, seed 42   0.94 / 0.30 / 0.94   (4.3 min)
-               the same, seed 2 (data and init)                  0.87 / 0.43 / 0.97   (5.4 min)
-    Push-T     pixels 0.27 / 0.47 / 1.00 (distance over agent xy + block xy, 300 x 100 episodes)
-               the default, experiment=pusht_cpu, 800 steps      0.49 / 0.35 / 0.76   (9.5 min; not good enough
-                                                                   yet: untuned for Push-T)
+PointMaze (its settings: ``pretrain:`` in ddpwm/conf/env/pointmaze.yaml). The ball moves fast: windows one env
+step apart give the contrastive term learnable positives. There the idm target (summed actions) is not the
+displacement of a ball with inertia, the idm loss never drops and the far-field order comes from tc alone; the
+sparse term applied from the start keeps tc from forming the coordinate at all, so it waits until tc has spread
+the coordinate over the tokens, then ramps up. Sparsity over one frame did not carry over to the landscape's
+model step of several env steps, so there the term covers frame pairs up to that many frames apart, which also
+kept more of the far-field order.
 
-tc alone learns to find the agent and a sharp local metric but leaves far pairs flat: its negatives lie mostly
-beyond the few pixels a random walk covers in a window, and InfoNCE does not order them. idm alone gives the
-far-field order in principle but learns nothing until something finds the agent. Together the coordinate
-appears after ~300-600 steps (a sudden drop of the idm loss) -- in 4 of the 5 Wall runs above; in one it had
-not by step 800, and the cost then has far less long-range order (0.42): check that ``train/idm`` fell (to ~0.5
-from ~2) before using an encoder, and train longer (that run formed it by step 1500: 0.85) or reseed if not. The sparse term then costs no Spearman and
-brings the change back into the moved patches, so the default is tc + idm + sparse, weight 1 each,
-``idm_scale`` 0.25. On PointMaze the ball moves fast (the data's velocities): windows one env step apart
-(``data.frameskip=1`` for this stage) gave the contrastive term learnable positives. There the idm target
-(summed actions) is not the displacement of a ball with inertia, the idm loss never drops, the far-field order
-comes from tc alone, and the sparse term applied from the start keeps tc from forming the coordinate at all
-(0.63, and 0.59 at weight 0.5 with seed 1; seed 0 formed it: 0.86 / 0.82, so luck). So on PointMaze
-(conf/stage_env/encoder_pointmaze.yaml) the sparse term waits until step 400, when tc has spread the coordinate
-over the tokens (the static share of the one-frame change is then ~0.6), and ramps up to weight 2 by step 600.
-Without the warm-up the same objective gives 0.62 again. Sparsity over one frame did not carry over to the
-landscape's model step of 5 env steps (at weight 0.5: training static share 0.33, measured change_share 0.26),
-so the term covers frame pairs up to 5 apart (``sparse_max_offset=5``), what the landscape measures; that also
-kept more of the far-field order (0.96 vs 0.85 at weight 0.5, 0.92 vs 0.82 at weight 2). Weight 2 then
-concentrates the change (0.36 -> 0.93), but flat far pairs rise to ~0.3-0.4 (0.19 at weight 0.5). The
-xavier-initialised patch embedding mattered (0.28 -> 0.34 on Wall at 200 steps): with a 0.02 init a small
-agent's pixels barely register next to the position embedding; the fixed sine-cosine position embedding was
-adopted on the same argument (not measured alone).
+The xavier-initialised patch embedding matters: with a small init a small agent's pixels barely register next to
+the position embedding; the fixed sine-cosine position embedding was adopted on the same argument.
 """
 
 from __future__ import annotations
@@ -134,8 +90,8 @@ class LinearInverseDynamics(nn.Module):
 class EncoderPretrainModule(L.LightningModule):
     """Self-supervised pretraining of the patch encoder (see the module docstring for the objectives).
 
-    Args (the root config's ``module`` node plus conf/stage/encoder.yaml):
-        encoder: the ``encoder=pretrained`` group: its ``image_size`` and ``patch_size`` shape the ViT.
+    Args (the ``module`` node of ddpwm/conf/pretrain.yaml and common.yaml):
+        encoder: the ``encoder=ssl`` group: its ``image_size`` and ``patch_size`` shape the ViT.
         vit: the other :class:`SSLEncoderConfig` fields (embed_dim, depth, num_heads, mlp_ratio, seed).
         settings: data settings (env_id, frameskip, num_hist, action_dim of one env action, proprio_dim); the
             ``idm`` head predicts frameskip x action_dim values.
@@ -153,8 +109,8 @@ class EncoderPretrainModule(L.LightningModule):
         init_tau: initial temperature of the contrastive critic (learned, in log space).
         change_threshold: pixel change (in [0, 1]) above which a patch counts as changed, for ``sparse``.
         export_path: where to write the frozen encoder; null = ``<trainer.default_root_dir>/encoder.pt``.
-        model, init_from, experiment_dir: passed by the shared root config to every stage; this stage trains
-            no world model and starts from no previous stage, so they are not used.
+        model, init_from, experiment_dir: the world-model stages' arguments, accepted and not used: this stage
+            trains no world model and starts from no previous stage (pretrain.yaml passes none of them).
     """
 
     def __init__(
@@ -355,7 +311,7 @@ class EncoderPretrainModule(L.LightningModule):
         return Path(self.trainer.default_root_dir) / "encoder.pt"
 
     def export_encoder(self, path: str | Path | None = None) -> Path:
-        """Write the current encoder as a frozen-encoder checkpoint (``encoder=pretrained ckpt=...``)."""
+        """Write the current encoder as a frozen-encoder checkpoint (``encoder=ssl ckpt=...``)."""
         hp = self.hparams
         meta = {
             "objective": {"tc": hp.tc_weight, "idm": hp.idm_weight, "sparse": hp.sparse_weight,
