@@ -1,4 +1,5 @@
 """Analyses of observation models and world models (``python -m ddpwm.analysis.<name>``).
 
-``landscape``: how well an encoder's patch-token MSE tracks the true distance between states (issue 8).
+``landscape``: how well an encoder's patch-token MSE tracks the true distance between states
+(docs/encoder.md).
 """

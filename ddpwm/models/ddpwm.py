@@ -1,14 +1,14 @@
 """DDP-WM: history fusion -> dynamic localization -> sparse primary prediction -> low-rank background correction.
 
 ``DDPWMConfig(use_lrm=False)`` is the naive-sparse baseline: the same model without the LRM, the background
-copied from the current frame. The stage methods below are what the three training stages call:
+copied from the current frame. One method per step of the paper; the three training stages call them:
 
     tokens = wm.embed(z_visual, proprio, action)            # (B, h, N, 404)
-    fused = wm.fuse(tokens)                                  # (B, N, 404)         stage 1 (with localize)
-    logits = wm.localize(fused)                              # (B, N, 4)
+    fused = wm.fuse(tokens)                                  # (B, N, 404)         step 1, stage localizer
+    logits = wm.localize(fused)                              # (B, N, 4)           step 2, stage localizer
     mask = wm.mask(logits)                                   # (B, N) bool
-    fg, idx, is_fg = wm.predict_foreground(fused, mask, g)   # (B, k, 404), (B, k), (B, k)   stage 2
-    nxt = wm.complete_frame(tokens, fused, fg, idx, is_fg)   # (B, N, 404)         stage 3 (LRM) / copy
+    fg, idx, is_fg = wm.predict_foreground(fused, mask, g)   # (B, k, 404), (B, k), (B, k)   step 3, stage primary
+    nxt = wm.complete_frame(tokens, fused, fg, idx, is_fg)   # (B, N, 404)         step 4, stage lrm (or the copy)
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ class DDPWM(WorldModel):
             return [self.lrm]
         raise ValueError(f"stage must be one of {self.STAGES}, got {stage!r}")
 
-    # ---- stages ------------------------------------------------------------------------------------------
+    # ---- the paper's steps -------------------------------------------------------------------------------
     def fuse(self, tokens: torch.Tensor) -> torch.Tensor:
         """Eq. 1: tokens (B, h, N, D), current frame last -> fused current frame (B, N, D)."""
         return self.fusion(tokens)

@@ -1,4 +1,4 @@
-"""Stage 1 of DDP-WM: the Historical Information Fusion module (Eq. 1).
+"""Step 1 of DDP-WM: the Historical Information Fusion module (Eq. 1).
 
     z'_t = z_t + CA(Q = z_t + e_q, K = V = Z_hist + e_spatial + e_temporal)
 

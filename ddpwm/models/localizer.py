@@ -1,4 +1,4 @@
-"""Stage 2 of DDP-WM: the Dynamic Localization Network and the mask rule (Eq. 2).
+"""Step 2 of DDP-WM: the Dynamic Localization Network and the mask rule (Eq. 2).
 
 The visual part of each fused token is projected 384 -> 192 and its proprio and action dims (10 + 10) are
 concatenated back, giving 212-d tokens, as in the reference; the ViT runs at width 212 with 3 heads of 64

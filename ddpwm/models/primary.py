@@ -1,4 +1,4 @@
-"""Stage 3 of DDP-WM: the Sparse Primary Dynamics Predictor with the adaptive sparse size (Appendix E).
+"""Step 3 of DDP-WM: the Sparse Primary Dynamics Predictor with the adaptive sparse size (Appendix E).
 
 k = max(k_min, max over the batch of the changed count) (capped at N). Every sample's changed patches are taken
 and the rest of its k slots is filled with randomly chosen *static* patches: random scores in [0, 1) plus 2 on

@@ -2,8 +2,8 @@
 
 DDP-WM (like DINO-WM) plans in the patch tokens of a frozen observation model ``g_phi`` (paper Sec. 3.1).
 Where DINOv2's weights cannot be fetched, this encoder is trained on the task's own frames and actions
-(``python train.py stage=encoder``, :mod:`ddpwm.training.encoder_module`), then frozen and used exactly where
-DINOv2 is: ``encoder=pretrained ckpt=path/to/encoder.pt``.
+(``python pretrain.py``, :mod:`ddpwm.training.encoder_module`), then frozen and used exactly where DINOv2 is:
+``encoder=ssl ckpt=path/to/encoder.pt`` (encoder kind ``pretrained``).
 
 Interface (docs/ARCHITECTURE.md, "Encoder"): ``forward(images)`` takes (B, 3, H, W) uint8 or float in [0, 1] at
 any size, resizes to ``image_size``, normalises with mean = std = 0.5 (DINO-WM's transform) and returns the
@@ -134,7 +134,7 @@ class SSLViT(nn.Module):
         self.patch_embed = nn.Conv2d(3, cfg.embed_dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
         if cfg.pos_embed == "sincos":
             # fixed and smooth in the patch position: the agent's position is readable from the first step on,
-            # which is what the objectives need to learn a coordinate of it (measured: see encoder_module)
+            # which is what the objectives need to learn a coordinate of it (measured: docs/encoder.md)
             self.register_buffer("pos_embed", sincos_2d(self.grid, cfg.embed_dim)[None], persistent=False)
         else:
             self.pos_embed = nn.Parameter(torch.zeros(1, self.num_patches, cfg.embed_dim))
