@@ -2,7 +2,7 @@
 
 ``validation_windows`` reads windows straight from a dataset folder (``ddpwm.data.TrajectoryDataset``; the
 library does not import ``datamodules``): the validation episodes are chosen as the DataModule chooses them
-(seeded permutation, ``val_fraction`` / ``split_seed`` of ``conf/data/default.yaml``), window starts are drawn
+(seeded permutation, ``val_fraction`` / ``split_seed`` of ``ddpwm/conf/data/default.yaml``), window starts are drawn
 with a fixed seed, actions and proprio are z-scored with the checkpoint's training statistics.
 """
 

@@ -1,6 +1,6 @@
 """Cost landscape of an observation model on a task: does MSE in its patch tokens tell a planner how far it is?
 
-    python -m ddpwm.analysis.landscape env=wall encoder=pretrained ckpt=outputs/wall/encoder/encoder.pt
+    python -m ddpwm.analysis.landscape env=wall encoder=ssl ckpt=outputs/wall/encoder/encoder.pt
     python -m ddpwm.analysis.landscape env=pointmaze encoder=random baselines=[pixels]
 
 For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, the random DINOv2 stand-in
@@ -9,7 +9,7 @@ For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, t
 * ``spearman``: over random (state, goal) pairs drawn from the task's own start/goal sampler, the Spearman rank
   correlation between the planning cost MSE(z(state), z(goal)) and the true distance of the states' position
   dimensions (``scipy.stats.spearmanr``) -- or, for the deformable tasks, the task's own metric (``distance:
-  chamfer`` in conf/landscape.yaml: ``env.eval_state``'s Chamfer distance of the particle sets).
+  chamfer`` in ddpwm/conf/landscape.yaml: ``env.eval_state``'s Chamfer distance of the particle sets).
 * ``flat_share``: among the pairs farther apart than ``far``, the share whose cost does not fall -- by more
   than ``eps`` relative -- when the state moves ``probe_step`` straight towards the goal: there the planner
   gets no signal (pixels, for instance, once the agent no longer overlaps its goal).
@@ -41,7 +41,7 @@ from ddpwm.conf import config_dir
 from ddpwm.models.ssl_encoder import changed_patches, preprocess
 from ddpwm.utils.io import write_text_atomic
 
-DEFAULT_ENCODER = "ssl"  # the encoder group option of conf/landscape.yaml's defaults
+DEFAULT_ENCODER = "ssl"  # the encoder group option of ddpwm/conf/landscape.yaml's defaults
 
 
 class PixelPatches(nn.Module):
@@ -279,7 +279,7 @@ def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:
         for name in cfg.baselines:
             if name == "pixels":
                 encoders[name] = cfg.pixels
-            else:  # a group option of conf/encoder, composed like the selected one
+            else:  # a group option of ddpwm/conf/encoder, composed like the selected one
                 base = [o for o in overrides if not o.lstrip("+~").startswith(("encoder=", "encoder."))]
                 encoders[name] = hydra_compose(config_name="landscape", overrides=base + [f"encoder={name}"]).encoder
         if cfg.get("encoder") is not None:  # labelled by its group option, as the baselines

@@ -165,7 +165,7 @@ class SimulatorWorldModel:
 def dataset_stats(data_dir: str | Path, val_fraction: float = 0.1, split_seed: int = 42) -> dict[str, list[float]]:
     """The action/proprio scaling a world model trained on ``data_dir`` plans with: the training split's entry
     of its ``stats.json`` (written by the DataModule) when there is one, else the same statistics computed here
-    (the DataModule's seeded split, ``conf/data/default.yaml``'s ``val_fraction`` / ``split_seed``)."""
+    (the DataModule's seeded split, ``ddpwm/conf/data/default.yaml``'s ``val_fraction`` / ``split_seed``)."""
     path = Path(data_dir) / "stats.json"
     keys = ("action_mean", "action_std", "proprio_mean", "proprio_std")
     if path.is_file():
