@@ -30,12 +30,14 @@ module:
   tc_weight: 1.0
   idm_weight: 1.0
   idm_scale: 0.25
-  # a task may set its own sparse-term settings and frameskip in its env config's `pretrain:` node
-  # (PointMaze: ddpwm/conf/env/pointmaze.yaml); these are the others'
+  # The sparse term: a task may set its own in its env config's `pretrain:` node (PointMaze:
+  # ddpwm/conf/env/pointmaze.yaml); the fallback after the comma is every other task's. Warm-up: weight 0 before
+  # optimizer step sparse_start_step, then a linear ramp to sparse_weight over sparse_ramp_steps (0 / 0: from the
+  # start); the term covers frame pairs 1..sparse_max_offset frames apart (1: consecutive frames).
   sparse_weight: ${oc.select:env.pretrain.sparse_weight,1.0}
-  sparse_start_step: ${oc.select:env.pretrain.sparse_start_step,0}   # sparse warm-up: weight 0 before this optimizer step,
-  sparse_ramp_steps: ${oc.select:env.pretrain.sparse_ramp_steps,0}   # then a linear ramp to sparse_weight over this many steps (0 / 0: from the start)
-  sparse_max_offset: ${oc.select:env.pretrain.sparse_max_offset,1}   # sparse term over frame pairs 1..this many frames apart (1: consecutive frames)
+  sparse_start_step: ${oc.select:env.pretrain.sparse_start_step,0}
+  sparse_ramp_steps: ${oc.select:env.pretrain.sparse_ramp_steps,0}
+  sparse_max_offset: ${oc.select:env.pretrain.sparse_max_offset,1}
   init_tau: 0.1
   change_threshold: 0.02
   warmup_steps: 50
@@ -44,7 +46,7 @@ module:
 data:
   num_hist: 1
   num_pred: 5           # windows of 6 frames, frameskip env steps apart: offsets 1..5 model steps
-  frameskip: ${oc.select:env.pretrain.frameskip,${env.frameskip}}
+  frameskip: ${oc.select:env.pretrain.frameskip,${env.frameskip}}   # the task's, unless its env.pretrain says
   batch_size: 16
   use_cache: false      # the encoder being trained has no features to cache
   return_visual: true

@@ -1,7 +1,5 @@
 """Every experiment config composes with every stage and with pretraining (compose and resolve only, no training)."""
 
-from pathlib import Path
-
 import hydra
 import pytest
 from omegaconf import OmegaConf

@@ -1,9 +1,9 @@
 # @package _global_
 # Granular at CPU scale; the settings every CPU-scale experiment shares are in conf/experiment/cpu.yaml.
 #   python -m ddpwm.data.collect env=granular episodes=200 episode_length=5 env.kwargs.image_size=64 output_dir=data/granular_cpu
-#   python pretrain.py experiment=granular_cpu             # self-supervised encoder -> outputs/granular_cpu/encoder/encoder.pt
-#   python train.py experiment=granular_cpu stage=all      # DDP-WM: localizer -> primary -> lrm
-#   python train.py experiment=granular_cpu stage=dense    # the DINO-WM baseline, same data and encoder
+#   python pretrain.py experiment=granular_cpu            # our encoder -> outputs/granular_cpu/encoder/encoder.pt
+#   python train.py experiment=granular_cpu stage=all     # DDP-WM: localizer -> primary -> lrm
+#   python train.py experiment=granular_cpu stage=dense   # the DINO-WM baseline, same data and encoder
 # Data: 200 episodes of 5 steps, a window every env step; 30 epochs per stage, as experiment=rope_cpu (same
 # data size, where 3 epochs left the localizer untrained). Results: docs/reproduction.md (Granular).
 defaults:

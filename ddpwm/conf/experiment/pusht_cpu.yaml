@@ -1,9 +1,9 @@
 # @package _global_
 # Push-T at CPU scale; the settings every CPU-scale experiment shares are in conf/experiment/cpu.yaml.
 #   python -m ddpwm.data.collect env=pusht episodes=300 episode_length=100 env.kwargs.image_size=64 output_dir=data/pusht_cpu
-#   python pretrain.py experiment=pusht_cpu             # self-supervised encoder -> outputs/pusht_cpu/encoder/encoder.pt
-#   python train.py experiment=pusht_cpu stage=all      # DDP-WM: localizer -> primary -> lrm
-#   python train.py experiment=pusht_cpu stage=dense    # the DINO-WM baseline, same data and encoder
+#   python pretrain.py experiment=pusht_cpu            # our encoder -> outputs/pusht_cpu/encoder/encoder.pt
+#   python train.py experiment=pusht_cpu stage=all     # DDP-WM: localizer -> primary -> lrm
+#   python train.py experiment=pusht_cpu stage=dense   # the DINO-WM baseline, same data and encoder
 # Data: 300 episodes of 100 steps, a window every 4 env steps; 3 epochs per stage (trainer.max_epochs=8 for
 # primary, lrm and dense was the better run). Planned with held-out goal data (plan.py dataset=...): results
 # in docs/reproduction.md (Push-T).
