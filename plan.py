@@ -7,8 +7,8 @@
 Writes ``results.json`` (success rate or Chamfer distance with its spread, per-episode outcomes, decision times,
 every setting) and ``videos/`` to the run folder (``outputs/plan/<env>/<time>``).
 
-The evaluation's settings are the ``eval`` node (conf/eval/default.yaml, shared with the training callback).
-Without ``env=`` the env config is conf/env/<task>.yaml of the checkpoint's task, rendering at its image size;
+The evaluation's settings are the ``eval`` node (ddpwm/conf/eval/default.yaml, shared with the training callback).
+Without ``env=`` the env config is ddpwm/conf/env/<task>.yaml of the checkpoint's task, rendering at its image size;
 ``env=<task>`` uses that config as it is (override its keys as ``env.kwargs.image_size=64``), and a task other
 than the checkpoint's is an error. ``eval.episodes`` and ``eval.step_budget`` are integers >= 1 or null (the
 task's default); ``dataset`` is read only by goal_horizon tasks (Push-T) and is an error elsewhere
@@ -27,12 +27,13 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from ddpwm.conf import config_dir
 from ddpwm.envs import ENV_IDS
 from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.planning.evaluate import evaluate_checkpoint, summary
 
 log = logging.getLogger("plan")
-CONF = Path(__file__).resolve().parent / "conf"
+CONF = config_dir()
 TASKS = {v: k for k, v in ENV_IDS.items()}  # gymnasium id -> task name (conf/env/<name>.yaml)
 
 #: plan.py keys that moved: old -> new. ``history`` is the old name of the plan-time frame count, which clashed
@@ -109,7 +110,7 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     return results
 
 
-@hydra.main(version_base="1.3", config_path="conf", config_name="plan")
+@hydra.main(version_base="1.3", config_path=str(config_dir()), config_name="plan")
 def main(cfg: DictConfig) -> float:
     results = plan(cfg, HydraConfig.get().runtime.output_dir)
     return results["chamfer_mean"] if results["primary_metric"] == "chamfer" else results["success_rate"]

@@ -1,9 +1,8 @@
-"""The cost-landscape measurement (issue 8): hand-made cases for each metric and the command end to end."""
+"""The cost-landscape measurement: hand-made cases for each metric and the command end to end."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +11,7 @@ from omegaconf import OmegaConf
 from scipy.stats import spearmanr
 
 from ddpwm.analysis import landscape as ls
+from ddpwm.conf import config_dir
 from ddpwm.models.encoders.ssl import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
 
 
@@ -61,7 +61,7 @@ def test_pixel_baseline_tokens_are_patch_pixels():
 
 
 def test_same_state_rendered_twice_costs_zero():
-    cfg = OmegaConf.load(Path(__file__).resolve().parents[1] / "conf" / "env" / "wall.yaml")
+    cfg = OmegaConf.load(config_dir() / "env" / "wall.yaml")
     probe = ls.TaskProbe(cfg, image_size=32, seed=0)
     states = probe.sample_states(np.random.default_rng(0), 3)
     frames = probe.render_states(np.concatenate([states, states[:1]]))
@@ -77,12 +77,12 @@ def test_landscape_command_end_to_end(tmp_path, capsys):
     )
     out = tmp_path / "landscape.json"
     result = ls.main([
-        "env=wall", "encoder=pretrained", f"ckpt={ckpt}", "encoder.image_size=32", "baselines=[pixels]",
+        "env=wall", "encoder=ssl", f"ckpt={ckpt}", "encoder.image_size=32", "baselines=[pixels]",
         "pixels.image_size=32", "image_size=32", "num_states=16", "num_pairs=40", "num_probes=8",
         "num_transitions=4", f"output={out}",
     ])
     saved = json.loads(out.read_text())
-    assert saved["env"] == "wall" and set(saved["encoders"]) == {"pixels", "pretrained"}
+    assert saved["env"] == "wall" and set(saved["encoders"]) == {"pixels", "ssl"}  # labelled by the group option
     for row in result["encoders"].values():
         assert row["cost_identical"] == 0.0
         assert -1.0 <= row["spearman"] <= 1.0 and 0.0 <= row["flat_share"] <= 1.0

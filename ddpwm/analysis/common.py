@@ -1,7 +1,8 @@
 """What the paper's analyses share besides the library: run folders, JSON, figures and Markdown tables.
 
 Their checkpoints are read with :mod:`ddpwm.checkpoints` (``load_world_model``, ``load_ddpwm_checkpoint``) and
-their seeded validation windows with ``ddpwm.data.windows.validation_windows``.
+their seeded validation windows with ``ddpwm.data.windows.validation_windows`` (the validation episodes chosen as
+the DataModule chooses them, ``val_fraction`` / ``split_seed`` of ``ddpwm/conf/data/default.yaml``).
 """
 
 from __future__ import annotations

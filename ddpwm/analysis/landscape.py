@@ -1,6 +1,6 @@
 """Cost landscape of an observation model on a task: does MSE in its patch tokens tell a planner how far it is?
 
-    python -m ddpwm.analysis.landscape env=wall encoder=pretrained ckpt=outputs/wall/encoder/encoder.pt
+    python -m ddpwm.analysis.landscape env=wall encoder=ssl ckpt=outputs/wall/encoder/encoder.pt
     python -m ddpwm.analysis.landscape env=pointmaze encoder=random baselines=[pixels]
 
 For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, the random DINOv2 stand-in
@@ -9,7 +9,7 @@ For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, t
 * ``spearman``: over random (state, goal) pairs drawn from the task's own start/goal sampler, the Spearman rank
   correlation between the planning cost MSE(z(state), z(goal)) and the true distance of the states' position
   dimensions (``scipy.stats.spearmanr``) -- or, for the deformable tasks, the task's own metric (``distance:
-  chamfer`` in conf/landscape.yaml: ``env.eval_state``'s Chamfer distance of the particle sets).
+  chamfer`` in ddpwm/conf/landscape.yaml: ``env.eval_state``'s Chamfer distance of the particle sets).
 * ``flat_share``: among the pairs farther apart than ``far``, the share whose cost does not fall -- by more
   than ``eps`` relative -- when the state moves ``probe_step`` straight towards the goal: there the planner
   gets no signal (pixels, for instance, once the agent no longer overlaps its goal).
@@ -37,12 +37,12 @@ from omegaconf import DictConfig, OmegaConf
 from scipy.stats import spearmanr
 from torch import nn
 
+from ddpwm.conf import config_dir
 from ddpwm.models.encoders.base import preprocess
 from ddpwm.models.encoders.ssl import changed_patches
 from ddpwm.utils.io import write_text_atomic
 
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
-DEFAULT_ENCODER = "pretrained"  # the encoder group option of conf/landscape.yaml's defaults
+DEFAULT_ENCODER = "ssl"  # the encoder group option of ddpwm/conf/landscape.yaml's defaults
 
 
 class PixelPatches(nn.Module):
@@ -274,13 +274,13 @@ def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:
     from ddpwm.utils.config import register_resolvers
 
     register_resolvers()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         cfg = hydra_compose(config_name="landscape", overrides=overrides)
         encoders: dict[str, Any] = {}
         for name in cfg.baselines:
             if name == "pixels":
                 encoders[name] = cfg.pixels
-            else:  # a group option of conf/encoder, composed like the selected one
+            else:  # a group option of ddpwm/conf/encoder, composed like the selected one
                 base = [o for o in overrides if not o.lstrip("+~").startswith(("encoder=", "encoder."))]
                 encoders[name] = hydra_compose(config_name="landscape", overrides=base + [f"encoder={name}"]).encoder
         if cfg.get("encoder") is not None:  # labelled by its group option, as the baselines

@@ -179,7 +179,7 @@ class SimulatorWorldModel:
 def dataset_stats(data_dir: str | Path, val_fraction: float = 0.1, split_seed: int = 42) -> dict[str, list[float]]:
     """The action/proprio scaling a world model trained on ``data_dir`` plans with: the training split's entry
     of its ``stats.json`` (written by the DataModule) when there is one, else the same statistics computed here
-    (the DataModule's seeded split, ``conf/data/default.yaml``'s ``val_fraction`` / ``split_seed``)."""
+    (the DataModule's seeded split, ``ddpwm/conf/data/default.yaml``'s ``val_fraction`` / ``split_seed``)."""
     path = Path(data_dir) / "stats.json"
     keys = ("action_mean", "action_std", "proprio_mean", "proprio_std")
     if path.is_file():
@@ -225,7 +225,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     from omegaconf import OmegaConf
 
-    conf = Path(__file__).resolve().parents[2] / "conf" / "env" / f"{args.env}.yaml"
+    from ddpwm.conf import config_dir
+
+    conf = config_dir() / "env" / f"{args.env}.yaml"
     if not conf.is_file():
         raise SystemExit(f"--env {args.env!r}: no config {conf}")
     env_cfg = OmegaConf.to_container(OmegaConf.load(conf), resolve=True)

@@ -11,13 +11,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import InitVar, dataclass
-from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
+from ddpwm.conf import config_dir
+
 #: the node holding every default (read by ``EvalConfig.default``)
-DEFAULT_NODE = Path(__file__).resolve().parents[2] / "conf" / "eval" / "default.yaml"
+DEFAULT_NODE = config_dir() / "eval" / "default.yaml"
 
 
 def check_count(name: str, value: Any, minimum: int = 1, null_means: str | None = None) -> int:

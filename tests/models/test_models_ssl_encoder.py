@@ -1,4 +1,4 @@
-"""The self-supervised patch encoder (issue 8): interface, checkpoints, refusal of other sizes, the objective."""
+"""The self-supervised patch encoder (encoder=ssl): interface, checkpoints, refusal of other sizes, the objective."""
 
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def test_refuses_foreign_or_missing_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="not a ddpwm self-supervised encoder checkpoint"):
         load_encoder_checkpoint(foreign)
     with pytest.raises(FileNotFoundError, match=r"encoder checkpoint \(encoder.ckpt=\) .*missing.pt does not exist: "
-                                                r"train one with `python train.py stage=encoder`"):
+                                                r"train one with `python pretrain.py`"):
         load_encoder_checkpoint(tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="needs a checkpoint"):
         build_encoder({"kind": "pretrained", "ckpt": None})

@@ -2,9 +2,9 @@
 
 DDP-WM (like DINO-WM) plans in the patch tokens of a frozen observation model ``g_phi`` (paper Sec. 3.1).
 Where DINOv2's weights cannot be fetched, this encoder is trained on the task's own frames and actions
-(``python train.py stage=encoder``, :mod:`ddpwm.training.encoder_module`), then frozen and used exactly where
-DINOv2 is: encoder kind ``ssl`` with ``ckpt=path/to/encoder.pt`` (kind ``pretrained``, its earlier name, is still
-accepted: the checkpoints of the world-model stages trained on it store that name).
+(``python pretrain.py``, :mod:`ddpwm.training.encoder_module`), then frozen and used exactly where DINOv2 is:
+``encoder=ssl ckpt=path/to/encoder.pt`` (encoder kind ``ssl``; ``pretrained``, its earlier name, is still accepted:
+the checkpoints of the world-model stages trained on it store that name).
 
 It is an :class:`~ddpwm.models.encoders.base.ObservationEncoder` (docs/ARCHITECTURE.md, "Encoder"): the input is
 resized to ``image_size`` and normalised with mean = std = 0.5 (DINO-WM's transform), the output is the patch
@@ -121,7 +121,7 @@ class SSLViT(ObservationEncoder):
         self.patch_embed = nn.Conv2d(3, cfg.embed_dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
         if cfg.pos_embed == "sincos":
             # fixed and smooth in the patch position: the agent's position is readable from the first step on,
-            # which is what the objectives need to learn a coordinate of it (measured: see encoder_module)
+            # which is what the objectives need to learn a coordinate of it (measured: docs/encoder.md)
             self.register_buffer("pos_embed", sincos_2d(self.grid, cfg.embed_dim)[None], persistent=False)
         else:
             self.pos_embed = nn.Parameter(torch.zeros(1, self.num_patches, cfg.embed_dim))
@@ -206,7 +206,7 @@ def load_encoder_checkpoint(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
-            f"{CHECKPOINT_WHAT} {path} does not exist: train one with `python train.py stage=encoder` and pass "
+            f"{CHECKPOINT_WHAT} {path} does not exist: train one with `python pretrain.py` and pass "
             "it as encoder.ckpt=<run dir>/encoder.pt (encoder kind ssl)"
         )
     payload = safe_torch_load(path, what=CHECKPOINT_WHAT)
@@ -243,7 +243,7 @@ def build_ssl_encoder(cfg: Any) -> SSLViT:
     if not ckpt:
         raise ValueError(
             "the self-supervised encoder (encoder kind ssl) needs a checkpoint: pass ckpt=<path to encoder.pt> "
-            "(written by `python train.py stage=encoder`)"
+            "(written by `python pretrain.py`)"
         )
     model, _ = load_encoder_checkpoint(ckpt, image_size=get("image_size"), patch_size=get("patch_size"))
     model.dtype = check_dtype(get("dtype", "float32") or "float32")

@@ -1,0 +1,13 @@
+# @package _global_
+# DDP-WM training stage 3 (lrm): loads and freezes the localizer and primary stages (init_from or the best
+# primary checkpoint of this experiment); trains the LowRankCorrection with MSE on the background tokens. Its
+# checkpoint is the full DDP-WM for plan.py.
+stage:
+  name: lrm
+  monitor: val/loss
+module:
+  _target_: ddpwm.training.LRMModule
+  history: all
+  labels: {mode: pixel, threshold: null}
+data:
+  num_pred: 1

@@ -1,0 +1,29 @@
+# Root config of train.py (lightning-hydra-template style): the world-model stages. Pick a stage and a task:
+#   python train.py stage=localizer env=pusht      (then stage=primary, stage=lrm; or stage=all for the chain)
+#   python train.py experiment=pusht_cpu stage=all  (after python pretrain.py experiment=pusht_cpu)
+#   python train.py stage=all debug=smoke           (seconds; makes its own tiny dataset)
+# Each group below is one folder of ddpwm/conf; README.md ("Configuration") says what each sets. Order matters:
+# later entries override earlier ones; experiment and debug come last, the command line after them.
+defaults:
+  - common              # run folder, seed, resume, optimizer, the module's common arguments (shared with pretrain.yaml)
+  - _self_
+  - env: pusht
+  - data: default
+  - encoder: dinov2
+  - model: default      # the three model kinds (model.ddpwm, model.dense, model.decoder) at the paper's sizes
+  - stage: localizer
+  - trainer: default
+  - logger: tensorboard
+  - callbacks: default
+  - experiment: null    # a task at a scale: <task> (paper) or <task>_cpu; sets data, epochs, encoder, model sizes
+  - debug: null         # smoke: any run shrunk to seconds
+
+# previous-stage checkpoint to load and freeze; null = best checkpoint of that stage in this experiment
+init_from: null
+# encoder checkpoint for encoder=ssl (pretrain.py writes outputs/<experiment_name>/encoder/encoder.pt)
+ckpt: null
+
+module:
+  model: ${model.ddpwm}   # the model this stage trains: DDP-WM's stages; conf/stage/{dense,decoder}.yaml pick theirs
+  init_from: ${init_from}
+  experiment_dir: ${paths.experiment_dir}
