@@ -1,6 +1,6 @@
 """Planning with the true dynamics and an encoder's cost: the success a perfect world model would reach.
 
-    python -m ddpwm.analysis.oracle_plan --env wall --encoder '{"kind": "pretrained", "ckpt": "encoder.pt", "image_size": 64}' \
+    python -m ddpwm.analysis.oracle_plan --env wall --encoder '{"kind": "ssl", "ckpt": "encoder.pt", "image_size": 64}' \
         --data DATASET --episodes 10 --samples 100 --iterations 5 --step-budget 50 --out outputs/oracle_plan
 
 A learned world model that fails to plan fails for one of two reasons: its predictions are wrong, or the

@@ -45,7 +45,7 @@ def check_composed(cfg, experiment, stage):
     if is_cpu(experiment):
         # no DINOv2 weights on a CPU machine: the random stand-in or our self-supervised encoder
         assert cfg.data.use_cache and cfg.encoder.image_size <= 112
-        assert cfg.encoder.kind in ("random", "pretrained") and not cfg.encoder.get("pretrained", False)
+        assert cfg.encoder.kind in ("random", "ssl") and not cfg.encoder.get("pretrained", False)
     else:
         assert cfg.data.batch_size == 64 and cfg.trainer.max_epochs == 100
         assert cfg.encoder.image_size == 196 and cfg.encoder.pretrained is True
@@ -65,7 +65,7 @@ def test_every_experiment_composes_for_pretraining(experiment, compose_pretrain,
     assert cfg.env.name == task_of(experiment) and cfg.module.settings.env_id == cfg.env.id
     assert cfg.module._target_.endswith("EncoderPretrainModule") and "model" not in cfg.module
     hydra.utils.get_class(cfg.module._target_)
-    assert cfg.encoder.kind == "pretrained" and "init_from" not in cfg
+    assert cfg.encoder.kind == "ssl" and "init_from" not in cfg
     # pretraining's own settings, whatever the experiment sets for the world-model stages
     assert (cfg.data.batch_size, cfg.data.use_cache, cfg.data.num_pred) == (16, False, 5)
     assert resolved["optimizer"]["lr"] == 2e-3 and cfg.trainer.max_steps == 800
@@ -90,7 +90,7 @@ def test_every_group_is_described_in_the_readme(repo_root):
     config_part = readme[readme.index("## Configuration"):]
     for group in GROUPS:
         assert f"| `{group}` |" in config_part, group
-    assert len(GROUPS) <= 11, GROUPS
+    assert len(GROUPS) <= 12, GROUPS  # about ten: the bound, with eval shared by plan.py and the callback
 
 
 def test_cpu_experiments_size_each_model_kind(compose_train, compose_pretrain):
@@ -98,7 +98,7 @@ def test_cpu_experiments_size_each_model_kind(compose_train, compose_pretrain):
     ddpwm = compose_train(["experiment=wall_cpu", "stage=primary"])
     model = ddpwm.module.model
     assert (model.primary.depth, model.primary.k_min, model.localizer.proj_dim) == (3, 8, 64)
-    assert ddpwm.encoder.kind == "pretrained" and ddpwm.encoder.ckpt.endswith("wall_cpu/encoder/encoder.pt")
+    assert ddpwm.encoder.kind == "ssl" and ddpwm.encoder.ckpt.endswith("wall_cpu/encoder/encoder.pt")
     dense = compose_train(["experiment=wall_cpu", "stage=dense"]).module.model
     assert (dense.kind, dense.depth, dense.heads, dense.mlp_dim) == ("dense", 3, 4, 512)
     assert compose_train(["experiment=wall", "stage=dense"]).module.model.depth == 6  # paper size
