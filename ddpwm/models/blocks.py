@@ -87,11 +87,20 @@ class Attention(nn.Module):
         self.dropout = dropout
         self.proj_drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, context: torch.Tensor, attn_mask: torch.Tensor | None = None,
+                key_pos: torch.Tensor | None = None) -> torch.Tensor:
+        """``key_pos`` (broadcastable to context): added to the keys' input only, the values stay ``context``
+        (as ``nn.MultiheadAttention(query, key=memory + pos, value=memory)`` of the reference releases)."""
         B, Lq, _ = x.shape
         Lk = context.shape[1]
         q = self.q(x).view(B, Lq, self.heads, self.head_dim).transpose(1, 2)  # (B, h, Lq, hd)
-        k, v = self.kv(context).view(B, Lk, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, Lk, hd)
+        if key_pos is None:
+            k, v = self.kv(context).view(B, Lk, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, Lk, hd)
+        else:
+            wk, wv = self.kv.weight.chunk(2)
+            bk, bv = self.kv.bias.chunk(2)
+            k = F.linear(context + key_pos, wk, bk).view(B, Lk, self.heads, self.head_dim).transpose(1, 2)
+            v = F.linear(context, wv, bv).view(B, Lk, self.heads, self.head_dim).transpose(1, 2)
         y = attention(q, k, v, attn_mask, self.dropout if self.training else 0.0,
                       pad_to=8 if x.is_cuda else 1)  # (B, h, Lq, hd)
         return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)))
@@ -127,16 +136,26 @@ class Transformer(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """One pre-LN cross-attention update: ``x + CA(Q = LN(x + q_pos), K = V = LN(context))``.
+    """One cross-attention update of ``x`` by ``context``.
 
-    Used by HistoryFusion (Eq. 1) and the LRM (Eq. 3). The residual is taken on ``x`` itself (not on the
-    position-augmented query), so a zero attention output leaves the tokens exactly unchanged.
+    ``norm="pre"`` (default): ``x + CA(Q = LN(x + q_pos), K = V = LN(context))``. Used by HistoryFusion (Eq. 1)
+    and the LRM (Eq. 3). The residual is taken on ``x`` itself (not on the position-augmented query), so a zero
+    attention output leaves the tokens exactly unchanged.
+    ``norm="post"`` (the official DDP-WM release, DETR's post-norm decoder layer without self-attention):
+    ``LN(x + CA(Q = x + q_pos, K = context + k_pos, V = context))``; its one LayerNorm is ``ln_out``.
+    ``k_pos`` is added to the keys only (in pre mode after ``ln_kv``).
     """
 
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0, head_dim: int | None = None):
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0, head_dim: int | None = None, norm: str = "pre"):
         super().__init__()
-        self.ln_q = nn.LayerNorm(dim)
-        self.ln_kv = nn.LayerNorm(dim)
+        if norm not in ("pre", "post"):
+            raise ValueError(f"cross-attention norm must be 'pre' or 'post', got {norm!r}")
+        self.norm = norm
+        if norm == "pre":
+            self.ln_q = nn.LayerNorm(dim)
+            self.ln_kv = nn.LayerNorm(dim)
+        else:
+            self.ln_out = nn.LayerNorm(dim)
         self.attn = Attention(dim, heads, head_dim, dropout)  # head_dim None: dim // heads (404 / 4 = 101)
 
     def forward(
@@ -145,8 +164,9 @@ class CrossAttention(nn.Module):
         context: torch.Tensor,
         q_pos: torch.Tensor | None = None,
         attn_mask: torch.Tensor | None = None,
+        k_pos: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        return x + self.update(x, context, q_pos, attn_mask)
+        return self.residual(x, self.update(x, context, q_pos, attn_mask, k_pos))
 
     def update(
         self,
@@ -154,10 +174,18 @@ class CrossAttention(nn.Module):
         context: torch.Tensor,
         q_pos: torch.Tensor | None = None,
         attn_mask: torch.Tensor | None = None,
+        k_pos: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The attention branch alone: CA(LN(x + q_pos), LN(context)), same shape as x."""
+        """The attention branch alone, same shape as x: CA(LN(x + q_pos), LN(context)) (pre) or
+        CA(x + q_pos, context) (post)."""
         q = x if q_pos is None else x + q_pos
-        return self.attn(self.ln_q(q), self.ln_kv(context), attn_mask)
+        if self.norm == "pre":
+            return self.attn(self.ln_q(q), self.ln_kv(context), attn_mask, key_pos=k_pos)
+        return self.attn(q, context, attn_mask, key_pos=k_pos)
+
+    def residual(self, base: torch.Tensor, update: torch.Tensor) -> torch.Tensor:
+        """base + update (pre), LN(base + update) (post)."""
+        return base + update if self.norm == "pre" else self.ln_out(base + update)
 
 
 def init_weights(module: nn.Module, std: float = 0.02) -> None:

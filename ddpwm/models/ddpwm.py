@@ -85,8 +85,12 @@ class DDPWM(WorldModel):
         return self.localizer.mask(logits)
 
     def select(self, mask: torch.Tensor, generator: torch.Generator | None = None):
-        """Adaptive sparse size: mask (B, N) -> idx (B, k), is_fg (B, k); k = max(k_min, max changed count)."""
-        return select_sparse(mask, self.cfg.primary.k_min, generator)
+        """Adaptive sparse size: mask (B, N) -> idx (B, k), is_fg (B, k); k = max(k_min, max changed count).
+        With ``primary.pad_as_foreground`` every selected slot counts as foreground (official release)."""
+        idx, is_fg = select_sparse(mask, self.cfg.primary.k_min, generator)
+        if self.cfg.primary.pad_as_foreground:
+            is_fg = torch.ones_like(is_fg)
+        return idx, is_fg
 
     def predict_foreground(self, fused: torch.Tensor, mask: torch.Tensor, generator: torch.Generator | None = None):
         """fused (B, N, D), mask (B, N) -> fg (B, k, D) next-frame tokens at idx (B, k), is_fg (B, k).
@@ -101,7 +105,7 @@ class DDPWM(WorldModel):
     ) -> torch.Tensor:
         """Eq. 3 + assembly: the next frame (B, N, D), foreground from fg, background corrected by the LRM
         (queries from ``fused``; residual base ``current`` (B, N, D), the current frame, or ``fused``: lrm.residual)."""
-        return assemble(self.lrm(fused, fg, is_fg, current), fg, idx, is_fg)
+        return assemble(self.lrm(fused, fg, is_fg, current, idx), fg, idx, is_fg)
 
     def complete_frame(self, tokens, fused, fg, idx, is_fg) -> torch.Tensor:
         """Next frame (B, N, D): LRM-corrected background, or (naive sparse) the current frame's tokens copied."""
@@ -130,5 +134,7 @@ class DDPWM(WorldModel):
 
     def predict_next(self, tokens: torch.Tensor) -> dict:
         out = self.step(tokens)
+        if self.cfg.token_feedback:  # the frame fed back whole, proprio read from patch 0
+            return {**self.split(out["next"]), "tokens": out["next"]}
         proprio = self.foreground_proprio(out["fg"], out["is_fg"], tokens[:, -1])
         return {"visual": out["next"][..., : self.visual_dim], "proprio": proprio}

@@ -60,4 +60,5 @@ class DenseWM(WorldModel):
         return self.vit(x, mask).view(B, T, N, D)
 
     def predict_next(self, tokens: torch.Tensor) -> dict:
-        return self.split(self(tokens)[:, -1])
+        nxt = self(tokens)[:, -1]
+        return {**self.split(nxt), "tokens": nxt} if self.cfg.token_feedback else self.split(nxt)

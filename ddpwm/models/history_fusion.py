@@ -7,6 +7,11 @@ current one, ``z_{t-h+1} .. z_{t-1}``; with a single frame (the first step of a 
 Wall) there is no history and ``z'_t = z_t``. ``include_current=True`` puts the current frame into K/V too.
 The temporal embedding is indexed from the end, so the current frame always has index num_hist - 1 whatever the
 history length. The LayerNorms sit inside the attention branch (pre-LN), so the residual of Eq. 1 is exact.
+
+Options for the official release's layout (``ddpwm.interop``; defaults are the above): ``norm="post"`` is its
+post-norm layer, ``LN(z_t + CA(Q = z_t + e_q, K = Z_hist + e_spatial + e_temporal, V = Z_hist))`` (positions on
+the keys only); ``temporal_index="start"`` indexes the temporal embedding from the oldest frame of the window
+(frame j of a shorter window gets index j, as its ``hist_time_embeds[:h - 1]``).
 """
 
 from __future__ import annotations
@@ -25,6 +30,14 @@ class FusionConfig:
     dropout: float = 0.1
     include_current: bool = False
     head_dim: int | None = None  # None: token dim / heads (404 / 4 = 101, the reference); 64 suits fused kernels
+    norm: str = "pre"  # "post": the official release's post-norm layer, positions on the keys only
+    temporal_index: str = "end"  # "start": the official release's indexing from the oldest window frame
+
+    def __post_init__(self):
+        if self.norm not in ("pre", "post"):
+            raise ValueError(f"fusion.norm must be 'pre' or 'post', got {self.norm!r}")
+        if self.temporal_index not in ("end", "start"):
+            raise ValueError(f"fusion.temporal_index must be 'end' or 'start', got {self.temporal_index!r}")
 
 
 class HistoryFusion(nn.Module):
@@ -36,7 +49,7 @@ class HistoryFusion(nn.Module):
         self.temporal_pos = nn.Parameter(torch.zeros(num_hist, dim))  # e_temporal
         for p in (self.query_pos, self.spatial_pos, self.temporal_pos):
             nn.init.trunc_normal_(p, std=0.02)
-        self.ca = CrossAttention(dim, cfg.heads, cfg.dropout, cfg.head_dim)
+        self.ca = CrossAttention(dim, cfg.heads, cfg.dropout, cfg.head_dim, norm=cfg.norm)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens (B, h, N, D) with 1 <= h <= num_hist, current frame last -> fused current frame (B, N, D)."""
@@ -48,6 +61,10 @@ class HistoryFusion(nn.Module):
         hp = hist.shape[1]
         if hp == 0:
             return current
-        start = self.num_hist - h  # window frame j has temporal index num_hist - h + j
-        kv = hist + self.spatial_pos + self.temporal_pos[start : start + hp, None, :]  # (B, h', N, D)
+        # window frame j has temporal index num_hist - h + j ("end") or j ("start")
+        start = 0 if self.cfg.temporal_index == "start" else self.num_hist - h
+        pos = self.spatial_pos + self.temporal_pos[start : start + hp, None, :]  # (h', N, D)
+        if self.cfg.norm == "post":  # positions on the keys only
+            return self.ca(current, hist.reshape(B, hp * N, D), q_pos=self.query_pos, k_pos=pos.reshape(hp * N, D))
+        kv = hist + pos  # (B, h', N, D)
         return self.ca(current, kv.reshape(B, hp * N, D), q_pos=self.query_pos)

@@ -27,6 +27,12 @@ class LocalizerConfig:
     dropout: float = 0.1
     tau: float = 0.5
     prior: float = 0.01  # initial change probability of the head (its bias), as RetinaNet's prior init
+    head_hidden: int | None = None  # hidden width of the 3-layer head; None: proj_dim (the official: the ViT width)
+    head_act: str = "gelu"  # "relu": the official release's head
+
+    def __post_init__(self):
+        if self.head_act not in ("gelu", "relu"):
+            raise ValueError(f"localizer.head_act must be 'gelu' or 'relu', got {self.head_act!r}")
 
 
 def mask_from_logits(logits: torch.Tensor, tau: float) -> torch.Tensor:
@@ -44,10 +50,12 @@ class DynamicLocalizer(nn.Module):
         nn.init.trunc_normal_(self.pos, std=0.02)
         mlp = int(cfg.mlp_ratio * cfg.proj_dim)
         self.vit = Transformer(width, cfg.depth, cfg.heads, cfg.head_dim, mlp, cfg.dropout)
+        hid = cfg.proj_dim if cfg.head_hidden is None else cfg.head_hidden
+        act = nn.GELU if cfg.head_act == "gelu" else nn.ReLU
         self.head = nn.Sequential(
-            nn.Linear(width, cfg.proj_dim), nn.GELU(),
-            nn.Linear(cfg.proj_dim, cfg.proj_dim), nn.GELU(),
-            nn.Linear(cfg.proj_dim, 4),
+            nn.Linear(width, hid), act(),
+            nn.Linear(hid, hid), act(),
+            nn.Linear(hid, 4),
         )
 
     def init_head_prior(self) -> None:

@@ -27,6 +27,9 @@ class PrimaryConfig:
     mlp_dim: int = 2048
     dropout: float = 0.1
     k_min: int = 32
+    # True (the official release): the k selected patches are all predicted by the primary and attend to each
+    # other, the static padding too, and the LRM corrects only the other N - k; False: padding masked and discarded
+    pad_as_foreground: bool = False
 
 
 def select_sparse(

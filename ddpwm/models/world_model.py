@@ -30,6 +30,10 @@ class WorldModelConfig:
     proprio_emb_dim: int = 10
     action_emb_dim: int = 10
     num_hist: int = 3
+    # True (DINO-WM and DDP-WM releases, ddpwm.interop): a predicted frame is fed back into the rollout whole,
+    # each patch keeping its own predicted proprio dims (only the action dims are replaced), and a frame's proprio
+    # embedding is read from patch 0 (their ``separate_emb``); False: visual + the mean proprio, re-tiled
+    token_feedback: bool = False
 
     @property
     def token_dim(self) -> int:
@@ -98,9 +102,11 @@ class WorldModel(nn.Module):
         return self.tokens(self.encode_tokens(visual, proprio), action)
 
     def split(self, tokens: torch.Tensor) -> dict:
-        """tokens (B, ..., N, D) -> {"visual": (B, ..., N, Dv), "proprio": mean over patches (B, ..., Dp)}."""
+        """tokens (B, ..., N, D) -> {"visual": (B, ..., N, Dv), "proprio": mean over patches (B, ..., Dp)}
+        (with ``token_feedback``: patch 0's proprio dims)."""
         dv, dp = self.visual_dim, self.cfg.proprio_emb_dim
-        return {"visual": tokens[..., :dv], "proprio": tokens[..., dv : dv + dp].mean(dim=-2)}
+        pro = tokens[..., 0, dv : dv + dp] if self.cfg.token_feedback else tokens[..., dv : dv + dp].mean(dim=-2)
+        return {"visual": tokens[..., :dv], "proprio": pro}
 
     # ---- dynamics ------------------------------------------------------------------------------------------
     def predict_next(self, tokens: torch.Tensor) -> dict:
@@ -115,7 +121,7 @@ class WorldModel(nn.Module):
         h = min(self.num_hist, action.shape[1])
         window = {k: v[:, -h:] for k, v in z.items()}
         nxt = self.predict_next(self.tokens(window, action[:, -h:]))
-        return {k: v.unsqueeze(1) for k, v in nxt.items()}
+        return {k: v.unsqueeze(1) for k, v in nxt.items() if k != "tokens"}
 
     def rollout(self, z0: dict, actions: torch.Tensor, hist_actions: torch.Tensor | None = None) -> dict:
         """Open-loop rollout feeding predictions back, with a history window of num_hist frames.
@@ -142,7 +148,11 @@ class WorldModel(nn.Module):
             vis.append(nxt["visual"])
             pro.append(nxt["proprio"])
             if t + 1 < actions.shape[1]:
-                step = tile_tokens(nxt["visual"][:, None], nxt["proprio"][:, None], act_emb[:, n : n + 1])
+                if "tokens" in nxt:  # token_feedback: the whole predicted frame, its action dims replaced
+                    keep = nxt["tokens"][..., : self.visual_dim + self.cfg.proprio_emb_dim]
+                    step = tile_tokens(keep[:, None], act_emb[:, n : n + 1])
+                else:
+                    step = tile_tokens(nxt["visual"][:, None], nxt["proprio"][:, None], act_emb[:, n : n + 1])
                 frames.append(step[:, 0])
         return {"visual": torch.stack(vis, 1), "proprio": torch.stack(pro, 1)}
 
