@@ -39,7 +39,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--decoder-out", default=None, help="default: OUT with .decoder before the suffix")
     p.add_argument("--config", default=None, help="the run's hydra.yaml (default: found beside the checkpoint)")
     p.add_argument("--no-config", action="store_true", help="read no run config")
-    p.add_argument("--env", default=None, help="task (wall, pusht, pointmaze, rope, granular); default: the run config's")
+    p.add_argument("--env", default=None,
+                   help="task (wall, pusht, pointmaze, rope, granular); default: the run config's")
     p.add_argument("--frameskip", type=int, default=None)
     p.add_argument("--stats", default=None, help="action/proprio normalisation: JSON or a ddpwm dataset folder")
     p.add_argument("--encoder", nargs="*", default=[], metavar="KEY=VALUE",

@@ -226,9 +226,9 @@ def vit_weights(sd: dict[str, torch.Tensor], prefix: str, used: set) -> tuple[di
             out[b + "attn.proj.weight"], out[b + "attn.proj.bias"] = torch.eye(dim), torch.zeros(dim)
         else:
             raise ImportRefused(f"{a}to_out is missing")
-        out[b + "ln2.weight"], out[b + "ln2.bias"] = take(sd, used, f + "net.0.weight"), take(sd, used, f + "net.0.bias")
-        out[b + "mlp.fc1.weight"], out[b + "mlp.fc1.bias"] = take(sd, used, f + "net.1.weight"), take(sd, used, f + "net.1.bias")
-        out[b + "mlp.fc2.weight"], out[b + "mlp.fc2.bias"] = take(sd, used, f + "net.4.weight"), take(sd, used, f + "net.4.bias")
+        for src, dst in (("net.0", "ln2"), ("net.1", "mlp.fc1"), ("net.4", "mlp.fc2")):
+            for t in ("weight", "bias"):
+                out[f"{b}{dst}.{t}"] = take(sd, used, f"{f}{src}.{t}")
         mlp = out[b + "mlp.fc1.weight"].shape[0]
     n = f"{prefix}transformer.norm."
     out["ln_f.weight"], out["ln_f.bias"] = take(sd, used, n + "weight"), take(sd, used, n + "bias")

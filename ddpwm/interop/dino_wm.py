@@ -133,7 +133,7 @@ def convert_predictor(payload: dict, run_cfg: dict, visual_dim: int | None) -> I
         m = mask.detach().float().reshape(mask.shape[-2], mask.shape[-1])
         N = int(m[0].sum())
         if N <= 0 or L % N:
-            raise ImportRefused(f"the predictor's attention mask ({tuple(mask.shape)}) is not a frame-causal block mask")
+            raise ImportRefused(f"the predictor's attention mask {tuple(mask.shape)} is not a frame-causal block mask")
         F = L // N
         if m.shape != (L, L) or not torch.equal(m, frame_causal(F, N)):
             raise ImportRefused("the predictor's attention mask is not the frame-causal block mask of "
@@ -202,7 +202,8 @@ def convert_decoder(obj: Any) -> tuple[Any, dict[str, torch.Tensor]]:
                 for t in ("weight", "bias"):
                     out[f"{o}{i}.{dst}.{t}"] = take(sd, used, f"{b}{i}.{src}.{t}")
         for i in (n_res + 2, n_res + 4):
-            out[f"{o}{i}.weight"], out[f"{o}{i}.bias"] = take(sd, used, f"{b}{i}.weight"), take(sd, used, f"{b}{i}.bias")
+            for t in ("weight", "bias"):
+                out[f"{o}{i}.{t}"] = take(sd, used, f"{b}{i}.{t}")
         conv0 = out[o + "0.weight"]
         res_ch = out[f"{o}1.conv1.weight"].shape[0] if n_res else 1
         sizes.append((conv0.shape[1], conv0.shape[0], n_res, res_ch, out[f"{o}{n_res + 4}.weight"].shape[1]))
