@@ -124,3 +124,12 @@ def test_a_primary_stage_file_imports_as_naive_sparse(tmp_path):
     model, meta = load_world_model(res["model"], attach_encoder=False)
     assert res["kind"] == "naive_sparse" and meta["stage"] == "primary" and model.lrm is None
     assert any("naive sparse" in n for n in res["notes"])
+
+
+def test_the_analyses_loader_accepts_it(ddp_import, ddp, ddp_io):
+    from ddpwm.analysis.common import load_ddpwm_checkpoint
+
+    model, meta = load_ddpwm_checkpoint(ddp_import["model"], need="primary", attach_encoder=False)
+    assert meta["stage"] == "lrm" and model.cfg.primary.pad_as_foreground
+    out = _step(model, ddp_io, "many", 3)
+    assert max_err(out["next"], ddp_io["many_h3_out"][:, 0]) <= 1e-4
