@@ -63,8 +63,9 @@ class HistoryFusion(nn.Module):
             return current
         # window frame j has temporal index num_hist - h + j ("end") or j ("start")
         start = 0 if self.cfg.temporal_index == "start" else self.num_hist - h
-        pos = self.spatial_pos + self.temporal_pos[start : start + hp, None, :]  # (h', N, D)
+        temporal = self.temporal_pos[start : start + hp, None, :]  # (h', 1, D)
         if self.cfg.norm == "post":  # positions on the keys only
-            return self.ca(current, hist.reshape(B, hp * N, D), q_pos=self.query_pos, k_pos=pos.reshape(hp * N, D))
-        kv = hist + pos  # (B, h', N, D)
+            pos = (self.spatial_pos + temporal).reshape(hp * N, D)
+            return self.ca(current, hist.reshape(B, hp * N, D), q_pos=self.query_pos, k_pos=pos)
+        kv = hist + self.spatial_pos + temporal  # (B, h', N, D)
         return self.ca(current, kv.reshape(B, hp * N, D), q_pos=self.query_pos)
