@@ -37,6 +37,7 @@ ALLOWED = {
     "training": {"training", "checkpoints", "data", "models", "utils", "conf"},
     "planning": {"planning", "checkpoints", "data", "envs", "models", "utils", "conf"},
     "datamodules": {"datamodules", "data", "models", "utils", "conf"},
+    "interop": {"interop", "checkpoints", "models", "envs", "data", "utils", "conf"},  # a tool: python -m ddpwm.interop
     "analysis": LIBRARY | {"analysis"},
     "bench": LIBRARY | {"analysis", "bench", "datamodules"},
     "demo": LIBRARY,

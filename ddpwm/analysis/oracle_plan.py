@@ -30,6 +30,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ddpwm.data.split import dataset_stats
 from ddpwm.models.encoders import build_encoder
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.config import EvalConfig
@@ -174,27 +175,6 @@ class SimulatorWorldModel:
         else:
             vis = self._tokens(imgs.reshape(M * H, *imgs.shape[2:])).unflatten(0, (M, H))
         return {"visual": vis, "proprio": torch.from_numpy(pro), "state": torch.from_numpy(states)}
-
-
-def dataset_stats(data_dir: str | Path, val_fraction: float = 0.1, split_seed: int = 42) -> dict[str, list[float]]:
-    """The action/proprio scaling a world model trained on ``data_dir`` plans with: the training split's entry
-    of its ``stats.json`` (written by the DataModule) when there is one, else the same statistics computed here
-    (the DataModule's seeded split, ``ddpwm/conf/data/default.yaml``'s ``val_fraction`` / ``split_seed``)."""
-    path = Path(data_dir) / "stats.json"
-    keys = ("action_mean", "action_std", "proprio_mean", "proprio_std")
-    if path.is_file():
-        entries = json.loads(path.read_text())
-        entry = entries[sorted(entries)[0]]
-        return {k: entry[k] for k in keys}
-    from ddpwm.data import TrajectoryDataset
-    from ddpwm.data.split import normalisation_stats, split_episodes
-
-    ds = TrajectoryDataset(data_dir)
-    if len(ds) == 0:
-        raise ValueError(f"{data_dir}: no episodes to compute action/proprio statistics from")
-    train, _ = split_episodes(len(ds), val_fraction, split_seed)
-    eps = [ds.episode(int(i), images=False) for i in train]
-    return normalisation_stats(np.concatenate([e.actions for e in eps]), np.concatenate([e.proprio for e in eps]))
 
 
 def main(argv: list[str] | None = None) -> dict:

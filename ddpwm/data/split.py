@@ -67,3 +67,21 @@ def store_stats(ds: TrajectoryDataset, train_episodes: np.ndarray, stats: dict[s
         read_only = e.errno in (errno.EROFS, errno.EACCES, errno.EPERM)
         log.log(logging.INFO if read_only else logging.WARNING, "normalisation statistics not stored in %s "
                 "(%s); they are used from memory", path, e.strerror or e)
+
+
+def dataset_stats(data_dir: str | Path, val_fraction: float = 0.1, split_seed: int = 42) -> dict[str, list[float]]:
+    """The action/proprio scaling a world model trained on ``data_dir`` plans with: the training split's entry
+    of its ``stats.json`` (written by the DataModule) when there is one, else the same statistics computed here
+    (the DataModule's seeded split, ``ddpwm/conf/data/default.yaml``'s ``val_fraction`` / ``split_seed``)."""
+    path = Path(data_dir) / "stats.json"
+    keys = ("action_mean", "action_std", "proprio_mean", "proprio_std")
+    if path.is_file():
+        entries = json.loads(path.read_text())
+        entry = entries[sorted(entries)[0]]
+        return {k: entry[k] for k in keys}
+    ds = TrajectoryDataset(data_dir)
+    if len(ds) == 0:
+        raise ValueError(f"{data_dir}: no episodes to compute action/proprio statistics from")
+    train, _ = split_episodes(len(ds), val_fraction, split_seed)
+    eps = [ds.episode(int(i), images=False) for i in train]
+    return normalisation_stats(np.concatenate([e.actions for e in eps]), np.concatenate([e.proprio for e in eps]))

@@ -165,7 +165,7 @@ def read_stats(path: str | Path | None, action_dim: int, proprio_dim: int) -> di
     keys = ("action_mean", "action_std", "proprio_mean", "proprio_std")
     path = Path(path)
     if path.is_dir():
-        from ddpwm.analysis.oracle_plan import dataset_stats
+        from ddpwm.data.split import dataset_stats
 
         stats = dataset_stats(path)
     else:

@@ -67,7 +67,7 @@ def test_windows_frameskip_and_normalisation(tmp_path, meta):
     np.testing.assert_allclose(dm.stats["action_std"], acts.std(0, ddof=1) + 1e-6, rtol=1e-6)
     np.testing.assert_allclose(dm.stats["proprio_mean"], prop.mean(0), rtol=1e-6)
     # the analyses' fallback without stats.json (ddpwm.analysis.oracle_plan) gives the same statistics
-    from ddpwm.analysis.oracle_plan import dataset_stats
+    from ddpwm.data.split import dataset_stats
 
     stored_file = d / "stats.json"
     saved = stored_file.read_text()

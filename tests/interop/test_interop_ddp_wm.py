@@ -127,7 +127,7 @@ def test_a_primary_stage_file_imports_as_naive_sparse(tmp_path):
 
 
 def test_the_analyses_loader_accepts_it(ddp_import, ddp, ddp_io):
-    from ddpwm.analysis.common import load_ddpwm_checkpoint
+    from ddpwm.checkpoints import load_ddpwm_checkpoint
 
     model, meta = load_ddpwm_checkpoint(ddp_import["model"], need="primary", attach_encoder=False)
     assert meta["stage"] == "lrm" and model.cfg.primary.pad_as_foreground

@@ -3,7 +3,7 @@
 import json
 
 import pytest
-from conftest import ROOT
+
 
 
 def compose(config_name, overrides):
@@ -12,7 +12,9 @@ def compose(config_name, overrides):
     from hydra.core.global_hydra import GlobalHydra
 
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+    from ddpwm.conf import config_dir
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
         return hydra_compose(config_name=config_name, overrides=overrides)
 
 
