@@ -6,7 +6,7 @@ export HF_HUB_OFFLINE ?= 1
 export TI_SKIP_VERSION_CHECK ?= ON
 export ENABLE_TAICHI_HEADER_PRINT ?= 0
 
-.PHONY: setup demo test test-all bench clean
+.PHONY: setup demo test test-all clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)

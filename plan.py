@@ -34,7 +34,7 @@ from ddpwm.planning.evaluate import evaluate_checkpoint, summary
 
 log = logging.getLogger("plan")
 CONF = config_dir()
-TASKS = {v: k for k, v in ENV_IDS.items()}  # gymnasium id -> task name (conf/env/<name>.yaml)
+TASKS = {v: k for k, v in ENV_IDS.items()}  # gymnasium id -> task name (ddpwm/conf/env/<name>.yaml)
 
 #: plan.py keys that moved: old -> new. ``history`` is the old name of the plan-time frame count, which clashed
 #: with the training option ``history: all``.
@@ -55,7 +55,7 @@ def renamed(keys: Sequence[str]) -> str | None:
         if old.endswith("history"):
             return (f"plan.py: {key} was renamed {new} (the observed frames given to the model at plan time; "
                     f"'history' is the training option history: all | last)")
-        return f"plan.py: {key} is now {new} (the evaluation settings are the eval node, conf/eval/default.yaml)"
+        return f"plan.py: {key} is now {new} (the evaluation settings are the eval node, ddpwm/conf/eval/default.yaml)"
     return None
 
 
@@ -68,7 +68,7 @@ def checkpoint_data(ckpt: str) -> dict[str, Any]:
 
 
 def checkpoint_env(ckpt: str) -> dict[str, Any]:
-    """conf/env/<task>.yaml of the checkpoint's task, rendering at the checkpoint's image size."""
+    """ddpwm/conf/env/<task>.yaml of the checkpoint's task, rendering at the checkpoint's image size."""
     data = checkpoint_data(str(ckpt))
     name = TASKS[resolve_env_id(str(data["env_id"]))]
     env = OmegaConf.to_container(OmegaConf.load(CONF / "env" / f"{name}.yaml"), resolve=True)

@@ -5,7 +5,7 @@ model without the config that trained it, as plain dicts/lists/scalars (so ``tor
 reads it)::
 
     stage       "localizer" | "primary" | "lrm" | "dense" | "decoder"
-    model       the model config (``conf/model/*.yaml``, resolved)
+    model       the model config (``model.<kind>`` of ``ddpwm/conf/model/default.yaml``, resolved)
     encoder     the observation-model config + ``cache_key`` and ``name`` of the encoder it was trained on
     data        env_id, frameskip, num_hist, image_size, action_dim (model step), proprio_dim
     stats       action/proprio normalisation of the training split (``TrajectoryDataModule.stats``)

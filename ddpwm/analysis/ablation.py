@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--naive", required=True, help="naive sparse checkpoint (stage primary of the same chain)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=None, help="default: conf/eval/default.yaml's (99)")
+    ap.add_argument("--seed", type=int, default=None, help="default: ddpwm/conf/eval/default.yaml's (99)")
     ap.add_argument("--step-budget", type=int, default=50, help="env steps per episode")
     ap.add_argument("--horizon", type=int, default=5)
     ap.add_argument("--samples", type=int, default=300)

@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.oracle_plan", description=__doc__.split("\n")[0])
     p.add_argument("--env", default="wall", help="wall, pointmaze, pusht (any task with set_state for --cost encoder)")
     p.add_argument("--env-kwargs", default="{}", help="JSON, e.g. '{\"image_size\": 64}'")
-    p.add_argument("--encoder", default=None, help="JSON encoder config (conf/encoder/*), required for --cost encoder")
+    p.add_argument("--encoder", default=None, help="JSON encoder config (ddpwm/conf/encoder/*), required for --cost encoder")
     p.add_argument("--cost", nargs="+", default=["encoder"], choices=["encoder", "state"])
     p.add_argument("--data", required=True, help="training dataset folder: the action/proprio scaling (dataset_stats)")
     p.add_argument("--frameskip", type=int, default=None, help="default: the env config's")

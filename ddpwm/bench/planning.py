@@ -58,7 +58,7 @@ SETTINGS = {
 
 def demo_models(seed: int = 0) -> dict[str, torch.nn.Module]:
     """Models of the first CPU demo's size (2 layers, 56 px -> 4 x 4 patches of 64), with which the "demo" figure
-    of docs/benchmarks.md was measured; the demo now trains conf/scale/cpu.yaml's models (docs/reproduction.md
+    of docs/benchmarks.md was measured; the demo now trains ddpwm/conf/experiment/cpu.yaml's models (docs/reproduction.md
     has their timings)."""
     torch.manual_seed(seed)
     sizes = dict(num_patches=16, visual_dim=64, proprio_dim=2, action_dim=10, num_hist=1)

@@ -1,1 +1,1 @@
-"""Lightning callbacks: the scheduled closed-loop MPC evaluation (``mpc_eval``, conf/callbacks/mpc_eval.yaml)."""
+"""Lightning callbacks: the scheduled closed-loop MPC evaluation (``mpc_eval``, ddpwm/conf/callbacks/mpc_eval.yaml)."""

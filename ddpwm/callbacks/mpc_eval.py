@@ -43,11 +43,11 @@ class MPCEvalCallback(L.Callback):
     """Every ``every_n_epochs`` epochs, ``eval.episodes`` seeded closed-loop MPC episodes with the model in training.
 
     Args:
-        eval: the evaluation's settings (``EvalConfig``, conf/eval/default.yaml as ``callbacks.mpc_eval.eval``):
+        eval: the evaluation's settings (``EvalConfig``, ddpwm/conf/eval/default.yaml as ``callbacks.mpc_eval.eval``):
             as plan.py, but ``episodes``, ``step_budget`` (env steps) and ``alpha`` must be set (0 or null raise
             ``ValueError`` here); ``record_videos`` episodes are recorded, the first is logged as a video (or as
             an image grid, see below).
-        planner: a ``CEMPlanner``/``GradientPlanner`` (conf/planner/cem.yaml, smaller).
+        planner: a ``CEMPlanner``/``GradientPlanner`` (ddpwm/conf/planner/cem.yaml, smaller).
         every_n_epochs: evaluation period (after the train epoch's validation).
         env_kwargs: passed to the task (e.g. ``image_size``); the task itself is the one the model was trained on.
         worker: "main" or "spawn".

@@ -1,5 +1,5 @@
 """Collect a task's offline dataset with its data policy: ``python -m ddpwm.data.collect env=wall episodes=N
-output_dir=DIR`` (Hydra app, ``conf/collect.yaml``).
+output_dir=DIR`` (Hydra app, ``ddpwm/conf/collect.yaml``).
 
 Episodes are grouped into shards of ``shard_size``; shard k holds episodes ``k*M ... k*M+M-1`` and is written
 by one worker process (:mod:`ddpwm.data.workers`) into a temp file renamed into place when complete; the parent

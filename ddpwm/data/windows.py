@@ -222,7 +222,7 @@ def validation_windows(
     ``episode`` (B,), ``start`` (B,).
 
     ``meta`` is a checkpoint's hyperparameters (``data.env_id``, ``data.frameskip``, ``stats``). The validation
-    episodes are the DataModule's (seeded split, ``val_fraction`` / ``split_seed`` of ``conf/data/default.yaml``);
+    episodes are the DataModule's (seeded split, ``val_fraction`` / ``split_seed`` of ``ddpwm/conf/data/default.yaml``);
     each window's episode and start are drawn with ``seed``, and the windows come ordered by episode.
     """
     ds = TrajectoryDataset(data_dir)

@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--frameskip", type=int, default=None)
     p.add_argument("--stats", default=None, help="action/proprio normalisation: JSON or a ddpwm dataset folder")
     p.add_argument("--encoder", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="encoder config overrides (conf/encoder/dinov2.yaml keys, e.g. weights=PATH)")
+                   help="encoder config overrides (ddpwm/conf/encoder/dinov2.yaml keys, e.g. weights=PATH)")
     p.add_argument("--encoders", default=None, help="ddp_wm: a file with action_encoder / proprio_encoder")
     p.add_argument("--fusion-heads", type=int, default=None, help="ddp_wm: default the run config's or 4")
     p.add_argument("--lrm-heads", type=int, default=None, help="ddp_wm: default the run config's or 4")

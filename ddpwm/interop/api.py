@@ -40,7 +40,7 @@ def import_checkpoint(
     """Convert ``ckpt`` of ``source`` (``dino_wm`` | ``ddp_wm``) into ``out`` (+ the decoder into ``decoder_out``).
 
     ``config``: the run's hydra.yaml (True: look beside the checkpoint; False/None: none). ``encoder``: the encoder
-    config (default ``conf/encoder/dinov2.yaml``'s, DINOv2 ViT-S/14 at 196 px, weights given the usual ways).
+    config (default ``ddpwm/conf/encoder/dinov2.yaml``'s, DINOv2 ViT-S/14 at 196 px, weights given the usual ways).
     ``stats``: action/proprio normalisation (JSON or a ddpwm dataset folder); without it the model loads but
     ``plan.py`` refuses it. Returns {"model": path, "decoder": path?, "kind", "notes", "meta"}.
     """

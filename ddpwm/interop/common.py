@@ -131,7 +131,7 @@ def resolve_task(env: str | None, run_cfg: Mapping, action_in: int, proprio_in: 
 
 # ---- encoder and stats ----------------------------------------------------------------------------------------
 def encoder_config(overrides: Mapping[str, Any] | None = None, base: Mapping[str, Any] | None = None) -> dict:
-    """``conf/encoder/dinov2.yaml`` (the DinoV2Config defaults: DINOv2 ViT-S/14 at 196 px) with overrides."""
+    """``ddpwm/conf/encoder/dinov2.yaml`` (the DinoV2Config defaults: DINOv2 ViT-S/14 at 196 px) with overrides."""
     from ddpwm.models.encoders import DinoV2Config
 
     cfg = dict(base) if base is not None else dataclasses.asdict(DinoV2Config())

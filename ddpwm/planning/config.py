@@ -1,8 +1,8 @@
 """The settings of one closed-loop evaluation, shared by plan.py and the training callback.
 
-Their values live in one place, the Hydra node ``conf/eval/default.yaml`` (``_target_: EvalConfig``):
+Their values live in one place, the Hydra node ``ddpwm/conf/eval/default.yaml`` (``_target_: EvalConfig``):
 plan.py composes it as ``eval`` (``python plan.py ckpt=PATH eval.episodes=10``) and
-``conf/callbacks/mpc_eval.yaml`` as ``callbacks.mpc_eval.eval``, overriding the few values a training-time
+``ddpwm/conf/callbacks/mpc_eval.yaml`` as ``callbacks.mpc_eval.eval``, overriding the few values a training-time
 signal needs. Python callers start from the same file with ``EvalConfig.default(**overrides)``.
 """
 
@@ -49,7 +49,7 @@ class CostMask:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Seeds, budgets and cost of a closed-loop evaluation (the values: ``conf/eval/default.yaml``).
+    """Seeds, budgets and cost of a closed-loop evaluation (the values: ``ddpwm/conf/eval/default.yaml``).
 
     ``episodes``, ``step_budget`` and ``alpha`` may be None (null) in the config: plan.py fills them with the
     task's defaults (``ddpwm.planning.evaluate.resolve_run_settings``); ``MPCEvaluator`` needs them set.
@@ -81,7 +81,7 @@ class EvalConfig:
 
     @classmethod
     def default(cls, **overrides: Any) -> "EvalConfig":
-        """The settings of ``conf/eval/default.yaml`` with ``overrides`` (``cost_mask`` may be a partial dict)."""
+        """The settings of ``ddpwm/conf/eval/default.yaml`` with ``overrides`` (``cost_mask`` may be a partial dict)."""
         from omegaconf import OmegaConf
 
         if not DEFAULT_NODE.is_file():

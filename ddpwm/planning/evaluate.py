@@ -137,7 +137,7 @@ def evaluate_checkpoint(
     decoder_ckpt: str | Path | None = None,
     device: str = "cpu",
 ) -> dict[str, Any]:
-    """Plan ``config.episodes`` seeded episodes of ``env`` (a ``conf/env`` mapping) with the checkpoint's model.
+    """Plan ``config.episodes`` seeded episodes of ``env`` (a ``ddpwm/conf/env`` mapping) with the checkpoint's model.
 
     Unset (None) ``episodes``, ``step_budget`` and ``alpha`` of ``config`` come from the env config
     (:func:`resolve_run_settings`, which also checks them and ``dataset`` before the checkpoint is read).

@@ -3,7 +3,7 @@
 ``MPCEvaluator`` is the rollout-evaluation object of plan.py and the training callback (in the manner of
 diffusion_policy's env runners): fixed seeds, several episodes planned at once (episodes x samples in one
 batched rollout), a fixed step budget per episode, a few recorded episodes as videos, and a logger-ready
-metrics dict. Its settings are one ``EvalConfig`` (``conf/eval/default.yaml``).
+metrics dict. Its settings are one ``EvalConfig`` (``ddpwm/conf/eval/default.yaml``).
 
 One decision for a batch of active episodes:
   1. encode the current observation and, once per episode, the goal. DINO-WM plans from the current frame

@@ -50,8 +50,9 @@ class StageModule(L.LightningModule):
     the frozen encoder is ``self.encoder_module``, kept out of the state dict.
 
     Args:
-        model: model config (``conf/model``), without the sizes taken from the encoder and data.
-        encoder: observation-model config (``conf/encoder``).
+        model: model config (``model.<kind>`` of ``ddpwm/conf/model/default.yaml``), without the sizes taken
+            from the encoder and data.
+        encoder: observation-model config (``ddpwm/conf/encoder``).
         settings: data settings (see ``data_settings``).
         optimizer: a ``_partial_`` optimizer node (``torch.optim.AdamW``, lr 7e-4, wd 0.01 by default).
         scheduler: an optional ``_partial_`` LR-scheduler node (null = constant learning rate).

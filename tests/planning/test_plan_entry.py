@@ -187,7 +187,7 @@ def test_plan_refuses_the_old_keys_naming_the_new(smoke_dense_ckpt, tmp_path):
     with pytest.raises(ValueError, match=r"eval.history was renamed eval.context_frames"):
         plan.plan(compose("plan", [f"ckpt={smoke_dense_ckpt}", "+eval.history=2", *SMALL_NO_ENV]), tmp_path)
     assert plan.renamed(["episodes=50"]) == ("plan.py: episodes is now eval.episodes (the evaluation settings are "
-                                             "the eval node, conf/eval/default.yaml)")
+                                             "the eval node, ddpwm/conf/eval/default.yaml)")
     assert "cost_mask.enabled is now eval.cost_mask.enabled" in plan.renamed(["cost_mask.enabled=false"])
     assert plan.renamed(["eval.episodes=50", "env=wall", "hydra.run.dir=x"]) is None
 

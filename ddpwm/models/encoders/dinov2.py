@@ -9,7 +9,7 @@ Weights (``weights``): a hub id (``facebook/dinov2-small``, read from the local 
 ``allow_download``), a local HF-format folder (``save_pretrained``), or the official ``dinov2_vits14_pretrain.pth``
 state dict, whose keys are mapped to the HF names. ``pretrained=false`` builds the same architecture with seeded
 random weights, named "dinov2-random-init" everywhere (``arch`` may shrink it for tests and smoke runs): the
-stand-in where the pretrained weights are not available (``conf/encoder/random.yaml``).
+stand-in where the pretrained weights are not available (``ddpwm/conf/encoder/random.yaml``).
 """
 
 from __future__ import annotations
