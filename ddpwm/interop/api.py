@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 from ddpwm.interop import common
 from ddpwm.interop.common import ImportRefused
+from ddpwm.utils.io import file_sha256
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +91,7 @@ def import_checkpoint(
     data = {k: data[k] for k in ("env_id", "frameskip", "num_hist", "image_size", "action_dim", "env_action_dim",
                                  "proprio_dim")}
     stats_d = common.read_stats(stats, data["env_action_dim"], data["proprio_dim"])
-    source_meta = {"source": source, "file": str(ckpt.resolve()), "sha256": common.sha256(ckpt),
+    source_meta = {"source": source, "file": str(ckpt.resolve()), "sha256": file_sha256(ckpt),
                    "run_config": str(cfg_path) if cfg_path else None, "checked_against": CHECKED_AGAINST[source]}
     dec_out = Path(decoder_out) if decoder_out else default_decoder_out(out)
     written = common.write_checkpoints(imp, out, enc_meta, data, stats_d, source_meta,

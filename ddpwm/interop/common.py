@@ -4,7 +4,6 @@ normalisation stats, ViT weight mapping, and writing the self-describing ddpwm c
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib
 import json
 import logging
@@ -183,14 +182,6 @@ def read_stats(path: str | Path | None, action_dim: int, proprio_dim: int) -> di
         if len(stats[k]) != n:
             raise ImportRefused(f"--stats {path}: {k} has {len(stats[k])} values, the task needs {n}")
     return {k: [float(x) for x in stats[k]] for k in keys}
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ---- weights --------------------------------------------------------------------------------------------------

@@ -127,6 +127,18 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 1)
     return write_text_atomic(path, json.dumps(obj, indent=indent) + "\n")
 
 
+def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """sha256 hex digest of a file's bytes, read in chunks (for a memoised digest of dataset shards see
+    ``ddpwm.data.files.file_digests``)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def safe_torch_load(path: str | os.PathLike, what: str = "torch file", map_location: Any = "cpu") -> Any:
     """``torch.load(path, weights_only=True)``; any failure raises :class:`UnsafeOrBadFile` naming ``path``.
 

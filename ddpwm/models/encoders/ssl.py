@@ -19,7 +19,6 @@ patch grid and the position embedding would not match the rest of the pipeline).
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -30,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ddpwm.models.encoders.base import ObservationEncoder, check_dtype, preprocess, register_encoder, state_dict_digest
-from ddpwm.utils.io import atomic_path, safe_torch_load
+from ddpwm.utils.io import atomic_path, file_sha256, safe_torch_load
 
 CHECKPOINT_FORMAT = "ddpwm-ssl-encoder"
 CHECKPOINT_VERSION = 1
@@ -167,14 +166,6 @@ class SSLViT(ObservationEncoder):
         return self._content_hash or state_dict_digest(self.state_dict(), "sha256")
 
 
-def _file_hash(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def save_encoder_checkpoint(model: SSLViT, path: str | os.PathLike, meta: dict[str, Any] | None = None) -> Path:
     """Write ``model``'s config and weights to ``path`` atomically (``ddpwm.utils.io``); returns the path.
 
@@ -229,7 +220,7 @@ def load_encoder_checkpoint(
             )
     model = SSLViT(cfg)
     model.load_state_dict(payload["state_dict"])
-    model._content_hash = _file_hash(path)
+    model._content_hash = file_sha256(path)
     return model.freeze(), dict(payload.get("meta", {}))
 
 
