@@ -5,8 +5,8 @@
 Residual base (``residual``): ``"current"`` (default) adds the update to the current frame's own tokens z_t, the
 queries staying the history-fused z'_t; ``"fused"`` is Eq. 3 to the letter. Why the default differs: the
 fusion is trained in the localizer stage through the localizer's BCE only, so with a history of 2 or more frames z'_t drifts
-away from z_t, and a background built on z'_t was measured worse than copying z_t (smoke Wall chain, history 3:
-background MSE 0.0087 vs 0.0001 for the copy). One cross-attention over the foreground cannot undo a per-token
+away from z_t, and a background built on z'_t was measured worse than copying z_t (docs/reproduction.md, "LRM
+residual base"). One cross-attention over the foreground cannot undo a per-token
 drift; on the z_t base the LRM starts from the naive-sparse copy and only has to learn the context-driven update.
 With history 1 the fusion is the identity and both bases are the same.
 
