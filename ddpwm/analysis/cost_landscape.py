@@ -29,6 +29,7 @@ import torch
 from ddpwm.analysis.common import markdown_table, run_dir, save_figure, write_json
 from ddpwm.checkpoints import load_world_model
 from ddpwm.data.windows import validation_windows
+from ddpwm.planning.config import EvalConfig
 from ddpwm.planning.cost import cost_mask, goal_cost
 from ddpwm.utils.io import write_text_atomic
 
@@ -67,7 +68,8 @@ class Scanner:
         self.mask = None
         if use_mask:
             imgs = vis[:, [h - 1, -1]].permute(0, 1, 3, 4, 2)  # (1, 2, S, S, 3)
-            self.mask = cost_mask(imgs[:, 0], imgs[:, 1], wm.cfg.grid)
+            mask_cfg = EvalConfig.default().cost_mask  # the planner's mask settings (ddpwm/conf/eval/default.yaml)
+            self.mask = cost_mask(imgs[:, 0], imgs[:, 1], wm.cfg.grid, mask_cfg.threshold, mask_cfg.dilation)
 
     def direction(self, axis: int) -> torch.Tensor:
         """(Da,) the env-action axis ``axis`` in every frameskip sub-step of a model-step action."""

@@ -59,8 +59,8 @@ def cost_mask(
     current_img: torch.Tensor | np.ndarray,
     goal_img: torch.Tensor | np.ndarray,
     grid: int,
-    threshold: float = 0.1,
-    dilation: int = 1,
+    threshold: float,
+    dilation: int,
 ) -> torch.Tensor:
     """The sparse MPC cost mask M_task of Eq. 4: the patches where the current and goal images differ.
 

@@ -33,21 +33,21 @@ def test_mask_covers_moved_object_old_and_new_place():
     # a grid that does not divide the image (adaptive pooling) and float images give the same place
     m2 = cost_mask(cur.astype(np.float32) / 255, goal.astype(np.float32) / 255, grid=7, threshold=0.1, dilation=0)
     assert torch.equal(m2.reshape(7, 7), m)
-    assert cost_mask(cur, goal, grid=5, dilation=0).any()
+    assert cost_mask(cur, goal, grid=5, threshold=0.1, dilation=0).any()
 
 
 def test_mask_threshold_ignores_faint_differences():
     cur = _scene((8, 8))[None]
     goal = cur.copy()
     goal[0, 0, 0] = 250  # one faint pixel
-    assert not cost_mask(cur, goal, grid=7, threshold=0.1).any()
+    assert not cost_mask(cur, goal, grid=7, threshold=0.1, dilation=1).any()
 
 
 def test_mask_bad_input():
     with pytest.raises(ValueError, match=r"\(B, H, W, 3\)"):
-        cost_mask(np.zeros((2, 3, 8, 8), np.uint8), np.zeros((2, 3, 8, 8), np.uint8), grid=2)
+        cost_mask(np.zeros((2, 3, 8, 8), np.uint8), np.zeros((2, 3, 8, 8), np.uint8), grid=2, threshold=0.1, dilation=1)
     with pytest.raises(ValueError, match="differ in shape"):
-        cost_mask(np.zeros((1, 8, 8, 3), np.uint8), np.zeros((1, 16, 16, 3), np.uint8), grid=2)
+        cost_mask(np.zeros((1, 8, 8, 3), np.uint8), np.zeros((1, 16, 16, 3), np.uint8), grid=2, threshold=0.1, dilation=1)
 
 
 def test_goal_cost_dense_masked_and_proprio():
