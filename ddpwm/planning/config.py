@@ -45,6 +45,11 @@ class CostMask:
     enabled: bool
     threshold: float  # sqrt(mean ||delta rgb||^2) per patch, RGB in [0, 1]
     dilation: int  # patches
+    norm: str = "masked"  # the masked error over "masked" (|M|) or "all" (N, Eq. 4 as written) patches
+
+    def __post_init__(self) -> None:
+        if self.norm not in ("all", "masked"):
+            raise ValueError(f"eval.cost_mask.norm must be 'all' (Eq. 4) or 'masked', got {self.norm!r}")
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ def goal_cost(
     z_goal: dict[str, torch.Tensor],
     patch_mask: torch.Tensor | None = None,
     alpha: float = 1.0,
+    mask_norm: str = "masked",
 ) -> torch.Tensor:
     """Cost of each predicted last frame against its goal; returns (M,).
 
@@ -25,13 +26,16 @@ def goal_cost(
         z_goal: the goal embedding, same keys, batch M or broadcastable to it (e.g. (1, N, D)).
         patch_mask: (M, N) bool, or broadcastable; True where the cost counts (Eq. 4). ``None``: all patches.
         alpha: weight of the proprio MSE (DINO-WM: 1 Push-T and Wall, 0 PointMaze).
+        mask_norm: what the masked squared error is divided by: ``"all"``, the N patches (Eq. 4 as written: the
+            MSE of the masked tensors), or ``"masked"``, the |M| masked patches (the mean over the task-relevant
+            patches). Within one decision the two differ by the constant N / |M|; across them, and against the
+            proprio term, ``"masked"`` keeps ``alpha`` meaning what it means for the dense cost.
 
-    With a mask, the visual term is the mean squared error over the masked patches. Eq. 4 writes the MSE of
-    the masked tensors, i.e. the same sum divided by all N patches; dividing by the number of masked patches
-    instead only rescales the term by a per-decision constant, and keeps ``alpha`` meaning what it means for
-    the dense cost. A row whose mask is empty falls back to all patches (current and goal look the same: the
-    dense cost is then the only signal left).
+    A row whose mask is empty falls back to all patches (current and goal look the same: the dense cost is then
+    the only signal left).
     """
+    if mask_norm not in ("all", "masked"):
+        raise ValueError(f"goal_cost: mask_norm must be 'all' (Eq. 4) or 'masked', got {mask_norm!r}")
     sq = (z_pred_last["visual"] - z_goal["visual"]).pow(2).mean(dim=-1)  # (M, N)
     if patch_mask is None:
         visual = sq.mean(dim=-1)  # (M,)
@@ -39,7 +43,8 @@ def goal_cost(
         mask = patch_mask.to(torch.bool).expand_as(sq)  # (M, N)
         empty = ~mask.any(dim=-1, keepdim=True)  # (M, 1)
         mask = mask | empty
-        visual = (sq * mask).sum(dim=-1) / mask.sum(dim=-1)  # (M,)
+        denom = mask.sum(dim=-1) if mask_norm == "masked" else sq.shape[-1]
+        visual = (sq * mask).sum(dim=-1) / denom  # (M,)
     if alpha == 0.0:
         return visual
     proprio = (z_pred_last["proprio"] - z_goal["proprio"]).pow(2).mean(dim=-1)  # (M,)

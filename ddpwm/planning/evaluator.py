@@ -144,7 +144,7 @@ class MPCEvaluator:
             "context_frames": c.context_frames,
             "alpha": c.alpha,
             "cost_mask": {"enabled": c.cost_mask.enabled, "threshold": c.cost_mask.threshold,
-                          "dilation": c.cost_mask.dilation},
+                          "dilation": c.cost_mask.dilation, "norm": c.cost_mask.norm},
             "batch_episodes": c.batch_episodes,
             "goal": "dataset segment replay" if self.dataset is not None and self.goal_steps else "env.sample_start_goal",
             "goal_steps": self.goal_steps if self.dataset is not None else None,
@@ -203,7 +203,7 @@ class MPCEvaluator:
             zeros = torch.zeros(self.planner.horizon, model.action_dim)
             init_mean = torch.stack([zeros if s.warm_start is None else s.warm_start for s in slots])
         result = self.planner.plan(
-            rollout_cost(model, z0, z_goal, mask, c.alpha, hist, c.max_rollout_batch),
+            rollout_cost(model, z0, z_goal, mask, c.alpha, hist, c.max_rollout_batch, c.cost_mask.norm),
             batch=len(slots),
             action_dim=model.action_dim,
             init_mean=init_mean,

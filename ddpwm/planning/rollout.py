@@ -36,12 +36,14 @@ def rollout_cost(
     alpha: float,
     hist: torch.Tensor | None = None,
     max_batch: int | None = None,
+    mask_norm: str = "masked",
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """The planner's objective for B problems: actions (B, S, H, Da) -> cost (B, S).
 
     z0 (B, h, ...) the observed context, z_goal (B, 1, ...) the goal, mask (B, N) the cost mask or None,
     hist (B, h - 1, Da) the actions between the observed frames. All B x S candidates go through one rollout
-    (or chunks of ``max_batch`` rows); the cost is ``goal_cost`` on the last predicted frame.
+    (or chunks of ``max_batch`` rows); the cost is ``goal_cost`` on the last predicted frame (``mask_norm``: its
+    normalisation of the masked error).
     """
 
     def cost(actions: torch.Tensor) -> torch.Tensor:
@@ -53,6 +55,6 @@ def rollout_cost(
         )
         last = {k: z[k][:, -1] for k in ("visual", "proprio")}  # (B * S, N, D), (B * S, Dp)
         goal = {k: rep(z_goal[k][:, -1]) for k in ("visual", "proprio")}
-        return goal_cost(last, goal, None if mask is None else rep(mask), alpha).reshape(B, S)
+        return goal_cost(last, goal, None if mask is None else rep(mask), alpha, mask_norm).reshape(B, S)
 
     return cost

@@ -64,3 +64,23 @@ def test_goal_cost_dense_masked_and_proprio():
     assert torch.allclose(with_p, torch.tensor([4.5, 0.0]))
     empty = torch.zeros(2, 4, dtype=torch.bool)  # nothing differs: falls back to all patches
     assert torch.allclose(goal_cost(pred, goal, empty, alpha=0.0), dense)
+
+
+def test_goal_cost_mask_normalisation_by_hand():
+    """Eq. 4 (``mask_norm="all"``) divides the masked squared error by all N patches, ``"masked"`` by |M|."""
+    # 2 samples, N = 4 patches, D = 2; squared error per patch (mean over D): sample 0 [1, 4, 0, 9], sample 1 [2, 0, 0, 0]
+    pred = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [0.0, 0.0], [3.0, 3.0]],
+                         [[1.0, 1.7320508], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    goal = {"visual": torch.zeros(1, 4, 2), "proprio": torch.zeros(1, 1)}
+    z = {"visual": pred, "proprio": torch.tensor([[2.0], [0.0]])}
+    mask = torch.tensor([[True, True, False, False], [True, False, False, False]])
+    eq4 = goal_cost(z, goal, mask, alpha=0.5, mask_norm="all")
+    masked = goal_cost(z, goal, mask, alpha=0.5, mask_norm="masked")
+    # sample 0: masked sum 1 + 4 = 5 -> 5 / 4 (Eq. 4) or 5 / 2; proprio 4 x alpha 0.5 = 2
+    assert torch.allclose(eq4, torch.tensor([5 / 4 + 2.0, 2 / 4]), atol=1e-5)
+    assert torch.allclose(masked, torch.tensor([5 / 2 + 2.0, 2 / 1]), atol=1e-5)
+    # an empty mask falls back to all patches under both
+    empty = torch.zeros(2, 4, dtype=torch.bool)
+    assert torch.allclose(goal_cost(z, goal, empty, 0.0, "all"), goal_cost(z, goal, None, 0.0))
+    with pytest.raises(ValueError, match="mask_norm"):
+        goal_cost(z, goal, mask, mask_norm="sum")

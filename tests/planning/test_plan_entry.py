@@ -230,3 +230,19 @@ def test_plan_command_line_without_env(smoke_dense_ckpt, tmp_path):
     assert list(results[0].parent.glob("videos/*.mp4"))
     old = subprocess.run(cmd[:3] + ["history=2"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert old.returncode != 0 and "history was renamed eval.context_frames" in old.stderr
+
+
+def test_the_cost_mask_normalisation_reaches_the_planner(smoke_dense_ckpt, tmp_path, monkeypatch):
+    """``eval.cost_mask.norm=all`` (Eq. 4 as written) is what the planner's cost uses, and is recorded."""
+    from ddpwm.planning import rollout
+
+    seen = []
+    real = rollout.goal_cost
+    monkeypatch.setattr(rollout, "goal_cost", lambda *a: seen.append(a[-1]) or real(*a))
+    run_plan(smoke_dense_ckpt, tmp_path, ["eval.cost_mask.norm=all", "eval.episodes=1"])
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["settings"]["cost_mask"]["norm"] == "all" and seen and set(seen) == {"all"}
+    from hydra.errors import InstantiationException
+
+    with pytest.raises((ValueError, InstantiationException), match="eval.cost_mask.norm must be 'all'"):
+        run_plan(smoke_dense_ckpt, tmp_path / "bad", ["eval.cost_mask.norm=sum"])

@@ -12,6 +12,7 @@ cost_mask:                # sparse MPC cost mask (Eq. 4)
   enabled: true
   threshold: 0.1          # sqrt(mean ||delta rgb||^2) per patch, RGB in [0, 1]
   dilation: 1             # patches
+  norm: masked            # the masked error divided by the masked patches |M|; all: by N (Eq. 4 as written)
 batch_episodes: 10        # episodes planned at once (episodes x samples in one rollout)
 max_rollout_batch: 1500   # rows per rollout call, a memory bound (estimate: a dense Push-T step at 1500 rows holds ~7 GB of MLP activations); null = one call
 record_videos: 3          # the first this many episodes get a video (real | goal | decoded imagined frame)
