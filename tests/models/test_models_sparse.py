@@ -175,3 +175,27 @@ def test_lrm_residual_base_is_the_current_frame_or_literally_the_fused_tokens():
         assert torch.equal(nxt[1], base[1])  # no foreground: the background is its base, unchanged
     with pytest.raises(ValueError, match="residual"):
         type(cfg)(**{**cfg.to_dict(), "lrm": {**cfg.to_dict()["lrm"], "residual": "raw"}})
+
+
+@pytest.mark.parametrize("key_pos", [False, True])
+def test_lrm_update_depends_on_where_the_foreground_is_only_with_key_positions(key_pos):
+    """The same foreground tokens at other patches: with ``key_pos`` (the official release's keys = fg + e_pos)
+    the background update changes; without it the keys carry no position and the update is the same."""
+    from ddpwm.models.lrm import LowRankCorrection, LRMConfig
+
+    torch.manual_seed(0)
+    B, N, D, k = 2, 16, 8, 3
+    lrm = LowRankCorrection(LRMConfig(heads=2, key_pos=key_pos), D, N).eval()
+    with torch.no_grad():
+        lrm.pos.normal_(0.0, 1.0)  # clearly distinct position embeddings
+    fused, current, fg = torch.randn(B, N, D), torch.randn(B, N, D), torch.randn(B, k, D)
+    is_fg = torch.ones(B, k, dtype=torch.bool)
+    here = torch.tensor([[0, 1, 2], [3, 4, 5]])
+    there = torch.tensor([[13, 14, 15], [10, 11, 12]])
+    with torch.no_grad():
+        a = lrm(fused, fg, is_fg, current, idx=here)
+        b = lrm(fused, fg, is_fg, current, idx=there)
+    background = torch.ones(N, dtype=torch.bool)
+    background[:6], background[10:] = False, False  # patches 6-9: background in both placements
+    moved = (a[:, background] - b[:, background]).abs().max()
+    assert (moved > 1e-3) if key_pos else (moved == 0)
