@@ -26,11 +26,11 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
-from ddpwm.utils.io import atomic_path
+from ddpwm.utils.io import atomic_path, safe_torch_load
 
 log = logging.getLogger(__name__)
 
@@ -174,6 +174,29 @@ class StageCheckpoint(ModelCheckpoint):
         self.interrupted = TrainingInterrupted(
             f"stopped by {signal.Signals(signum).name} in epoch {trainer.current_epoch} at step "
             f"{trainer.global_step}; {last} holds this state: resume with ckpt_path=last", signum)
+
+
+class EarlyStoppingToBest(EarlyStopping):
+    """Lightning's ``EarlyStopping`` (same arguments) that, when the fit ends, loads the weights of the best
+    checkpoint (``trainer.checkpoint_callback.best_model_path``) into the module: the model a finished fit leaves
+    in memory is the best one, not the last. ``last.ckpt`` keeps the last state (it is what a resume needs), and
+    the next stage and the planner read the best checkpoint through ``ddpwm.checkpoints.best_checkpoint``.
+    ``best_path`` is the checkpoint restored (None when there was none: then the last weights stay).
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.best_path: str | None = None
+
+    def on_fit_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        # on_fit_end comes after every on_train_end, so last.ckpt was written with the last weights already
+        best = getattr(trainer.checkpoint_callback, "best_model_path", "") or ""
+        if trainer.interrupted or not best or not Path(best).is_file():
+            return
+        state = safe_torch_load(best, what="best checkpoint")["state_dict"]
+        pl_module.load_state_dict(state)
+        self.best_path = best
+        log.info("Early stopping: stopped at epoch %d; restored the best weights from %s", self.stopped_epoch, best)
 
 
 def _main_thread() -> bool:

@@ -127,9 +127,18 @@ def write_finished(cfg: DictConfig, trainer: L.Trainer) -> None:
     """Record that this stage finished, with the limits it ran to (a chain resume skips it while they hold)."""
     if trainer.interrupted or not trainer.is_global_zero:
         return
+    from lightning.pytorch.callbacks import EarlyStopping
+
+    ckpt_cb = trainer.checkpoint_callback
+    best = getattr(ckpt_cb, "best_model_path", "") or None
+    score = getattr(ckpt_cb, "best_model_score", None)
+    stopped = [int(cb.stopped_epoch) for cb in trainer.callbacks if isinstance(cb, EarlyStopping) and cb.stopped_epoch]
     write_json_atomic(finished_marker(cfg.paths.output_dir), {
         "stage": cfg.stage.name, "epoch": int(trainer.current_epoch), "global_step": int(trainer.global_step),
         "limits": stage_limits(cfg), "should_stop": bool(trainer.should_stop),
+        "early_stopped_epoch": stopped[0] if stopped else None,
+        "best_checkpoint": Path(best).name if best else None,
+        "best_score": None if score is None else float(score),
     })
 
 

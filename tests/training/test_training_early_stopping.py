@@ -1,0 +1,58 @@
+"""Validation early stopping: the fit stops when the monitored metric stops improving, the module ends with the
+best checkpoint's weights, last.ckpt keeps the last state, and finished.json reports the stopping epoch."""
+
+import json
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, TensorDataset
+
+from ddpwm.training.checkpointing import AtomicCheckpointIO, EarlyStoppingToBest, StageCheckpoint
+
+
+class _Worsening(L.LightningModule):
+    """A linear model whose validation loss is the epoch number: epoch 0 is the best there will be."""
+
+    def __init__(self):
+        super().__init__()
+        self.layer = torch.nn.Linear(4, 1)
+
+    def training_step(self, batch, batch_idx):
+        (x,) = batch
+        return self.layer(x).pow(2).mean()
+
+    def validation_step(self, batch, batch_idx):
+        self.log("val/loss", float(self.current_epoch))
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+def test_early_stopping_restores_the_best_weights(tmp_path):
+    torch.manual_seed(0)
+    data = DataLoader(TensorDataset(torch.randn(32, 4)), batch_size=8)
+    module = _Worsening()
+    stop = EarlyStoppingToBest(monitor="val/loss", mode="min", patience=2)
+    ckpt = StageCheckpoint(dirpath=tmp_path, monitor="val/loss", mode="min", save_top_k=1, save_last=True,
+                           filename="epoch{epoch:03d}", auto_insert_metric_name=False)
+    trainer = L.Trainer(max_epochs=20, callbacks=[stop, ckpt], plugins=[AtomicCheckpointIO()], logger=False,
+                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0)
+    trainer.fit(module, data, data)
+    assert stop.stopped_epoch == 2 and trainer.current_epoch == 3  # epochs 1 and 2 did not improve: stop
+    best = torch.load(tmp_path / "epoch000.ckpt", weights_only=True)["state_dict"]
+    last = torch.load(tmp_path / "last.ckpt", weights_only=True)
+    assert last["epoch"] == 2  # the last state stays in last.ckpt, for resuming
+    assert stop.best_path == str(tmp_path / "epoch000.ckpt")
+    for name, value in module.state_dict().items():
+        assert torch.equal(value, best[name]), name
+    assert not torch.equal(last["state_dict"]["layer.weight"], best["layer.weight"])  # it did train on
+
+
+def test_the_early_stopping_callbacks_train_a_stage(cfg_train, train_script, tmp_path):
+    cfg, _ = cfg_train("stage=localizer", "callbacks=early_stopping", "callbacks.early_stopping.patience=1",
+                       "callbacks.early_stopping.min_delta=1000", "trainer.max_epochs=6")
+    train_script.train(cfg)
+    done = json.loads((tmp_path / "smoke" / "localizer" / "finished.json").read_text())
+    # nothing improves by 1000: epoch 1 fails to, and the stage stops there
+    assert done["early_stopped_epoch"] == 1 and done["epoch"] == 2
+    assert done["best_checkpoint"].startswith("epoch") and done["best_score"] is not None
