@@ -31,6 +31,7 @@ from ddpwm.conf import config_dir
 from ddpwm.envs import ENV_IDS
 from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.planning.evaluate import evaluate_checkpoint, summary
+from ddpwm.utils.results import append_record
 
 log = logging.getLogger("plan")
 CONF = config_dir()
@@ -89,6 +90,22 @@ def _plan_task(env_name: str | None, ckpt: str) -> str:
 OmegaConf.register_new_resolver("plan_task", _plan_task, replace=True)
 
 
+def planning_record(task: str, results: dict, seed: int | None) -> dict:
+    """The ``docs/results/planning.json`` record of an evaluation (``ddpwm.utils.results``): successes for the
+    success-rate tasks (null for Chamfer ones), the mean final distance (Chamfer, or the task's state distance),
+    the mean decision time; ``seed`` is the training seed of the evaluated model."""
+    chamfer = results["primary_metric"] == "chamfer"
+    finals = [e["final"].get("chamfer" if chamfer else "state_dist") for e in results["episodes_detail"]]
+    finals = [float(f) for f in finals if f is not None]
+    return {
+        "task": task, "model": results["model_kind"], "seed": None if seed is None else int(seed),
+        "episodes": int(results["episodes"]),
+        "successes": None if chamfer else int(sum(bool(e["success"]) for e in results["episodes_detail"])),
+        "final_distance": sum(finals) / len(finals) if finals else None,
+        "decision_s": float(results["decision_time_s"]), "k": None,
+    }
+
+
 def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     """Run the evaluation of ``cfg`` into ``out_dir``; returns the results dict."""
     message = renamed(list(cfg.keys()) + [f"eval.{k}" for k in cfg.eval.keys()])
@@ -105,6 +122,9 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
                                   decoder_ckpt=cfg.decoder_ckpt, device=cfg.device)
     log.info("%s: %s", env["name"], summary(results))
     log.info("results: %s", Path(out_dir) / "results.json")
+    if cfg.get("record"):
+        append_record(cfg.record, "planning", planning_record(env["name"], results, cfg.get("record_seed")))
+        log.info("record: %s", cfg.record)
     if results["videos"]:
         log.info("videos: %s", Path(out_dir) / "videos")
     return results

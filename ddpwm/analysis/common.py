@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ddpwm.utils.io import atomic_path, write_text_atomic
+from ddpwm.utils.results import markdown_table as _markdown_table
 
 
 def run_dir(path: str | Path) -> Path:
@@ -35,7 +36,5 @@ def save_figure(fig, path: str | Path) -> Path:
 
 
 def markdown_table(header: list[str], rows: list[list[Any]]) -> str:
-    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(fmt(v) for v in r) + " |" for r in rows]
-    return "\n".join(lines)
+    """The analyses' tables: ``ddpwm.utils.results.markdown_table`` with 4 significant digits."""
+    return _markdown_table(header, rows, float_format=".4g", none="None")

@@ -16,6 +16,10 @@ decoder_ckpt: null        # a decoder-stage checkpoint: adds the decoded imagine
 # (wall, pointmaze, rope, granular), is an error rather than silently ignored
 dataset: null
 device: cpu
+# a results file (e.g. docs/results/planning.json) to add this evaluation's record to (ddpwm.utils.results:
+# task, model, seed, episodes, successes, final_distance, decision_s, k); record_seed: the model's training seed
+record: null
+record_seed: null
 
 hydra:
   run:

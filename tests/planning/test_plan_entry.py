@@ -246,3 +246,13 @@ def test_the_cost_mask_normalisation_reaches_the_planner(smoke_dense_ckpt, tmp_p
 
     with pytest.raises((ValueError, InstantiationException), match="eval.cost_mask.norm must be 'all'"):
         run_plan(smoke_dense_ckpt, tmp_path / "bad", ["eval.cost_mask.norm=sum"])
+
+
+def test_plan_adds_its_record(smoke_dense_ckpt, tmp_path):
+    record = tmp_path / "results" / "planning.json"
+    res = run_plan(smoke_dense_ckpt, tmp_path / "run", [f"record={record}", "record_seed=3"])
+    [row] = json.loads(record.read_text())
+    assert row["task"] == "wall" and row["model"] == "dense" and row["seed"] == 3
+    assert row["episodes"] == len(res["episodes_detail"]) == 2
+    assert row["successes"] == sum(e["success"] for e in res["episodes_detail"])
+    assert row["decision_s"] == pytest.approx(res["decision_time_s"]) and row["final_distance"] >= 0

@@ -1,0 +1,133 @@
+"""Results as data: records appended to ``docs/results/<name>.json`` by the commands that measure them, and the
+docs' tables rendered from those files.
+
+A results file is a JSON list of flat records. ``append_record`` checks a record against its table's fields and
+adds it atomically (a record with the same key fields replaces the older one, so a rerun updates its row). A doc
+holds a table between ``<!-- results:<name> -->`` and ``<!-- /results:<name> -->``;
+``python -m ddpwm.utils.results render DOC`` rewrites every such block from ``<DOC's folder>/results/<name>.json``,
+so a figure in the docs is always the one in the data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from ddpwm.utils.io import write_json_atomic, write_text_atomic
+
+#: the tables: field -> allowed types, the fields that identify a row, and the columns shown
+TABLES: dict[str, dict[str, Any]] = {
+    "planning": {
+        "fields": {"task": (str,), "model": (str,), "seed": (int, type(None)), "episodes": (int,),
+                   "successes": (int, type(None)), "final_distance": (float, int, type(None)),
+                   "decision_s": (float, int, type(None)), "k": (float, int, type(None))},
+        "key": ("task", "model", "seed"),
+        "models": ("ddpwm", "dense", "naive_sparse", "nothing", "oracle"),
+    },
+}
+_BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
+
+
+class ResultsError(ValueError):
+    """A results file or record that does not follow its table; the message names the file and field."""
+
+
+def check_record(name: str, record: Mapping[str, Any]) -> dict[str, Any]:
+    """``record`` as a plain dict if it has exactly the fields of table ``name`` with their types."""
+    if name not in TABLES:
+        raise ResultsError(f"unknown results table {name!r}; known: {sorted(TABLES)}")
+    spec = TABLES[name]["fields"]
+    missing, extra = sorted(set(spec) - set(record)), sorted(set(record) - set(spec))
+    if missing or extra:
+        raise ResultsError(f"{name} record: missing fields {missing}, unknown fields {extra} (expected {list(spec)})")
+    for field, types in spec.items():
+        value = record[field]
+        if isinstance(value, bool) or not isinstance(value, types):
+            raise ResultsError(f"{name} record: field {field!r} = {value!r} is a {type(value).__name__}, expected "
+                               f"{' or '.join(t.__name__ for t in types)}")
+    models = TABLES[name].get("models")
+    if models and record["model"] not in models:
+        raise ResultsError(f"{name} record: model {record['model']!r} is not one of {list(models)}")
+    return dict(record)
+
+
+def read_records(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a results file ([] when it does not exist yet)."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    try:
+        data = json.loads(path.read_text())
+    except ValueError as e:
+        raise ResultsError(f"{path}: not valid JSON ({e}); fix or remove it") from None
+    if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
+        raise ResultsError(f"{path}: expected a JSON list of records")
+    return data
+
+
+def append_record(path: str | Path, name: str, record: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Add ``record`` (checked against table ``name``) to the results file ``path``, atomically; a record with the
+    same key fields is replaced. Returns the file's records."""
+    record = check_record(name, record)
+    key = TABLES[name]["key"]
+    records = [r for r in read_records(path) if tuple(r.get(k) for k in key) != tuple(record[k] for k in key)]
+    records.append(record)
+    records.sort(key=lambda r: tuple(str(r.get(k)) for k in key))
+    write_json_atomic(path, records)
+    return records
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]], float_format: str = ".3f",
+                   none: str = "—") -> str:
+    """A GitHub markdown table (no trailing newline); floats formatted with ``float_format``, None as ``none``."""
+
+    def cell(v: Any) -> str:
+        if v is None:
+            return none
+        return format(v, float_format) if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def render_table(name: str, records: Sequence[Mapping[str, Any]]) -> str:
+    """The markdown table of table ``name``'s records (every field, in the table's order)."""
+    fields = list(TABLES[name]["fields"])
+    return markdown_table(fields, [[r.get(f) for f in fields] for r in records]) + "\n"
+
+
+def render_doc(doc: str | Path) -> list[str]:
+    """Rewrite every ``<!-- results:<name> -->`` block of ``doc`` from ``<doc folder>/results/<name>.json``
+    (atomically); returns the names rendered."""
+    doc = Path(doc)
+    text = doc.read_text()
+    names: list[str] = []
+
+    def replace(m: re.Match) -> str:
+        name = m.group("name")
+        names.append(name)
+        records = [check_record(name, r) for r in read_records(doc.parent / "results" / f"{name}.json")]
+        return m.group(1) + render_table(name, records) + m.group(4)
+
+    new = _BLOCK.sub(replace, text)
+    if new != text:
+        write_text_atomic(doc, new)
+    return names
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m ddpwm.utils.results", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("render", help="rewrite the results blocks of docs from docs/results/*.json")
+    r.add_argument("docs", nargs="+", type=Path)
+    args = p.parse_args(argv)
+    for doc in args.docs:
+        print(f"{doc}: rendered {render_doc(doc) or 'no results blocks'}")
+
+
+if __name__ == "__main__":
+    main()
