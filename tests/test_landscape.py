@@ -79,10 +79,19 @@ def test_landscape_command_end_to_end(tmp_path, capsys):
     result = ls.main([
         "env=wall", "encoder=ssl", f"ckpt={ckpt}", "encoder.image_size=32", "baselines=[pixels]",
         "pixels.image_size=32", "image_size=32", "num_states=16", "num_pairs=40", "num_probes=8",
-        "num_transitions=4", f"output={out}",
+        "num_transitions=4", f"output={out}", f"record={tmp_path / 'results' / 'landscape.json'}", "record_seed=2",
+        "record_minutes=4.5",
     ])
     saved = json.loads(out.read_text())
     assert saved["env"] == "wall" and set(saved["encoders"]) == {"pixels", "ssl"}  # labelled by the group option
+    # the results records: one per encoder, the baselines without seed or pretraining time
+    records = {r["encoder"]: r for r in json.loads((tmp_path / "results" / "landscape.json").read_text())}
+    ssl_name = result["encoders"]["ssl"]["encoder"]
+    assert set(records) == {"pixels", ssl_name}
+    assert records[ssl_name]["seed"] == 2 and records[ssl_name]["minutes"] == 4.5
+    assert records["pixels"]["seed"] is None and records["pixels"]["minutes"] is None
+    assert records[ssl_name]["spearman"] == pytest.approx(result["encoders"]["ssl"]["spearman"])
+    assert records[ssl_name]["flat_far"] == pytest.approx(result["encoders"]["ssl"]["flat_share"])
     for row in result["encoders"].values():
         assert row["cost_identical"] == 0.0
         assert -1.0 <= row["spearman"] <= 1.0 and 0.0 <= row["flat_share"] <= 1.0

@@ -41,6 +41,7 @@ from ddpwm.conf import config_dir
 from ddpwm.models.encoders.base import preprocess
 from ddpwm.models.encoders.ssl import changed_patches
 from ddpwm.utils.io import write_text_atomic
+from ddpwm.utils.results import append_record
 
 DEFAULT_ENCODER = "ssl"  # the encoder group option of ddpwm/conf/landscape.yaml's defaults
 
@@ -297,7 +298,31 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     path = write_json(result, cfg.output)
     print(format_table(result))
     print(f"wrote {path}")
+    if cfg.get("record"):
+        for record in landscape_records(result, cfg.get("record_seed"), cfg.get("record_minutes")):
+            append_record(cfg.record, "landscape", record)
+        print(f"records added to {cfg.record}")
     return result
+
+
+def landscape_records(result: dict[str, Any], seed: int | None, minutes: float | None) -> list[dict[str, Any]]:
+    """The ``docs/results/landscape.json`` records of a result (``ddpwm.utils.results``), one per measured
+    encoder: ``encoder`` is ``pixels``, ``random`` or the encoder's name; ``seed`` and ``minutes`` (its
+    pretraining seed and time) belong to the selected encoder, the baselines get null."""
+
+    def num(v: Any) -> float | None:
+        return None if v is None or v != v else float(v)  # NaN (no far pairs) -> null
+
+    out = []
+    for label, r in result["encoders"].items():
+        if "absent" in r:
+            continue
+        baseline = label in ("pixels", "random")
+        out.append({"task": str(result["env"]), "encoder": label if baseline else str(r["encoder"]),
+                    "seed": None if baseline or seed is None else int(seed), "spearman": num(r["spearman"]),
+                    "flat_far": num(r["flat_share"]), "change_share": num(r["change_share"]),
+                    "minutes": None if baseline or minutes is None else float(minutes)})
+    return out
 
 
 if __name__ == "__main__":

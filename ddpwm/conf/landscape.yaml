@@ -21,6 +21,11 @@ num_threads: null
 baselines: [pixels, random, dinov2]
 pixels: {kind: pixels, image_size: 64, patch_size: 8}
 output: ${abspath:outputs}/landscape/${env.name}.json
+# a results file (e.g. docs/results/landscape.json) to add one record per measured encoder to (ddpwm.utils.results);
+# record_seed / record_minutes: the selected encoder's pretraining seed and minutes
+record: null
+record_seed: null
+record_minutes: null
 
 # per task: the state dims whose Euclidean distance is the "true distance", a far pair's minimum distance and
 # the probe step towards the goal (one model step of the data policy, roughly), in state units. Deformable

@@ -27,6 +27,12 @@ TABLES: dict[str, dict[str, Any]] = {
         "key": ("task", "model", "seed"),
         "models": ("ddpwm", "dense", "naive_sparse", "nothing", "oracle"),
     },
+    "landscape": {
+        "fields": {"task": (str,), "encoder": (str,), "seed": (int, type(None)), "spearman": (float, type(None)),
+                   "flat_far": (float, type(None)), "change_share": (float, type(None)),
+                   "minutes": (float, int, type(None))},
+        "key": ("task", "encoder", "seed"),
+    },
 }
 _BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
 
