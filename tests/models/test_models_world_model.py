@@ -119,6 +119,12 @@ def test_encoder_is_kept_out_of_the_state_dict():
     assert z["visual"].shape == (2, 3, 16, 32) and z["proprio"].shape == (2, 3, 5)
     with pytest.raises(RuntimeError, match="attach_encoder"):
         DDPWM(tiny_ddpwm()).encode(imgs, torch.randn(2, 3, 3))
+    # the model with its state-dict hooks pickles (a spawned evaluation worker receives it so), and still drops
+    # the encoder's keys afterwards
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(wm))
+    assert copy.state_dict().keys() == sd.keys()
 
 
 def test_paper_configs():

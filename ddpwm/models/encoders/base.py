@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 from typing import Callable
 
@@ -86,20 +87,24 @@ def state_dict_digest(state_dict: dict[str, torch.Tensor], algorithm: str = "sha
     return h.hexdigest()
 
 
+def _drop_keys(name: str, mod, state_dict, prefix, local_metadata) -> None:
+    for key in [k for k in state_dict if k.startswith(prefix + name + ".")]:
+        del state_dict[key]
+
+
+def _ignore_missing_keys(name: str, mod, incompatible_keys) -> None:
+    missing = incompatible_keys.missing_keys
+    missing[:] = [k for k in missing if not k.startswith(name + ".") and f".{name}." not in k]
+
+
 def keep_out_of_state_dict(module: nn.Module, name: str) -> None:
     """Keep the submodule attribute ``name`` of ``module`` (a frozen encoder) out of its state dict: its keys are
-    neither saved nor expected when loading (a missing key ``name.*`` or ``*.name.*`` is not an error)."""
+    neither saved nor expected when loading (a missing key ``name.*`` or ``*.name.*`` is not an error).
 
-    def drop(mod, state_dict, prefix, local_metadata):
-        for key in [k for k in state_dict if k.startswith(prefix + name + ".")]:
-            del state_dict[key]
-
-    def ignore_missing(mod, incompatible_keys):
-        missing = incompatible_keys.missing_keys
-        missing[:] = [k for k in missing if not k.startswith(name + ".") and f".{name}." not in k]
-
-    module.register_state_dict_post_hook(drop)
-    module.register_load_state_dict_post_hook(ignore_missing)
+    The hooks are partials of module-level functions, so the module still pickles (a spawned evaluation worker
+    receives the model pickled)."""
+    module.register_state_dict_post_hook(functools.partial(_drop_keys, name))
+    module.register_load_state_dict_post_hook(functools.partial(_ignore_missing_keys, name))
 
 
 class ObservationEncoder(nn.Module):
