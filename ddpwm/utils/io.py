@@ -29,11 +29,20 @@ class UnsafeOrBadFile(ValueError):
     """A torch file that is missing, unreadable, or refused by ``weights_only=True``; the message names it."""
 
 
-def new_file_mode() -> int:
-    """The mode ``open(path, "w")`` gives a new file: 0o666 less the umask."""
+def _read_umask() -> int:
+    # os.umask can only be read by setting it: do that once, at import, rather than on every write, where it
+    # would briefly make files created by other threads world-writable
     mask = os.umask(0)
     os.umask(mask)
-    return 0o666 & ~mask
+    return mask
+
+
+_UMASK = _read_umask()
+
+
+def new_file_mode() -> int:
+    """The mode ``open(path, "w")`` gives a new file: 0o666 less the process's umask (read at import)."""
+    return 0o666 & ~_UMASK
 
 
 def temp_path_for(path: str | os.PathLike, keep_suffix: bool = False) -> Path:
