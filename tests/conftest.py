@@ -95,23 +95,21 @@ def smoke_data_root(tmp_path_factory):
     return tmp_path_factory.mktemp("smoke_data")
 
 
+def _smoke_config_factory(compose, tmp_path, smoke_data_root):
+    def make(*extra, output_root=None):
+        overrides = _smoke_overrides(output_root or tmp_path, smoke_data_root, *extra)
+        return compose(overrides), overrides
+
+    return make
+
+
 @pytest.fixture
 def cfg_train(tmp_path, smoke_data_root):
     """A factory: ``cfg_train(*overrides) -> (cfg, overrides)`` of a smoke run under this test's tmp_path."""
-
-    def make(*extra, output_root=None):
-        overrides = _smoke_overrides(output_root or tmp_path, smoke_data_root, *extra)
-        return _compose_train(overrides), overrides
-
-    return make
+    return _smoke_config_factory(_compose_train, tmp_path, smoke_data_root)
 
 
 @pytest.fixture
 def cfg_pretrain(tmp_path, smoke_data_root):
     """``cfg_pretrain(*overrides) -> (cfg, overrides)`` of a smoke encoder pretraining under this test's tmp_path."""
-
-    def make(*extra, output_root=None):
-        overrides = _smoke_overrides(output_root or tmp_path, smoke_data_root, *extra)
-        return _compose_pretrain(overrides), overrides
-
-    return make
+    return _smoke_config_factory(_compose_pretrain, tmp_path, smoke_data_root)
