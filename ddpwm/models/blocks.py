@@ -64,11 +64,19 @@ class SelfAttention(nn.Module):
         self.proj_drop = nn.Dropout(dropout)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        return self.attend(*self.project(x), attn_mask)
+
+    def project(self, x: torch.Tensor):
+        """x (B, L, dim) -> q, k, v (B, h, L, hd), views of one fused projection."""
         B, L, _ = x.shape
-        q, k, v = self.qkv(x).view(B, L, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, L, hd)
+        return self.qkv(x).view(B, L, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+
+    def attend(self, q, k, v, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Queries (B, h, Lq, hd) over keys / values (B, h, Lk, hd) -> the projected output (B, Lq, dim)."""
+        B, _, Lq, _ = q.shape
         y = attention(q, k, v, attn_mask, self.dropout if self.training else 0.0,
-                      pad_to=8 if x.is_cuda else 1)  # (B, h, L, hd)
-        return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, L, self.heads * self.head_dim)))
+                      pad_to=8 if q.is_cuda else 1)  # (B, h, Lq, hd)
+        return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)))
 
 
 class Attention(nn.Module):
@@ -91,16 +99,26 @@ class Attention(nn.Module):
                 key_pos: torch.Tensor | None = None) -> torch.Tensor:
         """``key_pos`` (broadcastable to context): added to the keys' input only, the values stay ``context``
         (as ``nn.MultiheadAttention(query, key=memory + pos, value=memory)`` of the reference releases)."""
-        B, Lq, _ = x.shape
-        Lk = context.shape[1]
-        q = self.q(x).view(B, Lq, self.heads, self.head_dim).transpose(1, 2)  # (B, h, Lq, hd)
+        return self.attend(x, *self.keys_values(context, key_pos), attn_mask)
+
+    def keys_values(self, context: torch.Tensor, key_pos: torch.Tensor | None = None):
+        """context (B, Lk, dim) -> keys, values (B, h, Lk, hd). Keys and values of a context shared by several
+        query sets (a CEM decision's observed frames) are computed once with this and given to ``attend``."""
+        B, Lk, _ = context.shape
         if key_pos is None:
-            k, v = self.kv(context).view(B, Lk, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)  # (B, h, Lk, hd)
-        else:
-            wk, wv = self.kv.weight.chunk(2)
-            bk, bv = self.kv.bias.chunk(2)
-            k = F.linear(context + key_pos, wk, bk).view(B, Lk, self.heads, self.head_dim).transpose(1, 2)
-            v = F.linear(context, wv, bv).view(B, Lk, self.heads, self.head_dim).transpose(1, 2)
+            k, v = self.kv(context).view(B, Lk, 2, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+            return k, v
+        wk, wv = self.kv.weight.chunk(2)
+        bk, bv = self.kv.bias.chunk(2)
+        k = F.linear(context + key_pos, wk, bk).view(B, Lk, self.heads, self.head_dim).transpose(1, 2)
+        v = F.linear(context, wv, bv).view(B, Lk, self.heads, self.head_dim).transpose(1, 2)
+        return k, v
+
+    def attend(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+               attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Queries from x (B, Lq, dim) over given keys / values (B, h, Lk, hd) -> (B, Lq, dim)."""
+        B, Lq, _ = x.shape
+        q = self.q(x).view(B, Lq, self.heads, self.head_dim).transpose(1, 2)  # (B, h, Lq, hd)
         y = attention(q, k, v, attn_mask, self.dropout if self.training else 0.0,
                       pad_to=8 if x.is_cuda else 1)  # (B, h, Lq, hd)
         return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)))
@@ -178,10 +196,17 @@ class CrossAttention(nn.Module):
     ) -> torch.Tensor:
         """The attention branch alone, same shape as x: CA(LN(x + q_pos), LN(context)) (pre) or
         CA(x + q_pos, context) (post)."""
+        return self.update_kv(x, *self.context_kv(context, k_pos), q_pos, attn_mask)
+
+    def context_kv(self, context: torch.Tensor, k_pos: torch.Tensor | None = None):
+        """The keys and values (B, h, Lk, hd) of ``context``: what ``update`` computes from it, for reuse."""
+        return self.attn.keys_values(self.ln_kv(context) if self.norm == "pre" else context, k_pos)
+
+    def update_kv(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor, q_pos: torch.Tensor | None = None,
+                  attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``update`` with the context's keys and values given (``context_kv``)."""
         q = x if q_pos is None else x + q_pos
-        if self.norm == "pre":
-            return self.attn(self.ln_q(q), self.ln_kv(context), attn_mask, key_pos=k_pos)
-        return self.attn(q, context, attn_mask, key_pos=k_pos)
+        return self.attn.attend(self.ln_q(q) if self.norm == "pre" else q, k, v, attn_mask)
 
     def residual(self, base: torch.Tensor, update: torch.Tensor) -> torch.Tensor:
         """base + update (pre), LN(base + update) (post)."""

@@ -131,19 +131,28 @@ class DDPWM(WorldModel):
         mean = (fg[..., dv : dv + dp] * w).sum(1) / n.clamp(min=1)
         return torch.where(n > 0, mean, current[:, 0, dv : dv + dp])
 
-    def step(self, tokens: torch.Tensor, generator: torch.Generator | None = None) -> dict:
+    def step(self, tokens: torch.Tensor, generator: torch.Generator | None = None,
+             fused: torch.Tensor | None = None) -> dict:
         """One full model step with every intermediate: tokens (B, h, N, D) -> dict of
-        fused (B, N, D), logits (B, N, 4), mask (B, N), fg (B, k, D), idx (B, k), is_fg (B, k), next (B, N, D)."""
-        fused = self.fuse(tokens)
+        fused (B, N, D), logits (B, N, 4), mask (B, N), fg (B, k, D), idx (B, k), is_fg (B, k), next (B, N, D).
+        ``fused``: the fused current frame when already computed (``predict_next_grouped``)."""
+        if fused is None:
+            fused = self.fuse(tokens)
         logits = self.localize(fused)
         mask = self.mask(logits)
         fg, idx, is_fg = self.predict_foreground(fused, mask, generator)
         nxt = self.complete_frame(tokens, fused, fg, idx, is_fg)
         return dict(fused=fused, logits=logits, mask=mask, fg=fg, idx=idx, is_fg=is_fg, next=nxt)
 
-    def predict_next(self, tokens: torch.Tensor) -> dict:
-        out = self.step(tokens)
+    def predict_next(self, tokens: torch.Tensor, fused: torch.Tensor | None = None) -> dict:
+        out = self.step(tokens, fused=fused)
         if self.cfg.token_feedback:  # the frame fed back whole, proprio read from patch 0
             return {**self.split(out["next"]), "tokens": out["next"]}
         proprio = self.foreground_proprio(out["fg"], out["is_fg"], tokens[:, -1])
         return {"visual": out["next"][..., : self.visual_dim], "proprio": proprio}
+
+    def predict_next_grouped(self, shared: torch.Tensor | None, own: torch.Tensor, group: int) -> dict:
+        """The history fusion's keys and values of the shared frames are computed once per group; everything after
+        the fusion depends on the row's own current frame. ``tokens[:, -1]``, the current frame, is all the later
+        steps read of the window, so ``own`` stands in for it."""
+        return self.predict_next(own, fused=self.fusion.forward_grouped(shared, own, group))

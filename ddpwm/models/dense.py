@@ -60,5 +60,58 @@ class DenseWM(WorldModel):
         return self.vit(x, mask).view(B, T, N, D)
 
     def predict_next(self, tokens: torch.Tensor) -> dict:
-        nxt = self(tokens)[:, -1]
+        B, T, N, D = tokens.shape
+        if not 1 <= T <= self.num_hist:
+            raise ValueError(f"dense predictor takes 1..num_hist={self.num_hist} frames, got {T}")
+        return self._next(self._last_frame(None, tokens.reshape(B, T * N, D) + self.pos[: T * N], 1, T))
+
+    def predict_next_grouped(self, shared: torch.Tensor | None, own: torch.Tensor, group: int) -> dict:
+        """The frame-causal mask makes the shared leading frames' activations independent of the later ones: they
+        run once per group (G rows instead of G * group), and every row's own frames attend to their keys and
+        values at each layer."""
+        if shared is None:
+            return self.predict_next(own)
+        (G, P, N, D), (R, Q) = shared.shape, own.shape[:2]
+        T = P + Q
+        if T > self.num_hist:
+            raise ValueError(f"dense predictor takes 1..num_hist={self.num_hist} frames, got {T}")
+        xs = shared.reshape(G, P * N, D) + self.pos[: P * N]
+        return self._next(self._last_frame(xs, own.reshape(R, Q * N, D) + self.pos[P * N : T * N], group, T))
+
+    def _next(self, nxt: torch.Tensor) -> dict:
         return {**self.split(nxt), "tokens": nxt} if self.cfg.token_feedback else self.split(nxt)
+
+    def _last_frame(self, xs: torch.Tensor | None, xo: torch.Tensor, group: int, T: int) -> torch.Tensor:
+        """The ViT's output at the window's last frame (R, N, D), inference only.
+
+        xs (G, Ls, D): tokens (+ positions) of the leading frames common to each group of ``group`` rows of
+        xo (R, Lo, D), the rows' own frames (None: none shared). The result equals ``self(tokens)[:, -1]`` on the
+        full window: the same ops on the same rows, with two savings. The shared rows run once per group; they
+        attend to their own keys padded with masked zero keys to the full window length, so that the attention
+        kernel sees the same key length and mask as in the full pass. In the last block only the last frame's
+        queries, MLP and final norm are computed: the other outputs of the last block are never used.
+        """
+        N = self.cfg.num_patches
+        mask = None if T == 1 else self._mask(T, xo.device)  # (T*N, T*N)
+        Ls = 0 if xs is None else xs.shape[1]
+        blocks = self.vit.blocks
+        for i, blk in enumerate(blocks):
+            last = i == len(blocks) - 1
+            qo, ko, vo = blk.attn.project(blk.ln1(xo))  # (R, h, Lo, hd)
+            if xs is not None:
+                qs, ks, vs = blk.attn.project(blk.ln1(xs))  # (G, h, Ls, hd)
+                k = torch.cat([ks.repeat_interleave(group, dim=0), ko], dim=2)  # (R, h, T*N, hd)
+                v = torch.cat([vs.repeat_interleave(group, dim=0), vo], dim=2)
+                if not last:
+                    pad = ks.new_zeros(ks.shape[0], ks.shape[1], xo.shape[1], ks.shape[3])
+                    ys = blk.attn.attend(qs, torch.cat([ks, pad], 2), torch.cat([vs, pad], 2), mask[:Ls])
+                    xs = xs + ys
+                    xs = xs + blk.mlp(blk.ln2(xs))
+            else:
+                k, v = ko, vo
+            rows = slice(Ls, None)
+            if last:  # only the last frame's outputs are needed
+                qo, xo, rows = qo[:, :, -N:], xo[:, -N:], slice(T * N - N, None)
+            xo = xo + blk.attn.attend(qo, k, v, None if mask is None else mask[rows])
+            xo = xo + blk.mlp(blk.ln2(xo))
+        return self.vit.ln_f(xo)

@@ -53,19 +53,38 @@ class HistoryFusion(nn.Module):
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens (B, h, N, D) with 1 <= h <= num_hist, current frame last -> fused current frame (B, N, D)."""
-        B, h, N, D = tokens.shape
+        return self.forward_grouped(None, tokens, 1)
+
+    def forward_grouped(self, shared: torch.Tensor | None, own: torch.Tensor, group: int) -> torch.Tensor:
+        """``forward`` of the window [shared | own]: shared (G, P, N, D) leading history frames common to each group
+        of ``group`` consecutive rows of own (G * group, Q, N, D), whose last frame is the current one. The keys and
+        values of the shared frames are computed once per group (None: P = 0, the plain forward)."""
+        P = 0 if shared is None else shared.shape[1]
+        R, Q, N, D = own.shape
+        h = P + Q
         if not 1 <= h <= self.num_hist:
             raise ValueError(f"history length {h} outside 1..num_hist={self.num_hist}")
-        current = tokens[:, -1]  # (B, N, D)
-        hist = tokens if self.cfg.include_current else tokens[:, :-1]  # (B, h', N, D)
-        hp = hist.shape[1]
+        current = own[:, -1]  # (R, N, D)
+        own_hist = own if self.cfg.include_current else own[:, :-1]  # (R, Q', N, D)
+        hp = P + own_hist.shape[1]
         if hp == 0:
             return current
         # window frame j has temporal index num_hist - h + j ("end") or j ("start")
         start = 0 if self.cfg.temporal_index == "start" else self.num_hist - h
-        temporal = self.temporal_pos[start : start + hp, None, :]  # (h', 1, D)
-        if self.cfg.norm == "post":  # positions on the keys only
-            pos = (self.spatial_pos + temporal).reshape(hp * N, D)
-            return self.ca(current, hist.reshape(B, hp * N, D), q_pos=self.query_pos, k_pos=pos)
-        kv = hist + self.spatial_pos + temporal  # (B, h', N, D)
-        return self.ca(current, kv.reshape(B, hp * N, D), q_pos=self.query_pos)
+        pos = self.spatial_pos + self.temporal_pos[start : start + hp, None, :]  # (h', N, D)
+        post = self.cfg.norm == "post"  # positions on the keys only
+
+        def kv(frames: torch.Tensor, frame_pos: torch.Tensor):  # (B, f, N, D), (f, N, D) -> keys, values
+            B, f = frames.shape[:2]
+            if post:
+                return self.ca.context_kv(frames.reshape(B, f * N, D), frame_pos.reshape(f * N, D))
+            return self.ca.context_kv((frames + frame_pos).reshape(B, f * N, D))
+
+        parts = []
+        if P:
+            ks, vs = kv(shared, pos[:P])
+            parts.append((ks.repeat_interleave(group, dim=0), vs.repeat_interleave(group, dim=0)))
+        if hp > P:
+            parts.append(kv(own_hist, pos[P:]))
+        k, v = parts[0] if len(parts) == 1 else (torch.cat([p[0] for p in parts], 2), torch.cat([p[1] for p in parts], 2))
+        return self.ca.residual(current, self.ca.update_kv(current, k, v, q_pos=self.query_pos))

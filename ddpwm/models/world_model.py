@@ -89,13 +89,20 @@ class WorldModel(nn.Module):
             tokens = self.encoder(visual.flatten(0, 1))  # (B*T, N, Dv)
         return self.encode_tokens(tokens.view(B, T, *tokens.shape[1:]), proprio)
 
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        """The dtype the model runs in (its parameters'; ``ddpwm.models.precision.inference_copy`` casts a copy)."""
+        return self.action_encoder.proj.weight.dtype
+
     def encode_tokens(self, tokens: torch.Tensor, proprio: torch.Tensor) -> dict:
-        """tokens (B, T, N, Dv) (e.g. from the feature cache), proprio (B, T, P) -> z dict."""
-        return {"visual": tokens, "proprio": self.proprio_encoder(proprio)}
+        """tokens (B, T, N, Dv) (e.g. from the feature cache), proprio (B, T, P) -> z dict (in ``compute_dtype``)."""
+        dt = self.compute_dtype
+        return {"visual": tokens.to(dt), "proprio": self.proprio_encoder(proprio.to(dt))}
 
     def tokens(self, z: dict, action: torch.Tensor) -> torch.Tensor:
         """z dict (B, T, ...), action (B, T, Da) -> tokens (B, T, N, Dv + Dp + Da_emb)."""
-        return tile_tokens(z["visual"], z["proprio"], self.action_encoder(action))
+        dt = self.compute_dtype
+        return tile_tokens(z["visual"].to(dt), z["proprio"].to(dt), self.action_encoder(action.to(dt)))
 
     def embed(self, visual: torch.Tensor, proprio: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """visual tokens (B, T, N, Dv), raw proprio (B, T, P), raw action (B, T, Da) -> tokens (B, T, N, D)."""
@@ -123,36 +130,59 @@ class WorldModel(nn.Module):
         nxt = self.predict_next(self.tokens(window, action[:, -h:]))
         return {k: v.unsqueeze(1) for k, v in nxt.items() if k != "tokens"}
 
-    def rollout(self, z0: dict, actions: torch.Tensor, hist_actions: torch.Tensor | None = None) -> dict:
+    def predict_next_grouped(self, shared: torch.Tensor | None, own: torch.Tensor, group: int) -> dict:
+        """``predict_next`` of a window whose first frames are common to groups of rows: shared (G, P, N, D) the
+        frames each group of ``group`` consecutive rows of own (G * group, Q, N, D) starts with (None: P = 0).
+        This default rebuilds the full window; DDP-WM and the dense model compute the shared frames once."""
+        if shared is not None:
+            own = torch.cat([shared.repeat_interleave(group, dim=0), own], dim=1)
+        return self.predict_next(own)
+
+    def rollout(self, z0: dict, actions: torch.Tensor, hist_actions: torch.Tensor | None = None,
+                group: int = 1) -> dict:
         """Open-loop rollout feeding predictions back, with a history window of num_hist frames.
 
-        z0 (B, h, ...) observed frames; actions (B, H, Da) the actions from the last observed frame on;
-        hist_actions (B, h - 1, Da) the actions between the observed frames (needed when h > 1).
-        Returns the H predicted frames {"visual": (B, H, N, Dv), "proprio": (B, H, Dp)}.
+        z0 (G, h, ...) observed frames; actions (G * group, H, Da) the actions from the last observed frame on;
+        hist_actions (G, h - 1, Da) the actions between the observed frames (needed when h > 1).
+        ``group``: every group of ``group`` consecutive action rows starts from the same observed frames (the
+        candidates of one CEM problem); what does not depend on the candidates' actions is computed once per
+        group (``predict_next_grouped``), the result is that of the rollout with z0 and hist_actions repeated.
+        Returns the H predicted frames {"visual": (G * group, H, N, Dv), "proprio": (G * group, H, Dp)}.
         """
-        h = z0["visual"].shape[1]
-        if h > 1:
-            if hist_actions is None or hist_actions.shape[1] != h - 1:
-                raise ValueError(f"rollout from {h} frames needs hist_actions (B, {h - 1}, Da), got "
-                                 f"{None if hist_actions is None else tuple(hist_actions.shape)}")
-            acts = torch.cat([hist_actions, actions], dim=1)  # (B, h - 1 + H, Da)
-        else:
-            acts = actions
-        act_emb = self.action_encoder(acts)  # (B, h - 1 + H, Da_emb)
-        # each frame's tokens are built once (its action is known) and the window is stacked from them
-        frames = list(tile_tokens(z0["visual"], z0["proprio"], act_emb[:, :h]).unbind(1))  # h x (B, N, D)
-        vis, pro = [], []
-        for t in range(actions.shape[1]):
-            n = len(frames)
-            nxt = self.predict_next(torch.stack(frames[max(0, n - self.num_hist) :], 1))
-            vis.append(nxt["visual"])
-            pro.append(nxt["proprio"])
-            if t + 1 < actions.shape[1]:
+        G, h = z0["visual"].shape[:2]
+        R, H = actions.shape[:2]
+        if R != G * group:
+            raise ValueError(f"rollout: {R} action rows for {G} observed contexts x group {group}")
+        if h > 1 and (hist_actions is None or hist_actions.shape[:2] != (G, h - 1)):
+            raise ValueError(f"rollout from {h} frames needs hist_actions ({G}, {h - 1}, Da), got "
+                             f"{None if hist_actions is None else tuple(hist_actions.shape)}")
+        dt = self.compute_dtype
+        rep = (lambda t: t) if group == 1 else (lambda t: t.repeat_interleave(group, dim=0))
+        vis, pro = z0["visual"].to(dt), z0["proprio"].to(dt)
+        acts = actions.to(dt) if h == 1 else torch.cat([rep(hist_actions.to(dt)), actions.to(dt)], dim=1)
+        act_emb = self.action_encoder(acts)  # (R, h - 1 + H, Da_emb), one call whatever the grouping
+        if group == 1:  # every frame is a row's own
+            shared, own = [], list(tile_tokens(vis, pro, act_emb[:, :h]).unbind(1))  # h x (R, N, D)
+        else:  # the observed frames before the last carry known actions: common to the group
+            shared = list(tile_tokens(vis[:, :-1], pro[:, :-1], act_emb[::group, : h - 1]).unbind(1))
+            own = [tile_tokens(rep(vis[:, -1:]), rep(pro[:, -1:]), act_emb[:, h - 1 : h])[:, 0]]
+        out_vis, out_pro = [], []
+        for t in range(H):
+            n = len(shared) + len(own)
+            start = max(0, n - self.num_hist)  # the window: frames start .. n - 1
+            win_shared = shared[start:]
+            win_own = own[max(0, start - len(shared)) :]
+            if win_shared:
+                nxt = self.predict_next_grouped(torch.stack(win_shared, 1), torch.stack(win_own, 1), group)
+            else:
+                nxt = self.predict_next(torch.stack(win_own, 1))
+            out_vis.append(nxt["visual"])
+            out_pro.append(nxt["proprio"])
+            if t + 1 < H:
                 if "tokens" in nxt:  # token_feedback: the whole predicted frame, its action dims replaced
                     keep = nxt["tokens"][..., : self.visual_dim + self.cfg.proprio_emb_dim]
                     step = tile_tokens(keep[:, None], act_emb[:, n : n + 1])
                 else:
                     step = tile_tokens(nxt["visual"][:, None], nxt["proprio"][:, None], act_emb[:, n : n + 1])
-                frames.append(step[:, 0])
-        return {"visual": torch.stack(vis, 1), "proprio": torch.stack(pro, 1)}
-
+                own.append(step[:, 0])
+        return {"visual": torch.stack(out_vis, 1), "proprio": torch.stack(out_pro, 1)}
