@@ -126,7 +126,7 @@ class DDPWM(WorldModel):
         """Next proprio embedding (B, Dp): mean of the primary's proprio outputs over the changed slots; a sample
         with no changed patch keeps its current proprio (nothing moves), like the copied background."""
         dv, dp = self.visual_dim, self.cfg.proprio_emb_dim
-        w = is_fg.float().unsqueeze(-1)  # (B, k, 1)
+        w = is_fg.to(fg.dtype).unsqueeze(-1)  # (B, k, 1)
         n = w.sum(1)  # (B, 1)
         mean = (fg[..., dv : dv + dp] * w).sum(1) / n.clamp(min=1)
         return torch.where(n > 0, mean, current[:, 0, dv : dv + dp])

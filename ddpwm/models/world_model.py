@@ -58,6 +58,8 @@ def nested(cls, value):
 
 class WorldModel(nn.Module):
     kind: str = "abstract"
+    #: ``rollout`` takes ``group`` (one observed context per group of action rows; ddpwm.planning.rollout)
+    rollout_groups: bool = True
 
     def __init__(self, cfg: WorldModelConfig, encoder: nn.Module | None = None):
         super().__init__()

@@ -16,6 +16,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ddpwm.conf import config_dir
+from ddpwm.models.precision import DTYPES
 
 #: the node holding every default (read by ``EvalConfig.default``)
 DEFAULT_NODE = config_dir() / "eval" / "default.yaml"
@@ -70,6 +71,7 @@ class EvalConfig:
     cost_mask: CostMask
     batch_episodes: int  # episodes planned at once (episodes x samples in one rollout)
     max_rollout_batch: int | None  # rows per rollout call; None: one call
+    dtype: str  # the model's inference precision: auto | fp32 | bf16 (ddpwm.models.precision.resolve_dtype)
     record_videos: int  # the first this many episodes are recorded
     video_fps: int
     progress: bool
@@ -83,6 +85,8 @@ class EvalConfig:
             )
         if not isinstance(self.cost_mask, CostMask):
             object.__setattr__(self, "cost_mask", CostMask(**dict(self.cost_mask)))
+        if self.dtype not in DTYPES:
+            raise ValueError(f"eval.dtype={self.dtype!r} is invalid: it must be one of {', '.join(DTYPES)}")
 
     @classmethod
     def default(cls, **overrides: Any) -> "EvalConfig":

@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 
 from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.envs.base import TaskEnv
+from ddpwm.models.precision import dtype_name, inference_copy, resolve_dtype
 from ddpwm.planning.config import EvalConfig, check_count
 from ddpwm.planning.cost import cost_mask
 from ddpwm.planning.instances import Instance, make_env, sample_instance
@@ -142,6 +143,7 @@ class MPCEvaluator:
             "frameskip": self.frameskip,
             "n_exec": c.n_exec,
             "context_frames": c.context_frames,
+            "dtype": dtype_name(resolve_dtype(c.dtype, self.device)),
             "alpha": c.alpha,
             "cost_mask": {"enabled": c.cost_mask.enabled, "threshold": c.cost_mask.threshold,
                           "dilation": c.cost_mask.dilation, "norm": c.cost_mask.norm},
@@ -228,7 +230,7 @@ class MPCEvaluator:
     def _decode(self, z: dict[str, torch.Tensor], row: int) -> np.ndarray:
         """Decoded imagined frames of one episode: (H, S, S, 3) uint8."""
         with torch.no_grad():
-            img = self.decoder({k: v[row : row + 1] for k, v in z.items()})[0]  # (H, 3, h, w)
+            img = self.decoder({k: v[row : row + 1].float() for k, v in z.items()})[0]  # (H, 3, h, w)
         if img.dtype != torch.uint8:
             img = (img.float().clamp(0, 1) * 255).round().to(torch.uint8)
         return img.permute(0, 2, 3, 1).cpu().numpy()
@@ -286,6 +288,8 @@ class MPCEvaluator:
         was_training = getattr(model, "training", False)
         if hasattr(model, "eval"):
             model.eval()
+        trained = model
+        model = inference_copy(model, resolve_dtype(c.dtype, self.device))  # itself in fp32, else a cast copy
         records: list[EpisodeRecord] = []
         decision_times: list[dict[str, float]] = []
         video_frames: dict[int, list[np.ndarray]] = {}
@@ -322,8 +326,8 @@ class MPCEvaluator:
         finally:
             bar_dec.close()
             bar_ep.close()
-            if was_training and hasattr(model, "train"):
-                model.train()
+            if was_training and hasattr(trained, "train"):
+                trained.train()
         records.sort(key=lambda r: r.index)
         env_metric = self._envs[0].primary_metric if self._envs else "success_rate"
         out = {

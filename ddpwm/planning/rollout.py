@@ -12,19 +12,40 @@ from ddpwm.planning.cost import goal_cost
 
 def chunked_rollout(
     model: Any, z0: dict[str, torch.Tensor], actions: torch.Tensor, hist: torch.Tensor | None = None,
-    max_batch: int | None = None,
+    max_batch: int | None = None, group: int = 1,
 ) -> dict[str, torch.Tensor]:
-    """``model.rollout`` over (M, ...) rows in chunks of ``max_batch`` rows (all at once by default)."""
+    """``model.rollout`` over (M, ...) action rows in chunks of at most ``max_batch`` rows (all at once by default).
+
+    ``group`` > 1: z0 / hist hold one context per group of ``group`` consecutive action rows (``WorldModel.rollout``'s
+    grouping); a chunk holds whole groups, or, when one group exceeds ``max_batch``, a slice of one group's rows
+    with its context repeated. A model without grouped rollouts (no ``rollout_groups``) gets the contexts repeated.
+    """
     M = actions.shape[0]
     step = max_batch or M
+    if group > 1 and not getattr(model, "rollout_groups", False):
+        rep = lambda t: t.repeat_interleave(group, dim=0)
+        z0, hist, group = {k: rep(v) for k, v in z0.items()}, None if hist is None else rep(hist), 1
 
-    def one(i: int) -> dict[str, torch.Tensor]:
-        z = {k: v[i : i + step] for k, v in z0.items()}
-        if hist is None:
-            return model.rollout(z, actions[i : i + step])
-        return model.rollout(z, actions[i : i + step], hist_actions=hist[i : i + step])
+    def one(rows: slice, ctx: slice, g: int) -> dict[str, torch.Tensor]:
+        n = rows.stop - rows.start
+        z = {k: v[ctx] for k, v in z0.items()}
+        h = None if hist is None else hist[ctx]
+        if g == 1 and z["visual"].shape[0] != n:  # a slice of one group's rows: its context repeated
+            z = {k: v.expand(n, *v.shape[1:]) for k, v in z.items()}
+            h = None if h is None else h.expand(n, *h.shape[1:])
+        kw = {} if g == 1 else {"group": g}
+        return model.rollout(z, actions[rows], **kw) if h is None else model.rollout(z, actions[rows], h, **kw)
 
-    outs = [one(i) for i in range(0, M, step)]
+    if group == 1:
+        chunks = [(slice(i, min(i + step, M)), slice(i, min(i + step, M)), 1) for i in range(0, M, step)]
+    elif step >= group:
+        per, n_groups = step // group, M // group  # whole groups per chunk
+        chunks = [(slice(i * group, min(i + per, n_groups) * group), slice(i, min(i + per, n_groups)), group)
+                  for i in range(0, n_groups, per)]
+    else:
+        chunks = [(slice(g * group + i, g * group + min(i + step, group)), slice(g, g + 1), 1)
+                  for g in range(M // group) for i in range(0, group, step)]
+    outs = [one(*c) for c in chunks]
     return outs[0] if len(outs) == 1 else {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
 
 
@@ -42,19 +63,17 @@ def rollout_cost(
 
     z0 (B, h, ...) the observed context, z_goal (B, 1, ...) the goal, mask (B, N) the cost mask or None,
     hist (B, h - 1, Da) the actions between the observed frames. All B x S candidates go through one rollout
-    (or chunks of ``max_batch`` rows); the cost is ``goal_cost`` on the last predicted frame (``mask_norm``: its
-    normalisation of the masked error).
+    (or chunks of ``max_batch`` rows) that computes what the S candidates of a problem share once (a grouped
+    rollout, ``WorldModel.rollout(..., group=S)``); the cost is ``goal_cost`` in fp32 on the last predicted frame
+    (``mask_norm``: its normalisation of the masked error), whatever dtype the model runs in.
     """
 
     def cost(actions: torch.Tensor) -> torch.Tensor:
         B, S, H, Da = actions.shape
         rep = lambda t: t.repeat_interleave(S, dim=0)  # (B, ...) -> (B * S, ...), problem-major
-        z = chunked_rollout(
-            model, {k: rep(v) for k, v in z0.items()}, actions.reshape(B * S, H, Da),
-            None if hist is None else rep(hist), max_batch,
-        )
-        last = {k: z[k][:, -1] for k in ("visual", "proprio")}  # (B * S, N, D), (B * S, Dp)
-        goal = {k: rep(z_goal[k][:, -1]) for k in ("visual", "proprio")}
+        z = chunked_rollout(model, z0, actions.reshape(B * S, H, Da), hist, max_batch, group=S)
+        last = {k: z[k][:, -1].float() for k in ("visual", "proprio")}  # (B * S, N, D), (B * S, Dp)
+        goal = {k: rep(z_goal[k][:, -1].float()) for k in ("visual", "proprio")}
         return goal_cost(last, goal, None if mask is None else rep(mask), alpha, mask_norm).reshape(B, S)
 
     return cost

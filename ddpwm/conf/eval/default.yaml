@@ -14,6 +14,7 @@ cost_mask:                # sparse MPC cost mask (Eq. 4)
   dilation: 1             # patches
   norm: masked            # the masked error divided by the masked patches |M|; all: by N (Eq. 4 as written)
 batch_episodes: 10        # episodes planned at once (episodes x samples in one rollout)
+dtype: auto               # the model's inference precision: auto (bf16 on CUDA and on CPUs with AMX/AVX512-BF16, else fp32) | fp32 | bf16 (accuracy: docs/benchmarks.md)
 max_rollout_batch: 1500   # rows per rollout call, a memory bound (estimate: a dense Push-T step at 1500 rows holds ~7 GB of MLP activations); null = one call
 record_videos: 3          # the first this many episodes get a video (real | goal | decoded imagined frame)
 video_fps: 10

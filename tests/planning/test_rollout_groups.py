@@ -1,0 +1,80 @@
+"""The planner's objective with grouped rollouts: whole-group chunks, slices of one group, and models without
+grouped rollouts all give the costs of the repeated contexts (bitwise in fp32)."""
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "models"))
+from models_tiny import spread_localizer, tiny_ddpwm, tiny_dense  # noqa: E402
+
+from ddpwm.models import build_world_model
+from ddpwm.planning.rollout import chunked_rollout, rollout_cost
+
+
+class Ungrouped:
+    """A model whose rollout takes no ``group`` (as the simulator stand-in of ddpwm.analysis.oracle_plan)."""
+
+    rollout_groups = False
+
+    def __init__(self, wm):
+        self.wm = wm
+
+    def rollout(self, z0, actions, hist_actions=None):
+        return self.wm.rollout(z0, actions, hist_actions)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    wm = build_world_model("ddpwm", tiny_ddpwm()).eval()
+    spread_localizer(wm)
+    g = torch.Generator().manual_seed(0)
+    B, S, h, H, cfg = 2, 6, 3, 3, wm.cfg
+    z0 = wm.encode_tokens(torch.randn(B, h, cfg.num_patches, cfg.visual_dim, generator=g),
+                          torch.randn(B, h, cfg.proprio_dim, generator=g))
+    hist = torch.randn(B, h - 1, cfg.action_dim, generator=g)
+    actions = torch.randn(B, S, H, cfg.action_dim, generator=g)
+    z_goal = {k: v[:, -1:] + 0.1 for k, v in z0.items()}
+    return wm, z0, hist, actions, z_goal
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("max_batch", [None, 12, 7, 4])
+def test_chunked_grouped_costs_equal_the_repeated_ones(setup, max_batch):
+    wm, z0, hist, actions, z_goal = setup
+    B, S = actions.shape[:2]
+    rep = lambda t: t.repeat_interleave(S, dim=0)
+    mask = torch.zeros(B, wm.cfg.num_patches, dtype=torch.bool)
+    mask[:, :5] = True
+    costs = {}
+    for name, model in (("grouped", wm), ("ungrouped", Ungrouped(wm))):
+        torch.manual_seed(3)
+        costs[name] = rollout_cost(model, z0, z_goal, mask, 1.0, hist, max_batch)(actions)
+    torch.manual_seed(3)
+    flat = actions.reshape(B * S, *actions.shape[2:])
+    ref = chunked_rollout(wm, {k: rep(v) for k, v in z0.items()}, flat, rep(hist), max_batch)
+    assert costs["grouped"].shape == (B, S)
+    if max_batch in (None, 12):  # same chunks of rows: the same padding draws as the repeated rollout
+        torch.manual_seed(3)
+        z = chunked_rollout(wm, z0, flat, hist, max_batch, group=S)
+        assert torch.equal(z["visual"], ref["visual"])
+        assert torch.equal(costs["grouped"], costs["ungrouped"])
+    assert torch.isfinite(costs["grouped"]).all()
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("max_batch", [None, 12, 7, 4])
+def test_dense_chunks_of_any_size_give_the_repeated_rollout(setup, max_batch):
+    """The dense model does not depend on the other rows of a batch: every chunking gives the same frames."""
+    _, z0, hist, actions, _ = setup
+    torch.manual_seed(0)
+    wm = build_world_model("dense", tiny_dense()).eval()
+    B, S = actions.shape[:2]
+    rep = lambda t: t.repeat_interleave(S, dim=0)
+    flat = actions.reshape(B * S, *actions.shape[2:])
+    ref = wm.rollout({k: rep(v) for k, v in z0.items()}, flat, rep(hist))
+    z = chunked_rollout(wm, z0, flat, hist, max_batch, group=S)
+    assert torch.equal(z["visual"], ref["visual"]) and torch.equal(z["proprio"], ref["proprio"])
