@@ -10,8 +10,8 @@
 One step = ``wm.predict(z, action)`` from a full history window (Push-T 3 x 196 tokens, Wall 1 x 196) on
 paper-scale, randomly initialised models (the cost does not depend on the weights, only on k). Both models run
 in the same process, alternating (the order flips every repetition), each timed call after an untimed warm-up;
-the figure is the median of ``reps`` calls, in fp32 and under bf16 autocast (``bf16``), and optionally with the
-model and inputs cast to bf16 once (``bf16-weights``: no per-op casts, which dominate autocast on CPU).
+the figure is the median of ``reps`` calls, in fp32, in the planner's bf16 fast path (``bf16``: the model cast
+once, ``ddpwm.models.precision``) and optionally under bf16 autocast (``bf16-autocast``: per-op casts).
 
 DDP-WM's cost depends on k = max(k_min, max changed count over the batch): it is measured at k = k_min (every
 sample has k_min changed patches) and, given a trained localizer checkpoint and a dataset, at the k a trained
@@ -28,8 +28,8 @@ of the paper-scale ones; the task is the checkpoints' env.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
+import os
 import statistics
 import time
 from contextlib import ExitStack, nullcontext
@@ -41,11 +41,13 @@ import torch
 
 from ddpwm.bench.common import changed_patches, machine, paper_models, step_inputs
 from ddpwm.models import DDPWM, WorldModel
+from ddpwm.models.precision import inference_copy
 from ddpwm.models.primary import sparse_size
 from ddpwm.utils.io import write_text_atomic
 
-#: fp32; bf16 autocast (weights fp32, cast per op); bf16-weights: the model and its inputs cast to bf16 once
-DTYPES = {"fp32": None, "bf16": torch.bfloat16, "bf16-weights": None}
+#: fp32; bf16: the planner's fast path (``ddpwm.models.precision.inference_copy``: the model cast to bf16 once, its
+#: linears packed for oneDNN on CPUs with bf16 instructions); bf16-autocast: fp32 weights, cast per op
+DTYPES = {"fp32": None, "bf16": None, "bf16-autocast": torch.bfloat16}
 
 
 def _autocast(dtype: torch.dtype | None, device: torch.device):
@@ -55,10 +57,9 @@ def _autocast(dtype: torch.dtype | None, device: torch.device):
 def make_step(wm: WorldModel, batch: int, dtype: str, changed: int | None, seed: int = 0) -> Callable[[], None]:
     """A no-argument callable running one timed prediction step of ``batch`` samples."""
     device = next(wm.parameters()).device
-    if dtype == "bf16-weights":
-        wm = copy.deepcopy(wm).to(torch.bfloat16)
-    in_dtype = torch.bfloat16 if dtype == "bf16-weights" else torch.float32
-    z, action = step_inputs(wm, batch, torch.Generator().manual_seed(seed), dtype=in_dtype)
+    if dtype == "bf16":
+        wm = inference_copy(wm, torch.bfloat16)
+    z, action = step_inputs(wm, batch, torch.Generator().manual_seed(seed))
     z = {k: v.to(device) for k, v in z.items()}
     action = action.to(device)
     ac = DTYPES[dtype]
@@ -102,7 +103,7 @@ def measure(
     dtype: str,
     ks: dict[str, int],
     reps: int = 3,
-    warmup_batch: int | None = 8,
+    warmup_batch: int | None = None,
 ) -> dict:
     """Throughput of dense and of DDP-WM at each named changed-patch count in ``ks``, alternating.
 
@@ -189,7 +190,7 @@ def run(
     batches: Iterable[int] = (128, 300),
     dtypes: Iterable[str] = ("fp32", "bf16"),
     reps: int = 3,
-    warmup_batch: int | None = 8,
+    warmup_batch: int | None = None,
     k_counts: dict[str, np.ndarray] | None = None,
     device: str = "cpu",
     models_for: Callable[[str], dict[str, WorldModel]] = paper_models,
@@ -207,8 +208,10 @@ def run(
                 kd = k_distribution(k_counts[task], batch, k_min)
                 ks.update({f"trained_{q}": v for q, v in kd["k_batch"].items()})
             for dtype in dtypes:
+                load0 = os.getloadavg()[0]
                 r = {"task": task, "batch": batch, "dtype": dtype, "k_min": k_min, "k_trained": kd,
                      "results": measure(models, batch, dtype, ks, reps, warmup_batch)}
+                r["load_average"] = [load0, os.getloadavg()[0]]
                 results["runs"].append(r)
                 if on_result is not None:
                     on_result(results)
@@ -283,8 +286,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--tasks", nargs="+", default=["pusht", "wall"])
     ap.add_argument("--batches", nargs="+", type=int, default=[128, 300])
     ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=list(DTYPES))
-    ap.add_argument("--reps", type=int, default=3)
-    ap.add_argument("--warmup-batch", type=int, default=8, help="batch of the untimed warm-up call (0: full batch)")
+    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--warmup-batch", type=int, default=0, help="batch of the untimed warm-up call (0: the timed batch)")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--localizer-ckpt", default=None, help="trained DDP-WM checkpoint (stage localizer or later)")
     ap.add_argument("--data", default=None, help="dataset folder whose validation split the localizer is run on")
@@ -294,6 +298,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--model", action="append", default=[], metavar="KIND=CKPT",
                     help="time trained checkpoints instead of paper-scale models: dense=... and ddpwm=... (stage lrm)")
     args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     models_for = paper_models
     if args.model:
         models_for, task = checkpoint_models(args.model, ap.error)

@@ -20,9 +20,11 @@ class MLP(nn.Module):
         self.fc1 = nn.Linear(dim, hidden)
         self.fc2 = nn.Linear(hidden, dim)
         self.drop = nn.Dropout(dropout)
+        self.fc1_has_gelu = False  # True once fc1 applies the GELU itself (ddpwm.models.precision.pack_linears)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.fc2(self.drop(F.gelu(self.fc1(x)))))
+        h = self.fc1(x)
+        return self.drop(self.fc2(self.drop(h if self.fc1_has_gelu else F.gelu(h))))
 
 
 def attention(q, k, v, attn_mask=None, dropout_p: float = 0.0, pad_to: int = 1) -> torch.Tensor:

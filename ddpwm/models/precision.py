@@ -82,9 +82,51 @@ def inference_copy(model: nn.Module, dtype: torch.dtype) -> nn.Module:
     finally:
         if encoder is not None:
             model.encoder = encoder
+    fast = fast.eval().requires_grad_(False)
+    if can_pack(fast):
+        pack_linears(fast)
     if encoder is not None:
         fast.encoder = encoder
-    return fast.eval().requires_grad_(False)
+    return fast
+
+
+class PackedLinear(nn.Module):
+    """Inference-only ``nn.Linear`` on oneDNN's CPU kernel with the weight pre-packed once (bf16: AMX tiles), its
+    bias and optionally the GELU fused into the matmul. ``weight`` / ``bias`` stay for code that reads them."""
+
+    def __init__(self, linear: nn.Linear, act: str = "none"):
+        super().__init__()
+        self.in_features, self.out_features, self.act = linear.in_features, linear.out_features, act
+        self.weight, self.bias = linear.weight, linear.bias
+        self.register_buffer("packed", torch.ops.mkldnn._reorder_linear_weight(linear.weight.detach(), None),
+                             persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = torch.ops.mkldnn._linear_pointwise(x.reshape(-1, self.in_features), self.packed, self.bias, self.act, [],
+                                               "none" if self.act == "gelu" else "")
+        return y.view(*x.shape[:-1], self.out_features)
+
+
+def can_pack(model: nn.Module) -> bool:
+    """oneDNN's packed bf16 linears apply: a bf16 model on a CPU with bf16 matmul instructions."""
+    p = next(model.parameters(), None)
+    return (p is not None and p.dtype == torch.bfloat16 and p.device.type == "cpu"
+            and torch.backends.mkldnn.is_available() and cpu_has_fast_bf16())
+
+
+def pack_linears(model: nn.Module, min_features: int = 64) -> nn.Module:
+    """Replace (in place) every ``nn.Linear`` of a bf16 CPU model whose in and out widths are >= ``min_features`` by
+    a ``PackedLinear``; an MLP's first layer takes its GELU in. Measured on this project's 2-core Xeon (AMX): the
+    localizer's 212 -> 768 + GELU 5x faster than ``F.linear`` + ``F.gelu`` in bf16 (docs/benchmarks.md)."""
+    from ddpwm.models.blocks import MLP
+
+    for module in list(model.modules()):
+        if isinstance(module, MLP) and isinstance(module.fc1, nn.Linear) and not module.fc1_has_gelu:
+            module.fc1, module.fc1_has_gelu = PackedLinear(module.fc1, "gelu"), True
+        for name, child in list(module.named_children()):
+            if isinstance(child, nn.Linear) and min(child.in_features, child.out_features) >= min_features:
+                setattr(module, name, PackedLinear(child))
+    return model
 
 
 @torch.no_grad()

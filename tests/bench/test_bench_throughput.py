@@ -17,9 +17,9 @@ def tiny_models(task):
 
 
 def test_run_returns_positive_figures_for_every_setting():
-    res = tp.run(["tiny"], [3], ["fp32", "bf16", "bf16-weights"], reps=1, k_counts={"tiny": np.array([1, 6, 2, 9])},
+    res = tp.run(["tiny"], [3], ["fp32", "bf16", "bf16-autocast"], reps=1, k_counts={"tiny": np.array([1, 6, 2, 9])},
                  models_for=tiny_models)
-    assert [r["dtype"] for r in res["runs"]] == ["fp32", "bf16", "bf16-weights"]
+    assert [r["dtype"] for r in res["runs"]] == ["fp32", "bf16", "bf16-autocast"]
     for r in res["runs"]:
         names = set(r["results"])
         assert names == {"dense", "ddpwm@k_min", "ddpwm@trained_p50", "ddpwm@trained_p90"}
