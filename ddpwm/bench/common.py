@@ -10,7 +10,11 @@ runs unchanged.
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
+import os
 import platform
+import shlex
+import sys
 import subprocess
 from typing import Iterator
 
@@ -79,8 +83,6 @@ def machine() -> dict[str, str | int]:
                 name = line.split(":", 1)[1].strip()
     except (OSError, subprocess.SubprocessError):
         pass
-    import os
-
     return {
         "cpu": name,
         "cores": os.cpu_count() or 0,
@@ -89,3 +91,21 @@ def machine() -> dict[str, str | int]:
         "python": platform.python_version(),
         "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none",
     }
+
+
+def now() -> str:
+    """UTC time to the minute, as the benchmark records write it."""
+    return dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+
+
+def run_record(prog: str, argv: list[str] | None) -> dict:
+    """The header of a benchmark's JSON record: the command line, machine, start time and load average (1 min);
+    ``finish_record`` adds the end time and load."""
+    args = sys.argv[1:] if argv is None else argv
+    return {"command": " ".join([prog, *map(shlex.quote, args)]), "machine": machine(), "started": now(),
+            "load_average_start": os.getloadavg()[0]}
+
+
+def finish_record(record: dict) -> dict:
+    record.update(finished=now(), load_average_end=os.getloadavg()[0])
+    return record

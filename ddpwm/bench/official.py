@@ -38,7 +38,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from ddpwm.bench.common import changed_patches, machine, paper_models
+from ddpwm.bench.common import changed_patches, finish_record, machine, paper_models, run_record
 from ddpwm.bench.throughput import alternate
 from ddpwm.models.precision import inference_copy
 from ddpwm.utils.io import write_text_atomic
@@ -220,8 +220,12 @@ def main(argv: list[str] | None = None) -> dict:
     if not (args.ddp_wm or args.dino_wm):
         ap.error("give --ddp-wm and/or --dino-wm (checkouts of the releases)")
     torch.set_num_threads(args.threads)
-    save = (lambda res: write_text_atomic(args.json, json.dumps(res, indent=1) + "\n")) if args.json else None
+    header = run_record("python -m ddpwm.bench.official", argv)
+    save = (lambda res: write_text_atomic(args.json, json.dumps({**header, **res}, indent=1) + "\n")) if args.json else None
     results = run(args.ddp_wm, args.dino_wm, args.batches, args.dtypes, args.reps, args.device, save)
+    results = {**finish_record(header), **results}
+    if save:
+        save(results)
     print(format_table(results))
     return results
 

@@ -39,7 +39,7 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 
-from ddpwm.bench.common import changed_patches, machine, paper_models, step_inputs
+from ddpwm.bench.common import changed_patches, finish_record, machine, paper_models, run_record, step_inputs
 from ddpwm.models import DDPWM, WorldModel
 from ddpwm.models.precision import inference_copy
 from ddpwm.models.primary import sparse_size
@@ -327,9 +327,11 @@ def main(argv: list[str] | None = None) -> dict:
             ap.error(f"--localizer-ckpt has {n_ckpt} patches, the paper-scale benchmark model {n_bench}: its changed "
                      f"counts do not transfer (print them with ddpwm.bench.throughput.localizer_counts instead)")
         k_counts = {task: localizer_counts(args.localizer_ckpt, args.data, args.k_samples, seed=0)}
-    save = (lambda res: write_text_atomic(args.json, json.dumps(res, indent=2))) if args.json else None
+    header = run_record("python -m ddpwm.bench.throughput", argv)
+    save = (lambda res: write_text_atomic(args.json, json.dumps({**header, **res}, indent=1) + "\n")) if args.json else None
     results = run(args.tasks, args.batches, args.dtypes, args.reps, args.warmup_batch or None, k_counts, args.device,
                   models_for=models_for, on_result=save)
+    results = {**finish_record(header), **results}
     if args.model:
         results["models"] = dict(m.split("=", 1) for m in args.model)
     if args.localizer_ckpt:
