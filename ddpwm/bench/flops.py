@@ -30,7 +30,7 @@ import torch.nn as nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from ddpwm.bench.common import changed_patches, paper_models, step_inputs
+from ddpwm.bench.common import changed_patches, finish_record, paper_models, run_record, step_inputs
 from ddpwm.models import DDPWM, WorldModel
 from ddpwm.utils.io import write_text_atomic
 
@@ -92,7 +92,8 @@ class _PartCounter:
 
 
 def count_step(wm: WorldModel, changed: int | None = None, seed: int = 0) -> dict:
-    """FLOPs of one prediction step (``wm.predict`` from a full history window) for one sample.
+    """FLOPs of one prediction step (``wm.predict`` from a full history window; the dense model's full forward over
+    the window) for one sample.
 
     Returns ``{"total": all-ops FLOPs, "linear_total": linear-only FLOPs, "parts": {part: FLOPs},
     "linear_parts": {...}, "other": FLOPs outside the parts, "k": primary length (DDP-WM)}``.
@@ -111,7 +112,10 @@ def count_step(wm: WorldModel, changed: int | None = None, seed: int = 0) -> dic
             stack.callback(h.remove)
         stack.callback(tracker.remove)
         with counter:
-            wm.predict(z, action)
+            if isinstance(wm, DDPWM):
+                wm.predict(z, action)
+            else:  # the full forward over the window, as DINO-WM counts it (predict skips the last block's
+                wm(wm.tokens(z, action))  # outputs at the earlier frames, which only the last frame's prediction needs)
     total = counter.get_total_flops()
     out = {
         "total": total,
@@ -173,12 +177,13 @@ def main(argv: list[str] | None = None) -> dict:
                     help="changed patches per sample for DDP-WM (default: k_min, so k = k_min)")
     ap.add_argument("--json", default=None, help="also write the raw figures here (atomically)")
     args = ap.parse_args(argv)
+    record = run_record("python -m ddpwm.bench.flops", argv)
     results = run(args.tasks, args.changed or (None,))
     print(format_table(results))
     print()
     print(PAPER_NOTE)
     if args.json:
-        write_text_atomic(args.json, json.dumps(results, indent=2))
+        write_text_atomic(args.json, json.dumps({**finish_record(record), "results": results}, indent=1) + "\n")
     return results
 
 

@@ -1,11 +1,13 @@
 """MPC decision time: one full CEM plan with DDP-WM and with the dense baseline, side by side in one run.
 
-    python -m ddpwm.bench.planning                                  # Push-T and CPU-demo settings
-    python -m ddpwm.bench.planning --settings pusht --samples 30 --iterations 2    # a shorter measurement
+    python -m ddpwm.bench.planning --settings pusht --iterations 1 --reps 3 --threads 1 --json plan.json
+    python -m ddpwm.bench.planning --settings pusht demo --samples 30 --iterations 2    # a shorter measurement
 
 A decision is what ``MPCEvaluator`` does per re-plan after encoding: ``CEMPlanner.plan`` over
 ``rollout_cost`` (all episodes x samples in one batched rollout, last-frame goal cost with the sparse cost
-mask). Models are randomly initialised -- decision time does not depend on the weights, except through the
+mask), through grouped rollouts (what the samples of a problem share is computed once, both models). Each model
+runs in the planner's dtype (``--dtypes``: bf16 is the fast path, ``ddpwm.models.precision``); the models
+alternate, each after an untimed warm-up plan of the timed size. Models are randomly initialised -- decision time does not depend on the weights, except through the
 number of patches DDP-WM's localizer flags, which is pinned with ``--changed`` (``ddpwm.bench.common``).
 
 Settings:
@@ -25,15 +27,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import time
 from dataclasses import dataclass
 
 import torch
 
-from ddpwm.bench.common import changed_patches, machine, paper_models
+from ddpwm.bench.common import changed_patches, finish_record, paper_models, run_record
 from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
+from ddpwm.models.precision import inference_copy
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.rollout import rollout_cost
 from ddpwm.utils.io import write_text_atomic
@@ -89,63 +93,93 @@ def random_problem(wm, episodes: int, gen: torch.Generator):
 
 
 @torch.no_grad()
-def decision_time(wm, s: Setting, samples: int, iterations: int, seed: int = 0) -> float:
-    """Seconds of one CEM plan (after one warm-up iteration)."""
-    gen = torch.Generator().manual_seed(seed)
-    z0, hist, z_goal, mask = random_problem(wm, s.episodes, gen)
-    cost = rollout_cost(wm, z0, z_goal, mask, alpha=1.0, hist=hist)
-    with changed_patches(wm, s.changed, seed=seed):
-        warm = CEMPlanner(s.horizon, min(samples, 8), min(s.elites, samples, 8), 1, seed=seed)  # allocations, caches
-        warm.plan(cost, s.episodes, wm.action_dim)
-        planner = CEMPlanner(s.horizon, samples, min(s.elites, samples), iterations, seed=seed)
-        t0 = time.perf_counter()
-        planner.plan(cost, s.episodes, wm.action_dim)
-        return time.perf_counter() - t0
+def decision_times(models: dict, s: Setting, samples: int, iterations: int, reps: int, seed: int = 0,
+                   device: str = "cpu") -> dict:
+    """Seconds of ``reps`` CEM plans of each model (``samples`` x ``iterations``), the models alternating (order
+    flipped every repetition), each after one untimed warm-up plan at the same size (allocations, caches)."""
+    plans = {}
+    for kind, wm in models.items():
+        gen = torch.Generator().manual_seed(seed)
+        z0, hist, z_goal, mask = random_problem(wm, s.episodes, gen)
+        to = lambda t: None if t is None else t.to(device)
+        z0, z_goal = {k: to(v) for k, v in z0.items()}, {k: to(v) for k, v in z_goal.items()}
+        cost = rollout_cost(wm.to(device), z0, z_goal, to(mask), alpha=1.0, hist=to(hist))
+
+        def plan(wm=wm, cost=cost):
+            with changed_patches(wm, s.changed, seed=seed):
+                CEMPlanner(s.horizon, samples, min(s.elites, samples), iterations, seed=seed).plan(
+                    cost, s.episodes, wm.action_dim, device=device)
+            if str(device).startswith("cuda"):
+                torch.cuda.synchronize()
+
+        plans[kind] = plan
+    for p in plans.values():
+        p()
+    times = {k: [] for k in plans}
+    for r in range(reps):
+        for kind in list(plans) if r % 2 == 0 else list(plans)[::-1]:
+            t0 = time.perf_counter()
+            plans[kind]()
+            times[kind].append(time.perf_counter() - t0)
+    return times
 
 
-def main(argv: list[str] | None = None) -> list[dict]:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m ddpwm.bench.planning", description=__doc__.split("\n")[0])
-    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--settings", nargs="+", default=["pusht"], choices=list(SETTINGS))
     parser.add_argument("--samples", type=int, default=None, help="override the setting's CEM samples")
     parser.add_argument("--iterations", type=int, default=None, help="override the setting's CEM iterations")
     parser.add_argument("--changed", type=int, default=None, help="patches DDP-WM's localizer flags per sample")
+    parser.add_argument("--dtypes", nargs="+", default=["bf16", "fp32"], choices=["fp32", "bf16"],
+                        help="bf16: the planner's fast path (ddpwm.models.precision.inference_copy)")
+    parser.add_argument("--reps", type=int, default=3, help="timed plans per model (median reported)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    parser.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--json", default=None, help="also write the record to this JSON file")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    info = machine()
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    record = run_record("python -m ddpwm.bench.planning", argv)
+    info = record["machine"]
     print(f"machine: {info['cpu']} ({info['cores']} cores, torch threads {info['torch_threads']}, "
-          f"load average {load:.1f}), gpu {info['gpu']}; randomly initialised models")
+          f"load average {record['load_average_start']:.1f}), gpu {info['gpu']}; randomly initialised models")
     rows = []
     for name in args.settings:
         s = SETTINGS[name]
         if args.changed is not None:
             s = Setting(**{**s.__dict__, "changed": args.changed})
         samples, iterations = args.samples or s.samples, args.iterations or s.iterations
-        models = paper_models("pusht") if name == "pusht" else demo_models()
-        times = {kind: decision_time(wm, s, samples, iterations) for kind, wm in models.items()}
         scale = (s.samples * s.iterations) / (samples * iterations)
-        for kind, t in times.items():
-            rows.append({
-                "setting": name, "kind": kind, "episodes": s.episodes, "samples": samples, "horizon": s.horizon,
-                "iterations": iterations, "changed_patches": s.changed if kind == "ddpwm" else None,
-                "measured_s": t, "full_plan_s": t * scale, "full_plan_extrapolated": scale != 1.0,
-                "full_samples": s.samples, "full_iterations": s.iterations,
-            })
-        speedup = times["dense"] / times["ddpwm"]
-        print(f"\n[{name}] {s.episodes} episode(s) x {samples} samples, horizon {s.horizon}, {iterations} iterations"
-              f"{'' if scale == 1 else f' (setting: {s.samples} x {s.iterations})'}, DDP-WM flags {s.changed} patches")
-        print(f"  {'model':8s} {'measured s':>11s} {'full plan s':>12s}")
-        for kind in ("dense", "ddpwm"):
-            full = times[kind] * scale
-            print(f"  {kind:8s} {times[kind]:11.2f} {full:12.1f}{'  (rescaled, linear in samples x iterations)' if scale != 1 else ''}")
-        print(f"  DDP-WM speed-up per decision: {speedup:.2f}x (issue target >= 7.5x at the Push-T setting)")
-        rows.append({"setting": name, "speedup": speedup})
+        base = paper_models("pusht") if name == "pusht" else demo_models()
+        for dtype in args.dtypes:
+            dt = torch.bfloat16 if dtype == "bf16" else torch.float32
+            models = {k: inference_copy(m.to(args.device), dt) for k, m in base.items()}
+            load0 = os.getloadavg()[0]
+            times = decision_times(models, s, samples, iterations, args.reps, device=args.device)
+            load = [load0, os.getloadavg()[0]]
+            med = {k: statistics.median(v) for k, v in times.items()}
+            for kind, secs in times.items():
+                rows.append({
+                    "setting": name, "dtype": dtype, "kind": kind, "episodes": s.episodes, "samples": samples,
+                    "horizon": s.horizon, "iterations": iterations,
+                    "changed_patches": s.changed if kind == "ddpwm" else None, "seconds": secs,
+                    "measured_s": med[kind], "full_plan_s": med[kind] * scale, "full_plan_extrapolated": scale != 1.0,
+                    "full_samples": s.samples, "full_iterations": s.iterations, "load_average": load,
+                })
+            speedup = med["dense"] / med["ddpwm"]
+            rows.append({"setting": name, "dtype": dtype, "speedup": speedup})
+            print(f"\n[{name}, {dtype}] {s.episodes} episode(s) x {samples} samples, horizon {s.horizon}, {iterations} "
+                  f"iterations{'' if scale == 1 else f' (setting: {s.samples} x {s.iterations})'}, DDP-WM flags "
+                  f"{s.changed} patches, median of {args.reps}, load average {load[0]:.1f} -> {load[1]:.1f}")
+            print(f"  {'model':8s} {'measured s':>11s} {'full plan s':>12s}")
+            for kind in ("dense", "ddpwm"):
+                print(f"  {kind:8s} {med[kind]:11.2f} {med[kind] * scale:12.1f}"
+                      f"{'  (rescaled, linear in samples x iterations)' if scale != 1 else ''}")
+            print(f"  DDP-WM speed-up per decision: {speedup:.2f}x")
+    record = {**finish_record(record), "reps": args.reps, "rows": rows}
     if args.json:
-        write_text_atomic(args.json, json.dumps({"machine": info, "load_average": load, "rows": rows}, indent=2) + "\n")
-    return rows
+        write_text_atomic(args.json, json.dumps(record, indent=1) + "\n")
+    return record
 
 
 if __name__ == "__main__":

@@ -1,31 +1,42 @@
-"""The benchmark report: reuses throughput runs, says what is absent, writes the dated page atomically."""
+"""The benchmark page: the committed docs/benchmarks.md is exactly what the committed records render, and the
+renderer reads the records of every benchmark (made here at a tiny size)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 
-from ddpwm.bench import report, throughput as tp
+from ddpwm.bench import planning, report, throughput as tp
 
 from test_bench_throughput import tiny_models
 
+ROOT = Path(__file__).resolve().parents[2]
 
-def test_report_from_throughput_json(tmp_path):
+
+def test_committed_page_is_rendered_from_the_committed_records():
+    records = ROOT / report.DEFAULT_RECORDS
+    notes = records / "notes.md"
+    text = report.render(report.load_records(records), notes.read_text() if notes.is_file() else None)
+    assert (ROOT / report.DEFAULT_OUT).read_text() == text, "run python -m ddpwm.bench.report from the repository root"
+    for name in report.RECORDS:  # every record carries its command, machine and load
+        rec = json.loads((records / report.RECORDS[name]).read_text())
+        assert rec["command"].startswith("python -m ddpwm.bench.") and "load_average_start" in rec and rec["machine"]
+
+
+def test_render_and_check(tmp_path):
     runs = tp.run(["tiny"], [2], ["fp32"], reps=1, k_counts={"tiny": np.array([1, 5])}, models_for=tiny_models)
-    src = tmp_path / "tp.json"
-    src.write_text(json.dumps(runs))
-    out = tmp_path / "docs" / "benchmarks.md"
-    note = tmp_path / "profile.txt"
-    note.write_text("localizer 42 %")
-    text = report.main(["--out", str(out), "--throughput-json", str(src), "--skip", "flops", "mpc", "train",
-                        "--attach", str(note)])
-    assert "localizer 42 %" in text
-    assert out.read_text() == text
-    assert "# Efficiency benchmarks (20" in text and "Load average" in text and "cores" in text
-    assert "python -m ddpwm.bench.report --out" in text
-    assert "| tiny [tp] | 2 | fp32 |" in text and "trained_p50" in text
-    assert not list(out.parent.glob(".*.tmp"))
-
-
-def test_optional_bench_reports_absence():
-    data, why = report.optional_bench("ddpwm.no_such_bench", [])
-    assert data is None and "not present" in why
+    rec = {"command": "python -m ddpwm.bench.throughput --tiny", "started": "s", "finished": "f",
+           "load_average_start": 1.0, "load_average_end": 2.0, **runs}
+    (tmp_path / "throughput.json").write_text(json.dumps(rec))
+    plan = planning.main(["--settings", "demo", "--samples", "4", "--iterations", "1", "--reps", "1", "--dtypes",
+                          "fp32", "--json", str(tmp_path / "planning.json")])
+    assert plan["rows"][-1]["speedup"] > 0
+    (tmp_path / "notes.md").write_text("## Notes\n\nlocalizer 42 %\n")
+    out = tmp_path / "benchmarks.md"
+    assert report.main(["--records", str(tmp_path), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| tiny | 2 | fp32 |" in text and "python -m ddpwm.bench.throughput --tiny" in text
+    assert "CEM decision, dense s / DDP-WM s" in text and "localizer 42 %" in text
+    assert report.main(["--records", str(tmp_path), "--out", str(out), "--check"]) == 0
+    out.write_text(text + "edited\n")
+    assert report.main(["--records", str(tmp_path), "--out", str(out), "--check"]) == 1
