@@ -21,6 +21,7 @@ from typing import Iterator
 import torch
 
 from ddpwm.models import DDPWM, WorldModel, build_world_model, paper_config
+from ddpwm.utils.memory import keep_host_memory
 
 #: the model kinds compared by the benchmarks (naive sparse costs DDP-WM minus the LRM)
 BENCH_KINDS = ("ddpwm", "dense")
@@ -100,10 +101,11 @@ def now() -> str:
 
 def run_record(prog: str, argv: list[str] | None) -> dict:
     """The header of a benchmark's JSON record: the command line, machine, start time and load average (1 min);
-    ``finish_record`` adds the end time and load."""
+    ``finish_record`` adds the end time and load. Every model of the process runs with freed host memory kept for
+    reuse, as the planner does (``ddpwm.utils.memory.keep_host_memory``, process-wide: the official code too)."""
     args = sys.argv[1:] if argv is None else argv
     return {"command": " ".join([prog, *map(shlex.quote, args)]), "machine": machine(), "started": now(),
-            "load_average_start": os.getloadavg()[0]}
+            "load_average_start": os.getloadavg()[0], "keep_host_memory": keep_host_memory()}
 
 
 def finish_record(record: dict) -> dict:

@@ -44,6 +44,7 @@ from ddpwm.models import DDPWM, WorldModel
 from ddpwm.models.precision import inference_copy
 from ddpwm.models.primary import sparse_size
 from ddpwm.utils.io import write_text_atomic
+from ddpwm.utils.memory import keep_host_memory
 
 #: fp32; bf16: the planner's fast path (``ddpwm.models.precision.inference_copy``: the model cast to bf16 once, its
 #: linears packed for oneDNN on CPUs with bf16 instructions); bf16-autocast: fp32 weights, cast per op
@@ -300,6 +301,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_host_memory()  # as the planner (and run_record) do
     models_for = paper_models
     if args.model:
         models_for, task = checkpoint_models(args.model, ap.error)

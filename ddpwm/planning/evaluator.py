@@ -46,6 +46,7 @@ from ddpwm.planning.instances import Instance, make_env, sample_instance
 from ddpwm.planning.normalize import Normalizer
 from ddpwm.planning.rollout import chunked_rollout, rollout_cost
 from ddpwm.planning.video import episode_frame, write_video
+from ddpwm.utils.memory import keep_host_memory
 
 log = logging.getLogger(__name__)
 
@@ -290,6 +291,8 @@ class MPCEvaluator:
             model.eval()
         trained = model
         model = inference_copy(model, resolve_dtype(c.dtype, self.device))  # itself in fp32, else a cast copy
+        if self.device.type == "cpu":
+            keep_host_memory()  # the fixed-size rollouts reuse their freed activations (ddpwm.utils.memory)
         records: list[EpisodeRecord] = []
         decision_times: list[dict[str, float]] = []
         video_frames: dict[int, list[np.ndarray]] = {}
