@@ -8,9 +8,10 @@ from models_tiny import spread_localizer, tiny_ddpwm, tiny_dense
 from ddpwm.models import build_world_model
 from ddpwm.models.precision import inference_copy, resolve_dtype, token_error
 
-#: relative RMS error of the bf16 visual tokens against fp32, per rollout step (bf16 keeps 8 bits of mantissa,
-#: ~4e-3 relative per rounding; measured ~1e-2 on these tiny models over 3 steps, docs/benchmarks.md at paper scale)
-REL_TOL = 3e-2
+#: relative RMS error of the bf16 visual tokens against fp32, per rollout step: bf16 keeps 8 bits of mantissa
+#: (~4e-3 relative per rounding); these tiny models measure 4e-3, 6e-3, 9e-3 over 3 steps, the bound leaves 2-3x
+#: room (paper-scale figures: docs/benchmarks.md, python -m ddpwm.bench.accuracy)
+REL_TOL = 2e-2
 
 
 def test_resolve_dtype():
