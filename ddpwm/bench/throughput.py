@@ -159,6 +159,8 @@ def profile_ddpwm(wm: DDPWM, batch: int, dtype: str, changed: int, top: int = 12
     """Where a DDP-WM step spends its time: seconds per part (module hooks) and the top ops by self time."""
     from torch.profiler import ProfilerActivity, profile
 
+    if dtype == "bf16":  # hook the modules of the copy that runs
+        wm = inference_copy(wm, torch.bfloat16)
     step = make_step(wm, batch, dtype, changed)
     step()  # warm-up
     part_s: dict[str, float] = {}
