@@ -299,15 +299,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(format_table(result))
     print(f"wrote {path}")
     if cfg.get("record"):
-        for record in landscape_records(result, cfg.get("record_seed"), cfg.get("record_minutes")):
+        for record in landscape_records(result, cfg.get("record_seed"), cfg.get("record_minutes"),
+                                        cfg.get("record_encoder")):
             append_record(cfg.record, "landscape", record)
         print(f"records added to {cfg.record}")
     return result
 
 
-def landscape_records(result: dict[str, Any], seed: int | None, minutes: float | None) -> list[dict[str, Any]]:
+def landscape_records(result: dict[str, Any], seed: int | None, minutes: float | None,
+                      encoder_name: str | None = None) -> list[dict[str, Any]]:
     """The ``docs/results/landscape.json`` records of a result (``ddpwm.utils.results``), one per measured
-    encoder: ``encoder`` is ``pixels``, ``random`` or the encoder's name; ``seed`` and ``minutes`` (its
+    encoder: ``encoder`` is ``pixels``, ``random`` or the selected encoder's name (``encoder_name`` when given:
+    two objectives train encoders of the same shape, hence the same name); ``seed`` and ``minutes`` (its
     pretraining seed and time) belong to the selected encoder, the baselines get null."""
 
     def num(v: Any) -> float | None:
@@ -318,7 +321,8 @@ def landscape_records(result: dict[str, Any], seed: int | None, minutes: float |
         if "absent" in r:
             continue
         baseline = label in ("pixels", "random")
-        out.append({"task": str(result["env"]), "encoder": label if baseline else str(r["encoder"]),
+        name = label if baseline else str(encoder_name or r["encoder"])
+        out.append({"task": str(result["env"]), "encoder": name,
                     "seed": None if baseline or seed is None else int(seed), "spearman": num(r["spearman"]),
                     "flat_far": num(r["flat_share"]), "change_share": num(r["change_share"]),
                     "minutes": None if baseline or minutes is None else float(minutes)})

@@ -26,6 +26,7 @@ output: ${abspath:outputs}/landscape/${env.name}.json
 record: null
 record_seed: null
 record_minutes: null
+record_encoder: null               # the selected encoder's name in the records (null: its own, e.g. ssl-vit-64px-p8-d96x3)
 
 # per task: the state dims whose Euclidean distance is the "true distance", a far pair's minimum distance and
 # the probe step towards the goal (one model step of the data policy, roughly), in state units. Deformable

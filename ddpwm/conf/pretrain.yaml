@@ -38,6 +38,16 @@ module:
   sparse_start_step: ${oc.select:env.pretrain.sparse_start_step,0}
   sparse_ramp_steps: ${oc.select:env.pretrain.sparse_ramp_steps,0}
   sparse_max_offset: ${oc.select:env.pretrain.sparse_max_offset,1}
+  # action-conditioned latent prediction against an EMA target (JEPA), VICReg variance / covariance against
+  # collapse, linear per-patch pixel reconstruction (ddpwm/training/encoder_objectives.py); 0 switches a term off
+  jepa_weight: 0.0
+  jepa_horizon: 3
+  ema_momentum: 0.996
+  predictor: {depth: 2, num_heads: 4, mlp_ratio: 2.0}
+  vc_weight: 0.0
+  cov_weight: 0.0
+  vc_target_std: 1.0
+  recon_weight: 0.0
   init_tau: 0.1
   change_threshold: 0.02
   warmup_steps: 50

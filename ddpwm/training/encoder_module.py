@@ -59,6 +59,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from ddpwm.models.encoders.ssl import SSLEncoderConfig, SSLViT, changed_patches, save_encoder_checkpoint
+from ddpwm.training.encoder_objectives import (
+    LatentPredictor,
+    PatchPixelDecoder,
+    ema_copy,
+    ema_update,
+    jepa_loss,
+    recon_loss,
+    vc_loss,
+)
 from ddpwm.utils.config import to_plain
 
 
@@ -106,6 +115,13 @@ class EncoderPretrainModule(L.LightningModule):
             (``data.frameskip`` below the task's): a change that is local over one frame need not be over five.
         idm_scale: length in token space of one summed z-scored action unit (the idm target's scale): larger
             makes the agent's coordinate a larger share of the token distance.
+        jepa_weight: weight of action-conditioned latent prediction against an EMA target encoder
+            (:mod:`ddpwm.training.encoder_objectives`); jepa_horizon: steps each start frame is rolled out;
+            ema_momentum: the target's EMA momentum per optimizer step; predictor: the
+            :class:`~ddpwm.training.encoder_objectives.LatentPredictor`'s depth, num_heads, mlp_ratio.
+        vc_weight / cov_weight: VICReg variance (per patch position, hinge at ``vc_target_std``) and
+            covariance terms on the online tokens, against collapse.
+        recon_weight: weight of the linear per-patch pixel reconstruction.
         init_tau: initial temperature of the contrastive critic (learned, in log space).
         change_threshold: pixel change (in [0, 1]) above which a patch counts as changed, for ``sparse``.
         export_path: where to write the frozen encoder; null = ``<trainer.default_root_dir>/encoder.pt``.
@@ -127,6 +143,14 @@ class EncoderPretrainModule(L.LightningModule):
         sparse_start_step: int = 0,
         sparse_ramp_steps: int = 0,
         sparse_max_offset: int = 1,
+        jepa_weight: float = 0.0,
+        jepa_horizon: int = 3,
+        ema_momentum: float = 0.996,
+        predictor: dict[str, Any] | None = None,
+        vc_weight: float = 0.0,
+        cov_weight: float = 0.0,
+        vc_target_std: float = 1.0,
+        recon_weight: float = 0.0,
         init_tau: float = 0.1,
         change_threshold: float = 0.02,
         warmup_steps: int = 50,
@@ -152,17 +176,30 @@ class EncoderPretrainModule(L.LightningModule):
                 "sparse_start_step": int(sparse_start_step),
                 "sparse_ramp_steps": int(sparse_ramp_steps),
                 "sparse_max_offset": int(sparse_max_offset),
+                "jepa_weight": float(jepa_weight),
+                "jepa_horizon": int(jepa_horizon),
+                "ema_momentum": float(ema_momentum),
+                "predictor": to_plain(predictor) or {},
+                "vc_weight": float(vc_weight),
+                "cov_weight": float(cov_weight),
+                "vc_target_std": float(vc_target_std),
+                "recon_weight": float(recon_weight),
                 "init_tau": float(init_tau),
                 "change_threshold": float(change_threshold),
                 "warmup_steps": int(warmup_steps),
                 "export_path": export_path,
             }
         )
-        if tc_weight <= 0 and idm_weight <= 0:
+        if max(tc_weight, idm_weight, jepa_weight, recon_weight) <= 0:
             raise ValueError(
-                f"EncoderPretrainModule: tc_weight ({tc_weight}) or idm_weight ({idm_weight}) must be > 0; the "
-                "sparse term alone is minimised by a constant encoder"
+                f"EncoderPretrainModule: one of tc_weight ({tc_weight}), idm_weight ({idm_weight}), jepa_weight "
+                f"({jepa_weight}) or recon_weight ({recon_weight}) must be > 0; the sparse and vc terms alone "
+                "are minimised by encoders that carry nothing of the scene"
             )
+        if jepa_horizon < 1:
+            raise ValueError(f"EncoderPretrainModule: jepa_horizon must be >= 1, got {jepa_horizon}")
+        if not 0.0 <= ema_momentum < 1.0:
+            raise ValueError(f"EncoderPretrainModule: ema_momentum must be in [0, 1), got {ema_momentum}")
         if sparse_start_step < 0 or sparse_ramp_steps < 0:
             raise ValueError(
                 f"EncoderPretrainModule: sparse_start_step ({sparse_start_step}) and sparse_ramp_steps "
@@ -183,12 +220,26 @@ class EncoderPretrainModule(L.LightningModule):
             if idm_weight > 0
             else None
         )
+        self.predictor = self.target_encoder = None
+        if jepa_weight > 0:
+            frameskip = int(settings.get("frameskip") or 1)
+            self.predictor = LatentPredictor(
+                self.enc_cfg.embed_dim, frameskip * self.env_action_dim, **(to_plain(predictor) or {})
+            )
+            self.target_encoder = ema_copy(self.encoder)
+        self.pixel_decoder = (
+            PatchPixelDecoder(self.enc_cfg.embed_dim, self.enc_cfg.patch_size) if recon_weight > 0 else None
+        )
 
     # ---- objective -------------------------------------------------------------------------------------
     def encode_windows(self, visual: torch.Tensor) -> torch.Tensor:
         """(B, T, 3, S, S) frames -> (B, T, N, D) patch tokens."""
+        return self.encode_with(self.encoder, visual)
+
+    @staticmethod
+    def encode_with(encoder: nn.Module, visual: torch.Tensor) -> torch.Tensor:
         B, T = visual.shape[:2]
-        return self.encoder(visual.flatten(0, 1)).unflatten(0, (B, T))
+        return encoder(visual.flatten(0, 1)).unflatten(0, (B, T))  # (B, T, N, D)
 
     def tc_loss(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Temporal-distance InfoNCE over all offsets k of the windows: (B, T, N, D) -> (loss, top-1 acc)."""
@@ -275,6 +326,23 @@ class EncoderPretrainModule(L.LightningModule):
         if hp.idm_weight > 0:
             out["idm"] = self.idm_loss(z, batch["action"])
             total = total + hp.idm_weight * out["idm"]
+        if hp.jepa_weight > 0:
+            if batch["action"].shape[-1] != self.predictor.action_embed.in_features:
+                raise ValueError(
+                    f"jepa: the predictor takes actions of width {self.predictor.action_embed.in_features} "
+                    f"(settings.frameskip x action_dim), the batch has {batch['action'].shape[-1]}"
+                )
+            with torch.no_grad():
+                target = self.encode_with(self.target_encoder, visual)  # (B, T, N, D)
+            out["jepa"] = jepa_loss(self.predictor, z, target, batch["action"], hp.jepa_horizon)
+            total = total + hp.jepa_weight * out["jepa"]
+        if hp.vc_weight > 0 or hp.cov_weight > 0:
+            out["vc_var"], out["vc_cov"] = vc_loss(z.flatten(0, 1), hp.vc_target_std)
+            total = total + hp.vc_weight * out["vc_var"] + hp.cov_weight * out["vc_cov"]
+        if hp.recon_weight > 0:
+            out["recon"] = recon_loss(self.pixel_decoder, z.flatten(0, 1), visual.flatten(0, 1),
+                                      self.enc_cfg.image_size)
+            total = total + hp.recon_weight * out["recon"]
         if hp.sparse_weight > 0:
             weight = self.sparse_weight_at(self.current_step() if step is None else step)
             out["sparse"] = self.sparse_loss(z, visual)
@@ -284,6 +352,10 @@ class EncoderPretrainModule(L.LightningModule):
         return out
 
     # ---- Lightning -------------------------------------------------------------------------------------
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        if self.target_encoder is not None:  # after the optimizer step
+            ema_update(self.target_encoder, self.encoder, self.hparams.ema_momentum)
+
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         out = self.losses(batch)
         self.log_dict({f"train/{k}": v for k, v in out.items()}, prog_bar=True, batch_size=batch["visual"].shape[0])
@@ -315,6 +387,8 @@ class EncoderPretrainModule(L.LightningModule):
         hp = self.hparams
         meta = {
             "objective": {"tc": hp.tc_weight, "idm": hp.idm_weight, "sparse": hp.sparse_weight,
+                          "jepa": hp.jepa_weight, "jepa_horizon": hp.jepa_horizon, "vc": hp.vc_weight,
+                          "cov": hp.cov_weight, "recon": hp.recon_weight,
                           "sparse_start_step": hp.sparse_start_step, "sparse_ramp_steps": hp.sparse_ramp_steps,
                           "sparse_max_offset": hp.sparse_max_offset},
             "global_step": int(self.global_step) if self._trainer is not None else 0,
