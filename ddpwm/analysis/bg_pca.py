@@ -1,6 +1,14 @@
 """PCA of background updates: ground truth vs the LRM's predictions (paper Appendix A, Figure 6).
 
     python -m ddpwm.analysis.bg_pca --ckpt outputs/pusht/lrm/checkpoints/last.ckpt --data data/pusht --out runs/pca
+    python -m ddpwm.analysis.bg_pca --encoder tcidm=enc_a.pt --encoder jepa=enc_b.pt --data data/pusht --out runs/pca
+
+With ``--encoder`` (repeatable, ``label=path`` of an ``encoder=ssl`` checkpoint, or ``label=random`` for an
+untrained encoder of the first checkpoint's shape) no world model is involved: the background is the set of
+patches whose pixels did not change over one model step (``--frameskip`` env steps; the sparsity term's
+``changed_patches``), and the update of each is that encoder's ``z_{t+1} - z_t``. Encoders trained with
+different objectives on the same frames then show whether a low-rank background update comes from the world or
+from the objective.
 
 For seeded validation windows, one DDP-WM step from the observed history: at every background patch (not
 flagged by the localizer) the ground-truth update is ``z_{t+1} - z_t`` of the visual token, the LRM's is its
@@ -19,7 +27,10 @@ import torch
 
 from ddpwm.analysis.common import markdown_table, run_dir, save_figure, write_json
 from ddpwm.checkpoints import load_ddpwm_checkpoint
+from ddpwm.data.reader import TrajectoryDataset
+from ddpwm.data.split import split_episodes
 from ddpwm.data.windows import validation_windows
+from ddpwm.models.encoders.ssl import SSLViT, changed_patches, load_encoder_checkpoint
 from ddpwm.utils.io import write_text_atomic
 
 LEVELS = (0.9, 0.95, 0.99)
@@ -53,9 +64,72 @@ def updates(ckpt: str, data: str, samples: int = 200, seed: int = 0, batch_size:
     return torch.cat(gt), torch.cat(pred), meta
 
 
+def frame_pairs(data: str, frameskip: int, samples: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``samples`` seeded frame pairs one model step apart from the validation episodes of ``data`` (the
+    DataModule's split): two (M, 3, S, S) uint8 tensors."""
+    ds = TrajectoryDataset(data)
+    _, val = split_episodes(len(ds), 0.1, 42)
+    lengths = np.asarray(ds.episode_lengths)
+    val = val[lengths[val] > frameskip]
+    if len(val) == 0:
+        raise ValueError(f"{data}: no validation episode longer than frameskip={frameskip} steps")
+    rng = np.random.default_rng(seed)
+    a, b = [], []
+    for i in rng.choice(val, size=samples):
+        t = int(rng.integers(0, lengths[i] - frameskip))
+        f = ds.frames(int(i), [t, t + frameskip])  # (2, S, S, 3)
+        a.append(f[0])
+        b.append(f[1])
+    def to_t(x):
+        return torch.from_numpy(np.stack(x)).permute(0, 3, 1, 2).contiguous()
+
+    return to_t(a), to_t(b)
+
+
+def encoder_updates(encoder: torch.nn.Module, before: torch.Tensor, after: torch.Tensor, threshold: float = 0.02,
+                    batch_size: int = 32) -> torch.Tensor:
+    """An encoder's token updates ``z(after) - z(before)`` at the patches whose pixels did not change: (M', D)."""
+    out = []
+    for i in range(0, len(before), batch_size):
+        x, y = before[i : i + batch_size], after[i : i + batch_size]
+        with torch.no_grad():
+            dz = encoder(y) - encoder(x)  # (B, N, D)
+        moved = changed_patches(x, y, encoder.image_size, encoder.patch_size, threshold)  # (B, N)
+        out.append(dz[~moved].float())
+    return torch.cat(out)
+
+
+def encoder_main(args: argparse.Namespace) -> dict:
+    encoders: dict[str, torch.nn.Module] = {}
+    first = None
+    for spec in args.encoder:
+        label, _, path = spec.partition("=")
+        if not path:
+            raise ValueError(f"--encoder {spec!r}: expected label=path/to/encoder.pt (or label=random)")
+        if path == "random":
+            encoders[label] = path  # built once the first checkpoint's shape is known
+            continue
+        enc, _ = load_encoder_checkpoint(path)
+        first = first or enc.cfg
+        encoders[label] = enc
+    if first is None:
+        raise ValueError("--encoder: give at least one checkpoint (label=random takes its shape)")
+    encoders = {k: (SSLViT(first).freeze() if v == "random" else v) for k, v in encoders.items()}
+    before, after = frame_pairs(args.data, args.frameskip, args.samples, args.seed)
+    curves = {k: explained_variance(encoder_updates(e, before, after)) for k, e in encoders.items()}
+    res = {"mode": "encoder", "samples": args.samples, "seed": args.seed, "frameskip": args.frameskip,
+           "data": args.data, "encoders": dict(spec.partition("=")[::2] for spec in args.encoder),
+           "curves": {k: v[: args.components].tolist() for k, v in curves.items()},
+           "components_for": {k: {str(l): components_for(v, l) for l in LEVELS} for k, v in curves.items()}}
+    return res
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--ckpt", required=True, help="a DDP-WM checkpoint of stage lrm")
+    ap.add_argument("--ckpt", help="a DDP-WM checkpoint of stage lrm")
+    ap.add_argument("--encoder", action="append", default=[],
+                    help="label=encoder.pt (repeatable; label=random: untrained, the first checkpoint's shape)")
+    ap.add_argument("--frameskip", type=int, default=5, help="--encoder: env steps of one model step")
     ap.add_argument("--data", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--samples", type=int, default=200)
@@ -63,6 +137,18 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch-size", type=int, default=16)
     args = ap.parse_args(argv)
+    if bool(args.ckpt) == bool(args.encoder):
+        ap.error("give either --ckpt (a DDP-WM checkpoint) or --encoder label=path (one or more)")
+    if args.encoder:
+        res = encoder_main(args)
+        out = run_dir(args.out)
+        write_json(out / "bg_pca.json", res)
+        rows = [[k, *(v[str(l)] for l in LEVELS)] for k, v in res["components_for"].items()]
+        table = markdown_table(["encoder", *(f"components for {int(l * 100)} %" for l in LEVELS)], rows)
+        write_text_atomic(out / "bg_pca.md", f"# PCA of background updates of encoders (Appendix A)\n\n{table}\n\n"
+                          f"{args.samples} frame pairs {args.frameskip} env steps apart from {args.data}\n")
+        print(table)
+        return res
     gt, pred, meta = updates(args.ckpt, args.data, args.samples, args.seed, args.batch_size)
     if len(gt) < 2:
         raise ValueError(f"only {len(gt)} background update vectors: the localizer flags (almost) every patch")

@@ -135,3 +135,32 @@ def test_trained_localizer_counts(tiny_world):
     counts = localizer_counts(tiny_world["ckpt"]["localizer"], tiny_world["data"], samples=8, seed=0)
     assert counts.shape == (8,) and ((counts >= 0) & (counts <= 16)).all() and counts.max() > 0
     assert k_distribution(counts, batch=4, k_min=4)["k_batch"]["p50"] >= 4
+
+
+def test_bg_pca_of_encoders_without_a_world_model(tiny_world, tmp_path):
+    from ddpwm.models.encoders.ssl import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
+
+    ckpt = save_encoder_checkpoint(SSLViT(SSLEncoderConfig(image_size=56, patch_size=14, embed_dim=16, depth=1,
+                                                           num_heads=2)), tmp_path / "enc.pt")
+    res = bg_pca.main(["--encoder", f"trained={ckpt}", "--encoder", "untrained=random", "--data", tiny_world["data"],
+                       "--out", str(tmp_path / "pca"), "--samples", "12", "--frameskip", "2", "--components", "8"])
+    assert set(res["curves"]) == {"trained", "untrained"} and res["mode"] == "encoder"
+    for curve in res["curves"].values():
+        assert all(a <= b + 1e-9 for a, b in zip(curve, curve[1:])) and 0 < curve[-1] <= 1 + 1e-9
+    assert "components for 90 %" in (tmp_path / "pca" / "bg_pca.md").read_text()
+    with pytest.raises(SystemExit):
+        bg_pca.main(["--data", tiny_world["data"], "--out", str(tmp_path)])  # neither --ckpt nor --encoder
+
+
+def test_encoder_updates_keep_only_the_patches_whose_pixels_did_not_change():
+    from ddpwm.analysis.landscape import PixelPatches
+    from ddpwm.models.encoders.ssl import changed_patches
+
+    before = torch.zeros(2, 3, 32, 32, dtype=torch.uint8)
+    after = before.clone()
+    after[0, :, :8, :8] = 255  # one patch of 16 changes in the first pair, none in the second
+    enc = PixelPatches(32, 8)
+    upd = bg_pca.encoder_updates(enc, before, after)
+    assert upd.shape == (15 + 16, 192)
+    assert int((~changed_patches(before, after, 32, 8, 0.02)).sum()) == 31
+    assert torch.all(upd == 0)  # pixel tokens of unchanged patches do not move
