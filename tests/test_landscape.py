@@ -101,6 +101,22 @@ def test_landscape_command_end_to_end(tmp_path, capsys):
     assert "spearman" in capsys.readouterr().out
 
 
+def test_baselines_alone_and_the_objective_named_in_the_records(tmp_path):
+    # `~encoder`: only the baselines are measured; record_encoder names an encoder whose shape name is shared
+    out, rec = tmp_path / "landscape.json", tmp_path / "results.json"
+    small = ["env=wall", "image_size=32", "num_states=16", "num_pairs=40", "num_probes=8", "num_transitions=4",
+             "pixels.image_size=32", f"output={out}", f"record={rec}"]
+    result = ls.main([*small, "~encoder", "baselines=[pixels]"])
+    assert set(result["encoders"]) == {"pixels"}
+    ckpt = save_encoder_checkpoint(
+        SSLViT(SSLEncoderConfig(image_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2)), tmp_path / "e.pt"
+    )
+    ls.main([*small, "encoder=ssl", f"ckpt={ckpt}", "encoder.image_size=32", "baselines=[]", "record_seed=0",
+             "record_encoder=ssl-jepa-32px"])
+    names = sorted(r["encoder"] for r in json.loads(rec.read_text()))
+    assert names == ["pixels", "ssl-jepa-32px"]
+
+
 def test_landscape_on_rope_scores_against_the_chamfer_distance(tmp_path):
     # the deformable tasks: the true distance is env.eval_state's Chamfer distance of the particle sets, and the
     # probe one step closer moves the particles part of the way to the goal's

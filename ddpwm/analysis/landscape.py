@@ -282,7 +282,8 @@ def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:
             if name == "pixels":
                 encoders[name] = cfg.pixels
             else:  # a group option of ddpwm/conf/encoder, composed like the selected one
-                base = [o for o in overrides if not o.lstrip("+~").startswith(("encoder=", "encoder."))]
+                base = [o for o in overrides if not (o.lstrip("+~").startswith(("encoder=", "encoder."))
+                                                     or o.lstrip("+~") == "encoder")]
                 encoders[name] = hydra_compose(config_name="landscape", overrides=base + [f"encoder={name}"]).encoder
         if cfg.get("encoder") is not None:  # labelled by its group option, as the baselines
             chosen = [o.split("=", 1)[1] for o in overrides if o.lstrip("+").startswith("encoder=")]
