@@ -30,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from ddpwm.conf import config_dir
 from ddpwm.envs import ENV_IDS
 from ddpwm.envs import env_id as resolve_env_id
+from ddpwm.planning import evaluate
 from ddpwm.planning.evaluate import evaluate_checkpoint, summary
 from ddpwm.utils.results import append_record
 
@@ -91,19 +92,11 @@ OmegaConf.register_new_resolver("plan_task", _plan_task, replace=True)
 
 
 def planning_record(task: str, results: dict, seed: int | None) -> dict:
-    """The ``docs/results/planning.json`` record of an evaluation (``ddpwm.utils.results``): successes for the
-    success-rate tasks (null for Chamfer ones), the mean final distance (Chamfer, or the task's state distance),
-    the mean decision time; ``seed`` is the training seed of the evaluated model."""
-    chamfer = results["primary_metric"] == "chamfer"
-    finals = [e["final"].get("chamfer" if chamfer else "state_dist") for e in results["episodes_detail"]]
-    finals = [float(f) for f in finals if f is not None]
-    return {
-        "task": task, "model": results["model_kind"], "seed": None if seed is None else int(seed),
-        "episodes": int(results["episodes"]),
-        "successes": None if chamfer else int(sum(bool(e["success"]) for e in results["episodes_detail"])),
-        "final_distance": sum(finals) / len(finals) if finals else None,
-        "decision_s": float(results["decision_time_s"]), "k": None,
-    }
+    """The ``docs/results/planning.json`` record of plan.py's ``results`` (``ddpwm.planning.evaluate.planning_record``):
+    ``seed`` is the training seed of the evaluated model, ``k`` the mean flagged patches of a sparse model."""
+    return evaluate.planning_record(task, results["model_kind"], results["episodes_detail"],
+                                    chamfer=results["primary_metric"] == "chamfer", seed=seed,
+                                    decision_s=results["decision_time_s"], k=results.get("changed_mean"))
 
 
 def plan(cfg: DictConfig, out_dir: str | Path) -> dict:

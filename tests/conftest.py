@@ -113,3 +113,24 @@ def cfg_train(tmp_path, smoke_data_root):
 def cfg_pretrain(tmp_path, smoke_data_root):
     """``cfg_pretrain(*overrides) -> (cfg, overrides)`` of a smoke encoder pretraining under this test's tmp_path."""
     return _smoke_config_factory(_compose_pretrain, tmp_path, smoke_data_root)
+
+
+@pytest.fixture(scope="session")
+def smoke_ssl_chain(tmp_path_factory, smoke_data_root, train_script):
+    """A tiny trained DDP-WM chain (``stage=all debug=smoke``, one epoch of two batches per stage) on a tiny
+    self-supervised encoder file (``encoder=ssl``, 56 px, 4 x 4 patches): the experiment folder, with
+    ``encoder/encoder.pt`` and ``{localizer,primary,lrm}/checkpoints``. Its checkpoints plan on Wall at 56 px."""
+    from ddpwm.models.encoders.ssl import SSLEncoderConfig, SSLViT, save_encoder_checkpoint
+
+    root = tmp_path_factory.mktemp("ssl_chain")
+    torch.manual_seed(0)
+    encoder = root / "smoke" / "encoder" / "encoder.pt"
+    save_encoder_checkpoint(SSLViT(SSLEncoderConfig(image_size=56, patch_size=14, embed_dim=16, depth=1,
+                                                    num_heads=2)), encoder)
+    overrides = _smoke_overrides(root, smoke_data_root, "stage=all", "encoder=ssl", f"encoder.ckpt={encoder}",
+                                 "encoder.image_size=56", "encoder.patch_size=14", "trainer.max_epochs=1",
+                                 "trainer.limit_train_batches=2", "trainer.limit_val_batches=1")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DDPWM_CACHE_DIR", str(root / "cache"))
+        train_script.run(_compose_train(overrides), overrides)
+    return root / "smoke"

@@ -9,7 +9,9 @@ lead the planner to the goal even when the predictions are exact. This command i
 same closed-loop CEM MPC (``MPCEvaluator``, same seeds, cost mask, step budget) with a "world model" whose
 rollout steps copies of the simulator and encodes the frames it renders. Its success rate is the ceiling of any
 world model trained on that encoder with that planner budget; ``--cost state`` replaces the encoder cost by the
-true state MSE (the ceiling of the planner budget alone).
+true state MSE (the ceiling of the planner budget alone). ``--cost nothing`` is the floor: no action at all, each
+episode scored at its start state against its goal (same instances and seeds), which is what a model must beat on
+Rope and Granular.
 
 The model is privileged: it implements the evaluator's ``observe(infos)`` hook, so ``MPCEvaluator`` hands it
 the env's info dict (the simulator state) of each frame it encodes, and it works on every task whose env has
@@ -34,10 +36,15 @@ from ddpwm.data.split import dataset_stats
 from ddpwm.models.encoders import build_encoder
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.config import EvalConfig
+from ddpwm.planning.evaluate import planning_record
 from ddpwm.planning.evaluator import MPCEvaluator
-from ddpwm.planning.instances import make_env
+from ddpwm.planning.instances import make_env, sample_instance
 from ddpwm.planning.normalize import Normalizer
 from ddpwm.utils.io import write_text_atomic
+from ddpwm.utils.results import append_record
+
+#: the planning-results model name of each --cost that is recorded (--cost state is a planner ablation, not recorded)
+RECORDED = {"encoder": "oracle", "nothing": "nothing"}
 
 
 def state_from_proprio(env_name: str, env: Any) -> Callable[[np.ndarray], np.ndarray]:
@@ -177,13 +184,43 @@ class SimulatorWorldModel:
         return {"visual": vis, "proprio": torch.from_numpy(pro), "state": torch.from_numpy(states)}
 
 
+def do_nothing(env_id: str, env_kwargs: dict, config: EvalConfig, dataset: Any = None,
+               goal_steps: int | None = None) -> dict[str, Any]:
+    """The floor of planning: each of ``config.episodes`` evaluation instances (``sample_instance``, the seeds of
+    ``MPCEvaluator``) scored at its start state, no action taken. Returns ``MPCEvaluator.run``'s keys
+    (``metrics``, ``episodes``, ``decision_times`` (none), ``settings``)."""
+    env = make_env(env_id, env_kwargs)
+    episodes = []
+    for index in range(config.episodes):
+        inst = sample_instance(env, index, config.seed, dataset, goal_steps)
+        env.reset(seed=inst.seed, options={"state": inst.start_state})
+        ev = env.eval_state(inst.goal_state, env.get_state())
+        episodes.append({"index": index, "seed": inst.seed, "success": bool(ev["success"]), "env_steps": 0,
+                         "decisions": 0, "final": {k: float(v) for k, v in ev.items()
+                                                   if k != "success" and np.isscalar(v)}, "actions": []})
+    success = np.array([e["success"] for e in episodes], dtype=float)
+    metrics = {"success_rate": float(success.mean()),
+               "success_rate_stderr": float(success.std() / np.sqrt(len(success))), "episodes": float(len(success))}
+    if env.primary_metric == "chamfer":
+        ch = np.array([e["final"]["chamfer"] for e in episodes])
+        metrics.update(chamfer_mean=float(ch.mean()), chamfer_std=float(ch.std()))
+    settings = {"env_id": env_id, "env_kwargs": env_kwargs, "episodes": config.episodes, "seed": config.seed,
+                "episode_seeds": "seed * n + 1", "step_budget_env_steps": 0, "policy": "nothing",
+                "goal": "dataset segment replay" if dataset is not None and goal_steps else "env.sample_start_goal",
+                "goal_steps": goal_steps if dataset is not None else None}
+    return {"metrics": metrics, "episodes": episodes, "decision_times": [], "settings": settings}
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.oracle_plan", description=__doc__.split("\n")[0])
     p.add_argument("--env", default="wall", help="wall, pointmaze, pusht (any task with set_state for --cost encoder)")
     p.add_argument("--env-kwargs", default="{}", help="JSON, e.g. '{\"image_size\": 64}'")
     p.add_argument("--encoder", default=None, help="JSON encoder config (ddpwm/conf/encoder/*), required for --cost encoder")
-    p.add_argument("--cost", nargs="+", default=["encoder"], choices=["encoder", "state"])
-    p.add_argument("--data", required=True, help="training dataset folder: the action/proprio scaling (dataset_stats)")
+    p.add_argument("--cost", nargs="+", default=["encoder"], choices=["encoder", "state", "nothing"],
+                   help="encoder: true dynamics, the encoder's cost; state: true dynamics, state MSE; nothing: no "
+                        "action at all (the floor)")
+    p.add_argument("--data", default=None, help="training dataset folder: the action/proprio scaling (dataset_stats);"
+                                                " required unless --cost nothing alone")
     p.add_argument("--frameskip", type=int, default=None, help="default: the env config's")
     p.add_argument("--episodes", type=int, default=10)
     defaults = EvalConfig.default()
@@ -200,7 +237,15 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--goal-horizon", type=int, default=5, help="model steps of a goal segment (with --goal-data)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="outputs/oracle_plan")
+    p.add_argument("--record", default=None,
+                   help="results file (docs/results/planning.json) to add the encoder-cost row (model oracle) and the "
+                        "nothing row (model nothing) to; needs a single --step-budget")
+    p.add_argument("--record-seed", type=int, default=None, help="the record's seed (null: no trained model)")
     args = p.parse_args(argv)
+    if args.record and len(args.step_budget) > 1:
+        p.error("--record takes one --step-budget (a record is one row per task, model and seed)")
+    if args.data is None and set(args.cost) - {"nothing"}:
+        p.error("--data is required for --cost encoder / state (the action and proprio scaling)")
     torch.set_num_threads(args.threads)
 
     from omegaconf import OmegaConf
@@ -215,7 +260,7 @@ def main(argv: list[str] | None = None) -> dict:
     frameskip = args.frameskip or int(env_cfg["frameskip"])
     alpha = float(env_cfg["planner"]["alpha"]) if args.alpha is None else args.alpha
 
-    stats = dataset_stats(args.data)
+    stats = dataset_stats(args.data) if args.data else None
     encoder = None
     if "encoder" in args.cost:
         if not args.encoder:
@@ -229,9 +274,22 @@ def main(argv: list[str] | None = None) -> dict:
         goal_ds = TrajectoryDataset(args.goal_data)
     out = Path(args.out)
     rows = []
+    records: list[tuple[str, dict]] = []  # (cost, the run's output) for --record
+    defaults_nothing = defaults.replace(episodes=args.episodes, seed=args.seed, step_budget=1, alpha=0.0)
     for cost in args.cost:
-        for budget in args.step_budget:
-            name = f"{cost}-budget{budget}"
+        for budget in ([None] if cost == "nothing" else args.step_budget):
+            name = "nothing" if cost == "nothing" else f"{cost}-budget{budget}"
+            if cost == "nothing":
+                t0 = time.perf_counter()
+                res = do_nothing(args.env, env_kwargs, defaults_nothing, goal_ds,
+                                 frameskip * args.goal_horizon if goal_ds else None)
+                write_text_atomic(out / name / "results.json", json.dumps(res, indent=1, default=float))
+                row = {"name": name, "cost": cost, "step_budget": 0, **res["metrics"],
+                       "wall_s": round(time.perf_counter() - t0, 1), "encoder": None}
+                rows.append(row)
+                records.append((cost, res))
+                print(json.dumps(row), flush=True)
+                continue
             model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=cost)
             planner = CEMPlanner(horizon=5, num_samples=args.samples, num_elites=args.elites,
                                  iterations=args.iterations, seed=args.seed)
@@ -250,7 +308,14 @@ def main(argv: list[str] | None = None) -> dict:
                    "encode_s": round(model.encode_seconds, 1),
                    "encoder": None if encoder is None else getattr(encoder, "name", type(encoder).__name__)}
             rows.append(row)
+            records.append((cost, res))
             print(json.dumps(row), flush=True)
+    if args.record:
+        for cost, res in records:
+            if cost in RECORDED:
+                append_record(args.record, "planning", planning_record(
+                    args.env, RECORDED[cost], res["episodes"], chamfer="chamfer_mean" in res["metrics"],
+                    seed=args.record_seed))
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
                                                           "iterations": args.iterations, "horizon": 5},

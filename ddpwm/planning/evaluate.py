@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -18,6 +18,7 @@ import torch
 from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.planning.config import EvalConfig, check_count
 from ddpwm.planning.evaluator import MPCEvaluator
+from ddpwm.planning.sparsity import SparsityMeter
 from ddpwm.utils.io import write_text_atomic
 
 log = logging.getLogger(__name__)
@@ -173,7 +174,8 @@ def evaluate_checkpoint(
         env_kwargs=dict(env.get("kwargs") or {}), dataset=ds, goal_steps=goal_steps if ds is not None else None,
         decoder=decoder, device=device,
     )
-    out = evaluator.run(model, out_dir=out_dir)
+    with SparsityMeter(model) as sparsity:
+        out = evaluator.run(model, out_dir=out_dir)
     metrics = out["metrics"]
     results = {
         "primary_metric": "chamfer" if "chamfer_mean" in metrics else "success_rate",
@@ -190,11 +192,34 @@ def evaluate_checkpoint(
         "device": device,
         "torch_threads": torch.get_num_threads(),
         "decision_times": out["decision_times"],
+        **sparsity.summary(),  # changed_mean (the records' k), k_mean, predictions; None for dense models
         "episodes_detail": out["episodes"],
         "videos": out["videos"],
     }
     write_text_atomic(Path(out_dir) / "results.json", json.dumps(results, indent=2, default=_json_default) + "\n")
     return results
+
+
+def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]], *, chamfer: bool,
+                    seed: int | None = None, decision_s: float | None = None, k: float | None = None) -> dict:
+    """The ``docs/results/planning.json`` record (``ddpwm.utils.results``, table "planning") of an evaluation,
+    what plan.py, ``ddpwm.analysis.oracle_plan`` (models ``oracle`` and ``nothing``) and the zoo write.
+
+    ``episodes``: the evaluator's episode dicts (``success``, ``final`` = the env's ``eval_state``); ``chamfer``:
+    the task's metric is the Chamfer distance (``successes`` is then null and ``final_distance`` the mean final
+    Chamfer distance; else the mean final ``state_dist``); ``seed``: the training seed of the evaluated model;
+    ``decision_s``: the mean batched decision time; ``k``: the mean number of patches the localizer flagged per
+    predicted frame (``SparsityMeter``; null for models without one).
+    """
+    finals = [e["final"].get("chamfer" if chamfer else "state_dist") for e in episodes]
+    finals = [float(f) for f in finals if f is not None]
+    return {
+        "task": task, "model": model, "seed": None if seed is None else int(seed), "episodes": len(episodes),
+        "successes": None if chamfer else int(sum(bool(e["success"]) for e in episodes)),
+        "final_distance": sum(finals) / len(finals) if finals else None,
+        "decision_s": None if decision_s is None else float(decision_s),
+        "k": None if k is None else float(k),
+    }
 
 
 def summary(results: Mapping[str, Any]) -> str:

@@ -141,3 +141,42 @@ def test_oracle_plan_command_solves_near_goals_with_the_state_cost(wall_data, tm
     assert row["success_rate"] >= 2 / 3 and row["episodes"] == 3
     assert json.loads((tmp_path / "summary.json").read_text())["rows"][0]["name"] == "state-budget20"
     assert (tmp_path / "state-budget20" / "results.json").is_file()
+
+
+def test_nothing_and_the_oracle_write_planning_records(wall_data, tmp_path):
+    # the floor (no action: each instance scored at its start) and the ceiling (true dynamics, the encoder's
+    # cost) go to the planning results with the writer plan.py uses; the state-cost ablation is not recorded
+    enc = tmp_path / "encoder.pt"
+    save_encoder_checkpoint(SSLViT(SSLEncoderConfig(image_size=16, patch_size=8, embed_dim=16, depth=1, num_heads=2)),
+                            enc)
+    record = tmp_path / "results" / "planning.json"
+    out = op.main(["--env", "wall", "--env-kwargs", '{"image_size": 16}', "--cost", "nothing", "encoder", "state",
+                   "--encoder", json.dumps({"kind": "ssl", "ckpt": str(enc), "image_size": 16, "patch_size": 8}),
+                   "--data", str(wall_data), "--episodes", "2", "--samples", "6", "--elites", "2",
+                   "--iterations", "1", "--step-budget", "5", "--out", str(tmp_path / "out"),
+                   "--record", str(record), "--record-seed", "4"])
+    assert [r["name"] for r in out["rows"]] == ["nothing", "encoder-budget5", "state-budget5"]
+    rows = {r["model"]: r for r in json.loads(record.read_text())}
+    assert sorted(rows) == ["nothing", "oracle"]
+    assert all(r["seed"] == 4 and r["episodes"] == 2 and r["k"] is None and r["decision_s"] is None
+               for r in rows.values())
+    # doing nothing ends where each episode starts: the mean start-to-goal distance of the evaluation's instances
+    from ddpwm.planning.config import EvalConfig
+    from ddpwm.planning.instances import sample_instance
+
+    env = make_env("wall", {"image_size": 16})
+    seed = EvalConfig.default().seed
+    starts = [sample_instance(env, i, seed) for i in range(2)]
+    dist = [env.eval_state(inst.goal_state, inst.start_state)["state_dist"] for inst in starts]
+    assert rows["nothing"]["final_distance"] == pytest.approx(np.mean(dist))
+    assert rows["nothing"]["successes"] == sum(env.eval_state(i.goal_state, i.start_state)["success"] for i in starts)
+    with pytest.raises(SystemExit):  # one record per task, model and seed: one budget
+        op.main(["--env", "wall", "--cost", "nothing", "--step-budget", "5", "10", "--record", str(record)])
+
+
+def test_nothing_needs_no_dataset_or_encoder(tmp_path):
+    out = op.main(["--env", "wall", "--env-kwargs", '{"image_size": 16}', "--cost", "nothing", "--episodes", "3",
+                   "--out", str(tmp_path)])
+    assert out["rows"][0]["episodes"] == 3 and out["rows"][0]["step_budget"] == 0
+    with pytest.raises(SystemExit):
+        op.main(["--env", "wall", "--cost", "state", "--out", str(tmp_path)])  # a model needs the data's scaling

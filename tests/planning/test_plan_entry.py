@@ -256,3 +256,16 @@ def test_plan_adds_its_record(smoke_dense_ckpt, tmp_path):
     assert row["episodes"] == len(res["episodes_detail"]) == 2
     assert row["successes"] == sum(e["success"] for e in res["episodes_detail"])
     assert row["decision_s"] == pytest.approx(res["decision_time_s"]) and row["final_distance"] >= 0
+    assert row["k"] is None and res["changed_mean"] is None  # a dense model flags no patches
+
+
+def test_a_sparse_models_record_carries_the_patches_its_localizer_flagged(smoke_ssl_chain, tmp_path):
+    record = tmp_path / "planning.json"
+    res = run_plan(smoke_ssl_chain / "lrm" / "checkpoints" / "last.ckpt", tmp_path / "run",
+                   [f"record={record}", "eval.record_videos=0"])
+    [row] = json.loads(record.read_text())
+    assert row["model"] == "ddpwm" and row["seed"] is None
+    # every predicted frame of the run: per decision, its episodes x 8 samples x 5 steps (one CEM iteration)
+    assert res["predictions"] == sum(d["episodes"] for d in res["decision_times"]) * 8 * 5
+    assert row["k"] == pytest.approx(res["changed_mean"]) and 0 <= row["k"] <= 16  # of 4 x 4 patches
+    assert row["k"] <= res["k_mean"] and res["k_mean"] >= 4  # k = max(k_min = 4, the batch's most flagged)
