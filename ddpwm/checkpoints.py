@@ -18,6 +18,11 @@ experiment folder (``<experiment_dir>/<stage>/checkpoints``). A checkpoint of th
 with other settings, is refused with a message naming the setting. Rebuilt models: :func:`load_world_model`
 (any stage that can plan), :func:`load_ddpwm_checkpoint` (DDP-WM of a given stage or later, for the analyses),
 :func:`load_decoder`. The Lightning side (writing checkpoints, ``last.ckpt``) is ``ddpwm.training.checkpointing``.
+
+A model-zoo entry (``ddpwm.zoo``, ``zoo/README.md``) is a folder holding ``model.ckpt`` (a stage checkpoint of
+weights only, ``hyper_parameters.zoo`` set) and, for a self-supervised encoder, its ``encoder.pt``: every reader
+here takes the folder for its ``model.ckpt`` (:func:`checkpoint_file`), and a relative ``encoder.ckpt`` in a zoo
+checkpoint is relative to its folder.
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ NON_ARCH_KEYS = frozenset({"tau", "dropout", "k_min", "prior"})
 CHECKPOINT_DIR = "checkpoints"
 #: prefix of the frozen observation model's weights in a module's state dict; never stored
 ENCODER_PREFIX = "encoder_module."
+#: the checkpoint file of a model-zoo entry folder (ddpwm.zoo)
+ZOO_MODEL_FILE = "model.ckpt"
 
 
 class CheckpointError(ValueError):
@@ -62,12 +69,21 @@ def _load(path: Path, what: str) -> tuple[Any, Any]:
     return ckpt, ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
 
 
+def checkpoint_file(path: str | Path) -> Path:
+    """``path``, or the ``model.ckpt`` of a model-zoo entry folder (``ddpwm.zoo``)."""
+    path = Path(path)
+    if path.is_dir() and (path / ZOO_MODEL_FILE).is_file():
+        return path / ZOO_MODEL_FILE
+    return path
+
+
 def read_checkpoint(path: str | Path, what: str = "checkpoint") -> dict[str, Any]:
-    """Load a checkpoint file on CPU with ``weights_only=True``; raises ``CheckpointError`` if it is not one.
+    """Load a checkpoint file (or a zoo entry's, :func:`checkpoint_file`) on CPU with ``weights_only=True``; raises
+    ``CheckpointError`` if it is not one.
 
     ``what`` names the setting that pointed at the file (e.g. ``"ckpt_path="``) in the error message.
     """
-    path = Path(path)
+    path = checkpoint_file(path)
     ckpt, hp = _load(path, what)
     if not isinstance(hp, dict) or hp.get("stage") not in STAGES:
         raise CheckpointError(
@@ -207,8 +223,11 @@ def load_parts(model: torch.nn.Module, ckpt: dict[str, Any], prefixes: tuple[str
 
 def checkpoint_encoder(meta: Mapping[str, Any], path: str | Path):
     """The frozen encoder a checkpoint was trained on, rebuilt from ``meta["encoder"]`` and checked against its
-    ``cache_key`` (the weights behind its ``weights`` / ``ckpt`` setting must be the same file content)."""
+    ``cache_key`` (the weights behind its ``weights`` / ``ckpt`` setting must be the same file content). A zoo
+    checkpoint's relative ``ckpt`` is read from the folder of ``path``, the checkpoint file."""
     enc_cfg = {k: v for k, v in meta["encoder"].items() if k not in ("cache_key", "name")}
+    if meta.get("zoo") and enc_cfg.get("ckpt") and not Path(enc_cfg["ckpt"]).is_absolute():
+        enc_cfg["ckpt"] = str(Path(path).parent / enc_cfg["ckpt"])
     encoder = build_encoder(enc_cfg)
     if encoder.cache_key() != meta["encoder"].get("cache_key"):
         setting = "ckpt" if "ckpt" in enc_cfg else "weights"
@@ -229,7 +248,7 @@ def load_world_model(path: str | Path, attach_encoder: bool = True, map_location
     ``cache_key``) so ``model.encode`` works; without it use ``encode_tokens`` on cached features.
     The model is returned in eval mode with gradients off.
     """
-    path = Path(path)
+    path = checkpoint_file(path)
     ckpt = read_checkpoint(path)
     meta = dict(ckpt["hyper_parameters"])
     stage = meta["stage"]
@@ -267,7 +286,7 @@ def load_ddpwm_checkpoint(path: str | Path, need: str = "localizer", attach_enco
     their random initialisation and must not be used. Eval mode, gradients off.
     """
     order = list(STAGE_MODULES)
-    path = Path(path)
+    path = checkpoint_file(path)
     ckpt = read_checkpoint(path)
     meta = dict(ckpt["hyper_parameters"])
     stage = meta["stage"]
@@ -287,7 +306,7 @@ def load_ddpwm_checkpoint(path: str | Path, need: str = "localizer", attach_enco
 
 def load_decoder(path: str | Path, map_location: str | torch.device = "cpu"):
     """The pixel decoder of a ``decoder`` stage checkpoint -> ``(Decoder, meta)`` (eval mode)."""
-    path = Path(path)
+    path = checkpoint_file(path)
     ckpt = read_checkpoint(path)
     meta = dict(ckpt["hyper_parameters"])
     check_compatible(path, meta, stage="decoder")

@@ -7,6 +7,7 @@ Dependencies point downward; a package may import only the packages listed for i
     bench          ddpwm.bench: the benchmarks of every layer            (the top: nothing in ddpwm imports it)
     analysis       ddpwm.analysis: the paper's analyses                  (may not import bench)
     datamodules    ddpwm.datamodules: the Lightning DataModule           (only bench imports it)
+    interop, zoo   tools: checkpoints in (their releases) and out (zoo)  (use the library; nothing imports them)
     ---------------------------------------------------------------- the library below --------------------------
     training       one LightningModule per stage                         (uses checkpoints, models, data)
     planning       CEM, costs, the MPC loop                              (uses checkpoints, models, envs, data)
@@ -38,6 +39,7 @@ ALLOWED = {
     "planning": {"planning", "checkpoints", "data", "envs", "models", "utils", "conf"},
     "datamodules": {"datamodules", "data", "models", "utils", "conf"},
     "interop": {"interop", "checkpoints", "models", "envs", "data", "utils", "conf"},  # a tool: python -m ddpwm.interop
+    "zoo": {"zoo", "checkpoints", "models", "envs", "planning", "utils"},  # a tool: python -m ddpwm.zoo
     "analysis": LIBRARY | {"analysis"},
     "bench": LIBRARY | {"analysis", "bench", "datamodules"},
     "demo": LIBRARY,
