@@ -69,3 +69,6 @@ trainer:
   max_epochs: -1        # the budget is max_steps, whatever the dataset's size (-1: no epoch limit)
   max_steps: 800
   limit_val_batches: 20
+# bounded by its steps alone: no validation early stopping (experiment=<task>_cpu adds it for the world-model stages)
+callbacks:
+  early_stopping: null

@@ -180,3 +180,20 @@ def test_env_pretrain_settings_apply_to_pointmaze_pretraining_only(compose_train
     localizer = compose_train(["stage=localizer", "env=pointmaze"])
     assert localizer.data.frameskip == 5 and "sparse_weight" not in localizer.module
     assert compose_pretrain(["env=pointmaze", "data.frameskip=2"]).data.frameskip == 2  # CLI wins
+
+
+@pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if is_cpu(e)])
+def test_cpu_experiments_train_each_stage_to_convergence_with_early_stopping(experiment, compose_train,
+                                                                              compose_pretrain):
+    for stage in ("localizer", "primary", "lrm", "dense", "decoder"):
+        cfg = compose_train([f"experiment={experiment}", f"stage={stage}"])
+        stop, ckpt = cfg.callbacks.early_stopping, cfg.callbacks.model_checkpoint
+        assert stop._target_.endswith("EarlyStoppingToBest")
+        # it stops on, and restores the best of, the metric the checkpoints rank by
+        assert stop.monitor == ckpt.monitor == cfg.stage.monitor and stop.mode == ckpt.mode == "min"
+        assert stop.patience >= 3 and cfg.trainer.max_epochs >= 50, (stage, stop.patience, cfg.trainer.max_epochs)
+    # pretraining keeps its step budget, without early stopping
+    enc = compose_pretrain([f"experiment={experiment}"])
+    assert enc.callbacks.get("early_stopping") is None and enc.trainer.max_steps == 800
+    assert compose_train([f"experiment={experiment.removesuffix('_cpu')}" if experiment != "cpu" else
+                          "experiment=pusht"]).callbacks.get("early_stopping") is None  # the paper scale: 100 epochs

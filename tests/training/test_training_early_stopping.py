@@ -56,3 +56,26 @@ def test_the_early_stopping_callbacks_train_a_stage(cfg_train, train_script, tmp
     # nothing improves by 1000: epoch 1 fails to, and the stage stops there
     assert done["early_stopped_epoch"] == 1 and done["epoch"] == 2
     assert done["best_checkpoint"].startswith("epoch") and done["best_score"] is not None
+
+
+def test_a_chain_with_early_stopping_starts_each_stage_from_the_previous_best(cfg_train, train_script, tmp_path):
+    # ranked by the *highest* validation loss, the best localizer checkpoint is the first epoch's (the loss falls),
+    # not the last one: the primary stage must start from that one
+    cfg, overrides = cfg_train("stage=all", "callbacks=early_stopping", "callbacks.early_stopping.patience=1",
+                               "callbacks.early_stopping.mode=max", "callbacks.model_checkpoint.mode=max",
+                               "trainer.max_epochs=4")
+    train_script.run(cfg, overrides)
+    from ddpwm import checkpoints as ck
+
+    exp = tmp_path / "smoke"
+    done = json.loads((exp / "localizer" / "finished.json").read_text())
+    assert done["best_checkpoint"].startswith("epoch000") and done["early_stopped_epoch"] == 1
+    best = exp / "localizer" / "checkpoints" / done["best_checkpoint"]
+    prim = ck.read_checkpoint(exp / "primary" / "checkpoints" / "last.ckpt")
+    assert prim["hyper_parameters"]["init_from"] == str(best)
+    best_state = ck.read_checkpoint(best)["state_dict"]
+    last_state = ck.read_checkpoint(exp / "localizer" / "checkpoints" / "last.ckpt")["state_dict"]
+    keys = [k for k in best_state if k.startswith("model.localizer.")]
+    assert any(not torch.equal(best_state[k], last_state[k]) for k in keys)  # best and last differ
+    for k in keys:  # and the primary stage froze the best one
+        assert torch.equal(prim["state_dict"][k], best_state[k]), k

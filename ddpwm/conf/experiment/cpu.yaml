@@ -9,10 +9,15 @@
 #     it ("ssl-vit-64px-p8-d96x3"). With DINOv2's weights, add encoder=dinov2 encoder.weights=...
 #     encoder.image_size=224 env.kwargs.image_size=224;
 #   - models: the paper's architecture shrunk (`model` below);
-#   - the feature cache (the frozen encoder runs once per frame), batch 32, one torch thread.
+#   - the feature cache (the frozen encoder runs once per frame), batch 32, one torch thread;
+#   - training to convergence: validation early stopping (callbacks=early_stopping: patience 5 epochs on
+#     stage.monitor, then the best checkpoint's weights; finished.json records the stopping epoch) under the
+#     trainer's 100-epoch cap (the paper's). Each stage of a chain starts from the previous stage's best
+#     checkpoint. pretrain.py keeps its step budget and no early stopping.
 # Optimizer (AdamW 7e-4, wd 0.01, constant lr), history and frameskip stay the task's (paper) settings.
 defaults:
   - override /encoder: ssl
+  - override /callbacks: early_stopping
 experiment_name: ${env.name}_cpu
 tags: [cpu]
 # One torch thread: on a shared 2-core machine two threads spin-wait for each other and a step takes many times

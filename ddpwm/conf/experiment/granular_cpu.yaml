@@ -4,8 +4,9 @@
 #   python pretrain.py experiment=granular_cpu            # our encoder -> outputs/granular_cpu/encoder/encoder.pt
 #   python train.py experiment=granular_cpu stage=all     # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=granular_cpu stage=dense   # the DINO-WM baseline, same data and encoder
-# Data: 200 episodes of 5 steps, a window every env step; 30 epochs per stage, as experiment=rope_cpu (same
-# data size, where 3 epochs left the localizer untrained). Results: docs/reproduction.md (Granular).
+# Data: 200 episodes of 5 steps, a window every env step; each stage until validation
+# early stopping (cpu.yaml; the measured run had 30 epochs per stage, as rope_cpu).
+# Results: docs/reproduction.md (Granular).
 defaults:
   - cpu
   - override /env: granular
@@ -14,5 +15,3 @@ tags: [granular, cpu]
 data:
   data_dir: data/granular_cpu
   window_stride: 1
-trainer:
-  max_epochs: 30

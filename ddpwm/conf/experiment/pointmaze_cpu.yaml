@@ -4,7 +4,8 @@
 #   python pretrain.py experiment=pointmaze_cpu            # our encoder -> outputs/pointmaze_cpu/encoder/encoder.pt
 #   python train.py experiment=pointmaze_cpu stage=all     # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=pointmaze_cpu stage=dense   # the DINO-WM baseline, same data and encoder
-# Data: 300 episodes of 100 steps, a window every 4 env steps; 3 epochs per stage. The encoder's PointMaze
+# Data: 300 episodes of 100 steps, a window every 4 env steps; each stage until
+# validation early stopping (cpu.yaml; the measured run had 3 epochs per stage). The encoder's PointMaze
 # settings are in conf/env/pointmaze.yaml (`pretrain:`). Results: docs/reproduction.md (PointMaze).
 defaults:
   - cpu
@@ -14,5 +15,3 @@ tags: [pointmaze, cpu]
 data:
   data_dir: data/pointmaze_cpu
   window_stride: 4
-trainer:
-  max_epochs: 3

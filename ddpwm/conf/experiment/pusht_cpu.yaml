@@ -4,9 +4,9 @@
 #   python pretrain.py experiment=pusht_cpu            # our encoder -> outputs/pusht_cpu/encoder/encoder.pt
 #   python train.py experiment=pusht_cpu stage=all     # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=pusht_cpu stage=dense   # the DINO-WM baseline, same data and encoder
-# Data: 300 episodes of 100 steps, a window every 4 env steps; 3 epochs per stage (trainer.max_epochs=8 for
-# primary, lrm and dense was the better run). Planned with held-out goal data (plan.py dataset=...): results
-# in docs/reproduction.md (Push-T).
+# Data: 300 episodes of 100 steps, a window every 4 env steps; each stage until validation
+# early stopping (cpu.yaml; the measured runs had 3 and 8 epochs per stage, 8 the better one).
+# Planned with held-out goal data (plan.py dataset=...): results in docs/reproduction.md (Push-T).
 defaults:
   - cpu
   - override /env: pusht
@@ -15,5 +15,3 @@ tags: [pusht, cpu]
 data:
   data_dir: data/pusht_cpu
   window_stride: 4
-trainer:
-  max_epochs: 3

@@ -4,8 +4,9 @@
 #   python pretrain.py experiment=rope_cpu            # our encoder -> outputs/rope_cpu/encoder/encoder.pt
 #   python train.py experiment=rope_cpu stage=all     # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=rope_cpu stage=dense   # the DINO-WM baseline, same data and encoder
-# Data: 200 episodes of 5 steps (1,000 transitions), a window every env step; 30 epochs per stage (3 epochs
-# left the localizer untrained). Results: docs/reproduction.md (Rope).
+# Data: 200 episodes of 5 steps (1,000 transitions), a window every env step; each stage until validation
+# early stopping (cpu.yaml; the measured run had 30 epochs per stage: 3 left the localizer
+# untrained). Results: docs/reproduction.md (Rope).
 defaults:
   - cpu
   - override /env: rope
@@ -14,5 +15,3 @@ tags: [rope, cpu]
 data:
   data_dir: data/rope_cpu
   window_stride: 1
-trainer:
-  max_epochs: 30

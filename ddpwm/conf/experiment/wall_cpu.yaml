@@ -5,7 +5,8 @@
 #   python train.py experiment=wall_cpu stage=all     # DDP-WM: localizer -> primary -> lrm
 #   python train.py experiment=wall_cpu stage=dense   # the DINO-WM baseline, same data and encoder
 #   python train.py experiment=wall_cpu stage=decoder # for the open-loop pixel error
-# Data: 300 episodes x 50 steps (the paper: 1,920), a window every 2 env steps; 8 epochs per stage.
+# Data: 300 episodes x 50 steps (the paper: 1,920), a window every 2 env steps; each stage until
+# validation early stopping (cpu.yaml; the measured run of docs/reproduction.md had 8 epochs per stage).
 # Results and timings: docs/reproduction.md (Wall).
 defaults:
   - cpu
@@ -15,5 +16,3 @@ tags: [wall, cpu]
 data:
   data_dir: data/wall_cpu
   window_stride: 2
-trainer:
-  max_epochs: 8
