@@ -23,7 +23,15 @@ init_from: null
 # encoder checkpoint for encoder=ssl (pretrain.py writes outputs/<experiment_name>/encoder/encoder.pt)
 ckpt: null
 
+# learning rate per model kind, null = optimizer.lr (7e-4, the DDP-WM release's, for every stage). DINO-WM trains
+# its predictor at 5e-4 and its decoder at 3e-4: lr.dense=5e-4 lr.decoder=3e-4 (not the default until measured)
+lr:
+  ddpwm: null
+  dense: null
+  decoder: null
+
 module:
   model: ${model.ddpwm}   # the model this stage trains: DDP-WM's stages; conf/stage/{dense,decoder}.yaml pick theirs
+  lr: ${lr.ddpwm}         # and its learning rate (conf/stage/{dense,decoder}.yaml: lr.dense, lr.decoder)
   init_from: ${init_from}
   experiment_dir: ${paths.experiment_dir}

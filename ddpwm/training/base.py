@@ -55,6 +55,8 @@ class StageModule(L.LightningModule):
         encoder: observation-model config (``ddpwm/conf/encoder``).
         settings: data settings (see ``data_settings``).
         optimizer: a ``_partial_`` optimizer node (``torch.optim.AdamW``, lr 7e-4, wd 0.01 by default).
+        lr: this stage's learning rate, replacing ``optimizer.lr`` (train.yaml's ``lr.<kind>``; null keeps it);
+            the checkpoint's ``optimizer`` records the one used.
         scheduler: an optional ``_partial_`` LR-scheduler node (null = constant learning rate).
         init_from: the previous stage's checkpoint (stages with a previous stage); null = best in experiment_dir.
         experiment_dir: folder of this experiment's stage run folders.
@@ -71,10 +73,12 @@ class StageModule(L.LightningModule):
         scheduler: dict | None = None,
         init_from: str | None = None,
         experiment_dir: str | None = None,
+        lr: float | None = None,
         **stage_args: Any,
     ):
         super().__init__()
         model, encoder, settings = to_plain(model), to_plain(encoder), to_plain(settings)
+        optimizer = to_plain(optimizer) if lr is None else {**to_plain(optimizer), "lr": float(lr)}
         # the frozen observation model: a submodule (moves with the module) that is never saved, since the
         # ``encoder`` hyperparameters rebuild it and its cache_key proves it is the same
         self.encoder_module = build_encoder(encoder)

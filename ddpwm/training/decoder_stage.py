@@ -19,8 +19,9 @@ class DecoderModule(StageModule):
     stage = "decoder"
 
     def __init__(self, model: dict, encoder: dict, settings: dict, optimizer: dict, scheduler: dict | None = None,
-                 init_from: str | None = None, experiment_dir: str | None = None, latent_weight: float = 0.0):
-        super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir,
+                 init_from: str | None = None, experiment_dir: str | None = None, latent_weight: float = 0.0,
+                 lr: float | None = None):
+        super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir, lr=lr,
                          latent_weight=latent_weight)
         cfg = self.model_config("decoder", "the pixel decoder")
         self.model = Decoder(DecoderConfig(**{**cfg, "in_dim": int(self.encoder_module.embed_dim)}))

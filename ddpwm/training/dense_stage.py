@@ -24,8 +24,9 @@ class DenseModule(StageModule):
     stage = "dense"
 
     def __init__(self, model: dict, encoder: dict, settings: dict, optimizer: dict, scheduler: dict | None = None,
-                 init_from: str | None = None, experiment_dir: str | None = None, label_threshold: float | None = None):
-        super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir,
+                 init_from: str | None = None, experiment_dir: str | None = None, label_threshold: float | None = None,
+                 lr: float | None = None):
+        super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir, lr=lr,
                          label_threshold=label_threshold)
         cfg = self.model_config("dense", "the dense baseline")
         self.model = DenseWM(DenseConfig(**{**cfg, **self.model_sizes()}))

@@ -197,3 +197,21 @@ def test_cpu_experiments_train_each_stage_to_convergence_with_early_stopping(exp
     assert enc.callbacks.get("early_stopping") is None and enc.trainer.max_steps == 800
     assert compose_train([f"experiment={experiment.removesuffix('_cpu')}" if experiment != "cpu" else
                           "experiment=pusht"]).callbacks.get("early_stopping") is None  # the paper scale: 100 epochs
+
+
+def test_each_model_kind_has_a_settable_learning_rate(cfg_train):
+    def lr_of(*overrides):
+        cfg, _ = cfg_train(*overrides)
+        module = hydra.utils.instantiate(cfg.module)
+        opt = module.configure_optimizers()
+        opt = opt["optimizer"] if isinstance(opt, dict) else opt
+        assert {g["lr"] for g in opt.param_groups} == {module.hparams.optimizer["lr"]}  # the checkpoint records it
+        return module.hparams.optimizer["lr"]
+
+    smoke_lr = 1e-2  # debug=smoke's optimizer.lr: every kind's default
+    assert lr_of("stage=dense") == lr_of("stage=decoder") == lr_of("stage=localizer") == smoke_lr
+    # DINO-WM's: predictor 5e-4, decoder 3e-4, each only for its own kind
+    assert lr_of("stage=dense", "lr.dense=5e-4", "lr.decoder=3e-4") == 5e-4
+    assert lr_of("stage=decoder", "lr.dense=5e-4", "lr.decoder=3e-4") == 3e-4
+    assert lr_of("stage=localizer", "lr.dense=5e-4", "lr.decoder=3e-4") == smoke_lr
+    assert lr_of("stage=localizer", "lr.ddpwm=2e-4") == 2e-4

@@ -15,6 +15,8 @@
 #     trainer's 100-epoch cap (the paper's). Each stage of a chain starts from the previous stage's best
 #     checkpoint. pretrain.py keeps its step budget and no early stopping.
 # Optimizer (AdamW 7e-4, wd 0.01, constant lr), history and frameskip stay the task's (paper) settings.
+# DINO-WM's learning rates for the dense baseline and the decoder are an option (train.yaml's lr, not yet measured
+# here): python train.py experiment=<task>_cpu stage=dense lr.dense=5e-4; stage=decoder lr.decoder=3e-4.
 defaults:
   - override /encoder: ssl
   - override /callbacks: early_stopping

@@ -6,6 +6,7 @@ stage:
 module:
   _target_: ddpwm.training.DecoderModule
   model: ${model.decoder}
+  lr: ${lr.decoder}          # null: optimizer.lr (DINO-WM: 3e-4, train.yaml)
   latent_weight: 0.0
 data:
   num_pred: 1

@@ -7,6 +7,7 @@ stage:
 module:
   _target_: ddpwm.training.DenseModule
   model: ${model.dense}
+  lr: ${lr.dense}          # null: optimizer.lr (DINO-WM: 5e-4, train.yaml)
   label_threshold: null   # pixel threshold of the fg/bg MSE split in the logs (0.1)
 data:
   num_pred: 1
