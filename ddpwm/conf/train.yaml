@@ -23,6 +23,13 @@ init_from: null
 # encoder checkpoint for encoder=ssl (pretrain.py writes outputs/<experiment_name>/encoder/encoder.pt)
 ckpt: null
 
+# multi-step (rollout) training of the primary and lrm stages (ddpwm/training/ddpwm_stages.py): steps 1 = one step
+# ahead with teacher forcing (the reference); n > 1 unrolls each window n steps on the model's own predictions and
+# trains on the mean of the n losses (windows of num_hist + n frames); detach: cut the gradient at each fed-back frame
+rollout:
+  steps: 1
+  detach: false
+
 # learning rate per model kind, null = optimizer.lr (7e-4, the DDP-WM release's, for every stage). DINO-WM trains
 # its predictor at 5e-4 and its decoder at 3e-4: lr.dense=5e-4 lr.decoder=3e-4 (not the default until measured)
 lr:

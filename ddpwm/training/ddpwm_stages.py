@@ -10,6 +10,21 @@ As the reference, every stage trains over every history length h = 1..num_hist o
 frames 0..h-1 (with their actions) predict frame h. The h sub-batches are concatenated into one batch, which
 gives the gradient of the summed losses in one pass (the reference accumulates them one by one).
 ``history=last`` uses h = num_hist only.
+
+Multi-step (rollout) training, stages primary and lrm (``rollout.steps=n``, default 1 = one step ahead with
+teacher forcing, as the reference): each sub-batch is rolled out n steps on the model's own predictions, as at
+planning time -- the predicted frame (visual + the foreground proprio, or the whole tokens with
+``token_feedback``) is tiled with the next real action and appended to the history window (the last num_hist
+frames), and the frozen fusion and localizer run on it, so the mask of step t is predicted from predicted frames.
+Step t is scored against real frame h + t - 1 with the stage's own loss; the loss is the mean over the n steps
+(``loss_step<t>`` logged beside it; ``fg_mse`` / ``bg_mse`` / the mask metrics stay those of step 1). The frame
+fed back is the model this stage completes: the primary stage feeds back the naive-sparse frame (background
+copied, the LRM is not trained yet), the lrm stage the full DDP-WM frame. Gradients flow through the whole
+rollout (backpropagation through the fed-back frames and the frozen modules), so a step's error is trained
+against what it does to the later steps; ``rollout.detach=true`` cuts the graph at each fed-back frame instead
+(each step learns from its own inputs only; cheaper, no gradient through the frozen parts). A window then holds
+num_hist + n frames: ``python train.py stage=all rollout.steps=n`` (train.yaml's ``rollout`` node, which the
+primary and lrm stage configs pass to the module and to ``data.num_pred``).
 """
 
 from __future__ import annotations
@@ -46,12 +61,20 @@ class DDPWMStageModule(StageModule):
 
     def __init__(self, model: dict, encoder: dict, settings: dict, optimizer: dict, scheduler: dict | None = None,
                  init_from: str | None = None, experiment_dir: str | None = None, history: str = "all",
-                 labels: dict | None = None, **stage_args: Any):
+                 labels: dict | None = None, rollout_steps: int = 1, rollout_detach: bool = False,
+                 **stage_args: Any):
         if history not in HISTORY_MODES:
             raise ValueError(f"module.history must be one of {HISTORY_MODES}, got {history!r}")
+        if isinstance(rollout_steps, bool) or not isinstance(rollout_steps, int) or rollout_steps < 1:
+            raise ValueError(f"module.rollout_steps must be an integer >= 1, got {rollout_steps!r}")
+        if rollout_steps > 1 and self.stage == "localizer":
+            raise ValueError("module.rollout_steps > 1 is for the primary and lrm stages: the localizer is trained on "
+                             "real frames (its labels need them)")
         labels = dict({"mode": "pixel", "threshold": None, "granularity": "subpatch"}, **(labels or {}))
+        rollout = {} if rollout_steps == 1 else {"rollout_steps": rollout_steps, "rollout_detach": bool(rollout_detach)}
         super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir,
-                         history=history, labels=labels, **stage_args)
+                         history=history, labels=labels, **rollout, **stage_args)
+        self.rollout_steps, self.rollout_detach = rollout_steps, bool(rollout_detach)
         cfg = self.model_config("ddpwm", "DDP-WM")
         self.model = DDPWM(DDPWMConfig(**{**cfg, **self.model_sizes()}))
         self.hparams["model"] = {"kind": "ddpwm", **self.model.cfg.to_dict()}
@@ -73,21 +96,76 @@ class DDPWMStageModule(StageModule):
         target (M, N, Dv + Dp) the next frames' visual + proprio-embedding dims, labels (M, N, 4) or None.
         """
         visual, proprio, action = self.inputs(batch)
-        H = self.settings["num_hist"]
-        if visual.shape[1] < H + 1:
-            raise ValueError(f"stage {self.stage!r} needs windows of num_hist + 1 = {H + 1} frames, "
-                             f"got {visual.shape[1]} (data.num_pred must be >= 1)")
+        H, n = self.settings["num_hist"], self.rollout_steps
+        if visual.shape[1] < H + n:
+            raise ValueError(f"stage {self.stage!r} needs windows of num_hist + rollout_steps = {H + n} frames, "
+                             f"got {visual.shape[1]} (data.num_pred must be >= module.rollout_steps = {n})")
         tokens = self.model.embed(visual[:, :H], proprio[:, :H], action[:, :H])  # (B, H, N, D)
         with torch.no_grad():  # targets: the next frames' tokens without the action dims
             target = tile_tokens(visual[:, 1 : H + 1], self.model.proprio_encoder(proprio[:, 1 : H + 1]))
         hs = self.history_lengths()
         fused = torch.cat([self.model.fuse(tokens[:, :h]) for h in hs])  # (M, N, D)
-        return {
+        w = {
             "fused": fused,
             "current": torch.cat([tokens[:, h - 1] for h in hs]),  # (M, N, D)
             "target": torch.cat([target[:, h - 1] for h in hs]),  # (M, N, Dv + Dp)
             "labels": self.change_labels(batch, visual, hs),
         }
+        if n > 1:  # what the later rollout steps need
+            w["inputs"] = (visual, proprio, action)
+            w["tokens"] = tokens
+        return w
+
+    # ---- multi-step (rollout) training ---------------------------------------------------------------------
+    def predict_step(self, w: dict[str, torch.Tensor]) -> dict[str, Any]:
+        """One model step of the stage on windows ``w`` (see :meth:`windows`) -> ``{"loss", "logs", "mask",
+        "next": (M, N, D) the predicted next frame, "fg", "is_fg"}`` (``next`` only needed for a rollout)."""
+        raise NotImplementedError
+
+    def shared_step(self, batch, split):
+        w = self.windows(batch)
+        out = self.predict_step(w)
+        logs, loss = dict(out["logs"]), out["loss"]
+        if self.rollout_steps > 1:
+            steps = [loss] + self.rollout_losses(w, out)
+            loss = torch.stack(steps).mean()
+            logs.update({f"loss_step{t}": v for t, v in enumerate(steps, 1)}, loss=loss)
+        B = batch["action"].shape[0]
+        self.log_metrics(split, logs, B)
+        self.log_mask(split, out["mask"], w["labels"], B)
+        return loss
+
+    def rollout_losses(self, w: dict[str, torch.Tensor], first: dict[str, Any]) -> list[torch.Tensor]:
+        """The losses of rollout steps 2..n: each sub-batch of history length h continues from its real frames
+        0..h-1 with the frames predicted so far (the module docstring)."""
+        visual, proprio, action = w["inputs"]
+        H, hs = self.settings["num_hist"], self.history_lengths()
+        B = visual.shape[0]
+        model, dv, dp = self.model, self.model.visual_dim, self.model.cfg.proprio_emb_dim
+        with torch.no_grad():  # frozen embeddings: the real frames' actions and the targets
+            act_emb = model.action_encoder(action)  # (B, T - 1, Da_emb)
+            targets = tile_tokens(visual, model.proprio_encoder(proprio))  # (B, T, N, Dv + Dp)
+        frames = [list(w["tokens"][:, :h].unbind(1)) for h in hs]  # per h: h x (B, N, D) real frames
+        out, losses = first, []
+        for t in range(1, self.rollout_steps):
+            nxt = out["next"].detach() if self.rollout_detach else out["next"]  # (M, N, D)
+            if model.cfg.token_feedback:  # the whole predicted frame fed back, its action dims replaced
+                keep = nxt[..., : dv + dp]
+            else:  # its visual tokens and the primary's proprio (DDPWM.predict_next)
+                fg = out["fg"].detach() if self.rollout_detach else out["fg"]
+                pro = model.foreground_proprio(fg, out["is_fg"], w["current"])  # (M, Dp)
+                keep = tile_tokens(nxt[:, None, :, :dv], pro[:, None])[:, 0]  # (M, N, Dv + Dp)
+            for i, h in enumerate(hs):  # frame h + t - 1 (predicted) with its real action appended
+                step = tile_tokens(keep[i * B : (i + 1) * B, None], act_emb[:, h + t - 1 : h + t])[:, 0]
+                frames[i].append(step)
+            windows = [torch.stack(f[-H:], 1) for f in frames]  # per h: (B, <= H, N, D)
+            w = {"fused": torch.cat([model.fuse(x) for x in windows]),
+                 "current": torch.cat([x[:, -1] for x in windows]),
+                 "target": torch.cat([targets[:, h + t] for h in hs]),
+                 "labels": None}
+            out = self.predict_step(w)
+            losses.append(out["loss"])
+        return losses
 
     def change_labels(self, batch, visual: torch.Tensor, hs: list[int]) -> torch.Tensor | None:
         """Ground-truth sub-patch labels (M, N, 4) of frame h-1 -> h for each h (None without images in
@@ -163,9 +241,12 @@ class PrimaryModule(DDPWMStageModule):
     def trainable_modules(self) -> list[nn.Module]:
         return self.model.stage_modules("primary")
 
-    def shared_step(self, batch, split):
+    def windows(self, batch):
         with torch.no_grad():  # stage 1 is frozen
-            w = self.windows(batch)
+            return super().windows(batch)
+
+    def predict_step(self, w):
+        with torch.no_grad():  # stage 1 is frozen (and its mask is discrete)
             mask, idx, is_fg = self.foreground(w["fused"])
         fg = self.model.primary(w["fused"], idx, is_fg)  # (M, k, D)
         d = w["target"].shape[-1]  # visual + proprio dims
@@ -174,10 +255,11 @@ class PrimaryModule(DDPWMStageModule):
             nxt = assemble(w["current"], fg, idx, is_fg)[..., :d]
             bg = masked_mse(nxt, w["target"], ~mask)
             frame = F.mse_loss(nxt, w["target"])
-        B = batch["action"].shape[0]
-        self.log_metrics(split, {"loss": loss, "fg_mse": loss, "bg_mse": bg, "frame_mse": frame}, B)
-        self.log_mask(split, mask, w["labels"], B)
-        return loss
+        out = {"loss": loss, "logs": {"loss": loss, "fg_mse": loss, "bg_mse": bg, "frame_mse": frame}, "mask": mask,
+               "fg": fg, "is_fg": is_fg}
+        if self.rollout_steps > 1:  # the frame fed back, in the graph: the naive-sparse one
+            out["next"] = assemble(w["current"], fg, idx, is_fg)
+        return out
 
 
 class LRMModule(DDPWMStageModule):
@@ -190,11 +272,16 @@ class LRMModule(DDPWMStageModule):
     def trainable_modules(self) -> list[nn.Module]:
         return self.model.stage_modules("lrm")
 
-    def shared_step(self, batch, split):
+    def windows(self, batch):
         with torch.no_grad():  # stages 1-2 are frozen
-            w = self.windows(batch)
+            return super().windows(batch)
+
+    def predict_step(self, w):
+        with torch.no_grad():  # the frozen localizer's discrete mask
             mask, idx, is_fg = self.foreground(w["fused"])
-            fg = self.model.primary(w["fused"], idx, is_fg)  # (M, k, D)
+        # frozen too; outside no_grad so that a rollout's gradient reaches the earlier steps through it (on the
+        # real frames of step 1 nothing requires grad and no graph is built)
+        fg = self.model.primary(w["fused"], idx, is_fg)  # (M, k, D)
         nxt = self.model.correct_background(w["fused"], fg, idx, is_fg, w["current"])  # (M, N, D)
         d = w["target"].shape[-1]
         loss = masked_mse(nxt[..., :d], w["target"], ~mask)
@@ -202,8 +289,5 @@ class LRMModule(DDPWMStageModule):
             copy = masked_mse(w["current"][..., :d], w["target"], ~mask)  # naive sparse: background copied
             fg_mse = masked_mse(fg[..., :d], gather_tokens(w["target"], idx), is_fg)
             frame = F.mse_loss(nxt[..., :d], w["target"])
-        B = batch["action"].shape[0]
-        self.log_metrics(split, {"loss": loss, "bg_mse": loss, "bg_mse_copy": copy, "fg_mse": fg_mse,
-                                 "frame_mse": frame}, B)
-        self.log_mask(split, mask, w["labels"], B)
-        return loss
+        logs = {"loss": loss, "bg_mse": loss, "bg_mse_copy": copy, "fg_mse": fg_mse, "frame_mse": frame}
+        return {"loss": loss, "logs": logs, "mask": mask, "next": nxt, "fg": fg, "is_fg": is_fg}

@@ -215,3 +215,12 @@ def test_each_model_kind_has_a_settable_learning_rate(cfg_train):
     assert lr_of("stage=decoder", "lr.dense=5e-4", "lr.decoder=3e-4") == 3e-4
     assert lr_of("stage=localizer", "lr.dense=5e-4", "lr.decoder=3e-4") == smoke_lr
     assert lr_of("stage=localizer", "lr.ddpwm=2e-4") == 2e-4
+
+
+def test_rollout_steps_reach_the_primary_and_lrm_stages_of_a_chain(compose_train):
+    for stage in ("primary", "lrm"):
+        cfg = compose_train([f"stage={stage}", "rollout.steps=3"])
+        assert cfg.module.rollout_steps == 3 and cfg.data.num_pred == 3 and cfg.module.rollout_detach is False
+        assert compose_train([f"stage={stage}"]).module.rollout_steps == 1  # the default: one step ahead
+    loc = compose_train(["stage=localizer", "rollout.steps=3"])  # stage=all composes every stage with it
+    assert "rollout_steps" not in loc.module and loc.data.num_pred == 1

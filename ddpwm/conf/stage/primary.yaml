@@ -9,5 +9,7 @@ module:
   _target_: ddpwm.training.PrimaryModule
   history: all
   labels: {mode: pixel, threshold: null}   # only for the mask metrics (when frames are in the batch)
+  rollout_steps: ${rollout.steps}     # train.yaml's rollout: 1 = one step ahead (teacher forcing)
+  rollout_detach: ${rollout.detach}
 data:
-  num_pred: 1
+  num_pred: ${rollout.steps}          # windows of num_hist + rollout.steps frames

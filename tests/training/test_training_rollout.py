@@ -1,0 +1,133 @@
+"""Multi-step (rollout) training of the primary and lrm stages (``rollout.steps``): one step is exactly the
+one-step loss of teacher forcing; n steps predict n frames, each from the model's own previous predictions, and
+the loss of the mean falls on a tiny dataset."""
+
+import csv
+
+import hydra
+import pytest
+import torch
+from omegaconf import open_dict
+
+from ddpwm import checkpoints as ck
+from ddpwm.models.embeddings import tile_tokens
+from ddpwm.models.primary import gather_tokens
+from ddpwm.training.metrics import masked_mse
+
+
+@pytest.fixture(scope="module")
+def exp(tmp_path_factory, smoke_data_root, compose_train, smoke_overrides, train_script):
+    """A smoke localizer and a one-step primary stage (3 epochs of 4 batches each)."""
+    root = tmp_path_factory.mktemp("rollout")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DDPWM_CACHE_DIR", str(root / "cache"))
+        for stage in ("localizer", "primary"):
+            train_script.train(compose_train(smoke_overrides(root, smoke_data_root, f"stage={stage}")))
+    return root
+
+
+def module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, stage, *extra):
+    """The stage's module (loading the fixture's previous stage) and one training batch; its logged values are
+    collected in ``module.logged`` instead of going to a trainer."""
+    from ddpwm.training.smoke_data import ensure_smoke_dataset
+
+    cfg = compose_train(smoke_overrides(exp, smoke_data_root, f"stage={stage}", *extra))
+    with open_dict(cfg):
+        cfg.data.data_dir = str(ensure_smoke_dataset(cfg))
+    dm = hydra.utils.instantiate(cfg.data)
+    dm.setup("fit")
+    module = hydra.utils.instantiate(cfg.module)
+    module.logged = {}
+    module.log_metrics = lambda split, values, batch_size: module.logged.update(values)
+    module.log_mask = lambda *args: None
+    return module, next(iter(dm.train_dataloader()))
+
+
+def one_step_losses(m, batch):
+    """The primary (foreground) and lrm (background) losses of one step with teacher forcing, written out."""
+    with torch.no_grad():
+        visual, proprio, action = m.inputs(batch)
+        H = m.settings["num_hist"]
+        tokens = m.model.embed(visual[:, :H], proprio[:, :H], action[:, :H])
+        target = tile_tokens(visual[:, 1 : H + 1], m.model.proprio_encoder(proprio[:, 1 : H + 1]))
+        hs = m.history_lengths()
+        fused = torch.cat([m.model.fuse(tokens[:, :h]) for h in hs])
+        current = torch.cat([tokens[:, h - 1] for h in hs])
+        tgt = torch.cat([target[:, h - 1] for h in hs])
+        mask = m.model.mask(m.model.localize(fused))
+        idx, is_fg = m.model.select(mask)
+    fg = m.model.primary(fused, idx, is_fg)
+    d = tgt.shape[-1]
+    primary = masked_mse(fg[..., :d], gather_tokens(tgt, idx), is_fg)
+    nxt = m.model.correct_background(fused, fg, idx, is_fg, current)
+    return primary, masked_mse(nxt[..., :d], tgt, ~mask)
+
+
+@pytest.mark.parametrize("stage", ["primary", "lrm"])
+def test_one_rollout_step_is_exactly_the_one_step_loss(stage, exp, compose_train, smoke_overrides, smoke_data_root):
+    m, batch = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, stage)
+    assert m.rollout_steps == 1 and batch["action"].shape[1] == m.settings["num_hist"]  # windows of h + 1 frames
+    torch.manual_seed(0)  # the static padding is drawn from the global RNG
+    loss = m.shared_step(batch, "train")
+    torch.manual_seed(0)
+    expected = one_step_losses(m, batch)[0 if stage == "primary" else 1]
+    assert torch.equal(loss, expected), (loss, expected)
+    assert not any(k.startswith("loss_step") for k in m.logged) and "rollout_steps" not in m.hparams
+
+
+@pytest.mark.parametrize("stage", ["primary", "lrm"])
+def test_two_rollout_steps_predict_two_frames_from_their_own_predictions(stage, exp, compose_train, smoke_overrides,
+                                                                         smoke_data_root):
+    m, batch = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, stage, "rollout.steps=2")
+    H = m.settings["num_hist"]
+    assert batch["action"].shape[1] == H + 1 and m.hparams["rollout_steps"] == 2  # windows of h + 2 frames
+    calls = []
+    m.model.primary.register_forward_hook(lambda mod, args, out: calls.append(args[0].shape[0]))
+    torch.manual_seed(0)
+    loss = m.shared_step(batch, "train")
+    B = batch["action"].shape[0]
+    assert calls == [H * B, H * B]  # two predicted steps, each for every history length 1..H
+    assert {k for k in m.logged if k.startswith("loss_step")} == {"loss_step1", "loss_step2"}
+    torch.testing.assert_close(loss, (m.logged["loss_step1"] + m.logged["loss_step2"]) / 2)
+    torch.manual_seed(0)
+    one = one_step_losses(m, batch)[0 if stage == "primary" else 1]
+    torch.testing.assert_close(m.logged["loss_step1"], one)  # step 1 is the teacher-forced step
+    # the gradient flows through the fed-back frame unless the rollout is detached
+    params = [p for p in m.parameters() if p.requires_grad]
+    grads = torch.autograd.grad(m.logged["loss_step2"], params, allow_unused=True)
+    m.rollout_detach = True
+    torch.manual_seed(0)
+    m.shared_step(batch, "train")
+    detached = torch.autograd.grad(m.logged["loss_step2"], params, allow_unused=True)
+    assert any(g is not None and d is not None and not torch.allclose(g, d) for g, d in zip(grads, detached))
+    torch.testing.assert_close(m.logged["loss_step2"].detach(), loss * 2 - m.logged["loss_step1"].detach())
+
+
+def test_the_localizer_refuses_rollout_steps_and_windows_must_hold_them(exp, compose_train, smoke_overrides,
+                                                                         smoke_data_root):
+    with pytest.raises(Exception, match="rollout_steps > 1 is for the primary and lrm"):
+        module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "localizer", "+module.rollout_steps=2")
+    m, batch = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", "rollout.steps=3",
+                                "data.num_pred=1")
+    with pytest.raises(ValueError, match="num_pred must be >= module.rollout_steps = 3"):
+        m.shared_step(batch, "train")
+
+
+def _epochs(stage_dir, key):
+    with open(stage_dir / "csv" / "metrics.csv") as f:
+        return [float(r[key]) for r in csv.DictReader(f) if r.get(key)]
+
+
+@pytest.mark.parametrize("stage, previous", [("primary", "localizer"), ("lrm", "primary")])
+def test_rollout_training_lowers_the_loss(stage, previous, exp, compose_train, smoke_overrides, smoke_data_root,
+                                          train_script):
+    init = ck.best_checkpoint(exp / "smoke" / previous / "checkpoints")
+    cfg = compose_train(smoke_overrides(exp, smoke_data_root, f"stage={stage}", "rollout.steps=2",
+                                        f"init_from={init}", f"experiment_name=rollout2_{stage}"))
+    train_script.train(cfg)
+    run = exp / f"rollout2_{stage}" / stage
+    val = _epochs(run, "val/loss")
+    assert len(val) == 3 and val[-1] < val[0], val
+    assert len(_epochs(run, "val/loss_step2")) == 3 and not _epochs(run, "val/loss_step3")
+    meta = ck.read_checkpoint(run / "checkpoints" / "last.ckpt")["hyper_parameters"]
+    assert meta["rollout_steps"] == 2 and meta["rollout_detach"] is False
