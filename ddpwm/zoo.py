@@ -177,7 +177,13 @@ def export(ckpt: str | Path, name: str, root: str | Path = "zoo", dtype: str = "
         size = sum(f["bytes"] for f in files.values()) / 1e6
         if size > max_mb:
             parts = ", ".join(f"{n} {f['bytes'] / 1e6:.2f} MB" for n, f in files.items())
-            hint = "" if use_fp16 else " (float16 weights would halve model.ckpt: --dtype float16)"
+            hint = ""
+            if not use_fp16:
+                hint = " (float16 weights would about halve model.ckpt: --dtype float16"
+                if check is not None:
+                    hint += (f"; the float16 check found elite overlap {check['min_elite_overlap']:.3f}, cost "
+                             f"differences up to {check['max_rel_cost_diff']:.3g} of their spread")
+                hint += ")"
             raise ZooError(f"zoo entry {target} would be {size:.2f} MB ({parts}), over the {max_mb:g} MB limit{hint}; "
                            f"export a smaller model")
         loaded, _ = ck.load_world_model(tmp)  # as plan.py will load it: weights_only, encoder rebuilt and checked
