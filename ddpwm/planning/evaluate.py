@@ -203,7 +203,7 @@ def evaluate_checkpoint(
 def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]], *, chamfer: bool,
                     seed: int | None = None, decision_s: float | None = None, k: float | None = None) -> dict:
     """The ``docs/results/planning.json`` record (``ddpwm.utils.results``, table "planning") of an evaluation,
-    what plan.py, ``ddpwm.analysis.oracle_plan`` (models ``oracle`` and ``nothing``) and the zoo write.
+    what plan.py and ``ddpwm.analysis.oracle_plan`` (models ``oracle`` and ``nothing``) write.
 
     ``episodes``: the evaluator's episode dicts (``success``, ``final`` = the env's ``eval_state``); ``chamfer``:
     the task's metric is the Chamfer distance (``successes`` is then null and ``final_distance`` the mean final
