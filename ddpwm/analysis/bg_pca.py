@@ -31,7 +31,11 @@ from ddpwm.data.reader import TrajectoryDataset
 from ddpwm.data.split import split_episodes
 from ddpwm.data.windows import validation_windows
 from ddpwm.models.encoders.ssl import SSLViT, changed_patches, load_encoder_checkpoint
+from ddpwm.envs import ENV_IDS
 from ddpwm.utils.io import write_text_atomic
+from ddpwm.utils.results import append_record
+
+ENV_NAMES = {v: k for k, v in ENV_IDS.items()}  # gymnasium id -> task name
 
 LEVELS = (0.9, 0.95, 0.99)
 
@@ -116,11 +120,20 @@ def encoder_main(args: argparse.Namespace) -> dict:
         raise ValueError("--encoder: give at least one checkpoint (label=random takes its shape)")
     encoders = {k: (SSLViT(first).freeze() if v == "random" else v) for k, v in encoders.items()}
     before, after = frame_pairs(args.data, args.frameskip, args.samples, args.seed)
-    curves = {k: explained_variance(encoder_updates(e, before, after)) for k, e in encoders.items()}
+    vecs = {k: encoder_updates(e, before, after) for k, e in encoders.items()}
+    curves = {k: explained_variance(v) for k, v in vecs.items()}
     res = {"mode": "encoder", "samples": args.samples, "seed": args.seed, "frameskip": args.frameskip,
            "data": args.data, "encoders": dict(spec.partition("=")[::2] for spec in args.encoder),
            "curves": {k: v[: args.components].tolist() for k, v in curves.items()},
-           "components_for": {k: {str(l): components_for(v, l) for l in LEVELS} for k, v in curves.items()}}
+           "components_for": {k: {str(l): components_for(v, l) for l in LEVELS} for k, v in curves.items()},
+           "vectors": {k: int(len(v)) for k, v in vecs.items()}, "dim": {k: int(v.shape[1]) for k, v in vecs.items()}}
+    if args.record:
+        task = ENV_NAMES.get(TrajectoryDataset(args.data).meta.get("env_id"), "unknown")
+        for label, comps in res["components_for"].items():
+            append_record(args.record, "bg_pca", {
+                "task": task, "encoder": label, "seed": args.record_seed if res["encoders"][label] != "random" else None,
+                "vectors": res["vectors"][label], "dim": res["dim"][label],
+                "c90": comps["0.9"], "c95": comps["0.95"], "c99": comps["0.99"]})
     return res
 
 
@@ -130,6 +143,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--encoder", action="append", default=[],
                     help="label=encoder.pt (repeatable; label=random: untrained, the first checkpoint's shape)")
     ap.add_argument("--frameskip", type=int, default=5, help="--encoder: env steps of one model step")
+    ap.add_argument("--record", default=None,
+                    help="--encoder: a results file (docs/results/bg_pca.json) to add one record per encoder to")
+    ap.add_argument("--record-seed", type=int, default=None, help="--record: the encoders' pretraining seed")
     ap.add_argument("--data", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--samples", type=int, default=200)

@@ -33,6 +33,13 @@ TABLES: dict[str, dict[str, Any]] = {
                    "minutes": (float, int, type(None))},
         "key": ("task", "encoder", "seed"),
     },
+    # Appendix A for encoders alone (python -m ddpwm.analysis.bg_pca --encoder ...): principal components that
+    # explain 90 / 95 / 99 % of the token updates at the patches whose pixels did not change
+    "bg_pca": {
+        "fields": {"task": (str,), "encoder": (str,), "seed": (int, type(None)), "vectors": (int,),
+                   "c90": (int,), "c95": (int,), "c99": (int,), "dim": (int,)},
+        "key": ("task", "encoder", "seed"),
+    },
 }
 _BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
 

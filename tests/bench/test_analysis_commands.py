@@ -143,11 +143,16 @@ def test_bg_pca_of_encoders_without_a_world_model(tiny_world, tmp_path):
     ckpt = save_encoder_checkpoint(SSLViT(SSLEncoderConfig(image_size=56, patch_size=14, embed_dim=16, depth=1,
                                                            num_heads=2)), tmp_path / "enc.pt")
     res = bg_pca.main(["--encoder", f"trained={ckpt}", "--encoder", "untrained=random", "--data", tiny_world["data"],
-                       "--out", str(tmp_path / "pca"), "--samples", "12", "--frameskip", "2", "--components", "8"])
+                       "--out", str(tmp_path / "pca"), "--samples", "12", "--frameskip", "2", "--components", "8",
+                       "--record", str(tmp_path / "bg_pca.json"), "--record-seed", "3"])
     assert set(res["curves"]) == {"trained", "untrained"} and res["mode"] == "encoder"
     for curve in res["curves"].values():
         assert all(a <= b + 1e-9 for a, b in zip(curve, curve[1:])) and 0 < curve[-1] <= 1 + 1e-9
     assert "components for 90 %" in (tmp_path / "pca" / "bg_pca.md").read_text()
+    records = {r["encoder"]: r for r in json.loads((tmp_path / "bg_pca.json").read_text())}
+    assert records["trained"]["task"] == "wall" and records["trained"]["seed"] == 3
+    assert records["untrained"]["seed"] is None  # an untrained encoder has no pretraining seed
+    assert records["trained"]["c90"] <= records["trained"]["c95"] <= records["trained"]["c99"] <= 16
     with pytest.raises(SystemExit):
         bg_pca.main(["--data", tiny_world["data"], "--out", str(tmp_path)])  # neither --ckpt nor --encoder
 
