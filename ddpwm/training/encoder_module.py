@@ -26,6 +26,10 @@ T frames of one episode each (the datamodule's ``num_hist + num_pred`` frames, `
   (``sparse_start_step``, ``sparse_ramp_steps``: no sparse term until then, then a linear ramp) and frame pairs
   up to ``sparse_max_offset`` frames apart instead of consecutive frames only.
 
+* ``jepa`` / ``vc`` / ``recon`` -- action-conditioned latent prediction against an EMA target, VICReg variance and
+  covariance, linear per-patch pixel reconstruction: the terms for what the agent does not control, in
+  :mod:`ddpwm.training.encoder_objectives` (off by default; docs/encoder.md compares them).
+
 Why the default is tc + idm + sparse (weight 1 each, ``idm_scale`` 0.25). tc alone learns to find the agent and
 a sharp local metric but leaves far pairs flat: its negatives lie mostly beyond the few pixels a random walk
 covers in a window, and InfoNCE does not order them. idm alone gives the far-field order in principle but learns
