@@ -282,7 +282,8 @@ def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:
             if name == "pixels":
                 encoders[name] = cfg.pixels
             else:  # a group option of ddpwm/conf/encoder, composed like the selected one
-                base = [o for o in overrides if not o.lstrip("+~").startswith(("encoder=", "encoder."))]
+                base = [o for o in overrides if not (o.lstrip("+~").startswith(("encoder=", "encoder."))
+                                                     or o.lstrip("+~") == "encoder")]
                 encoders[name] = hydra_compose(config_name="landscape", overrides=base + [f"encoder={name}"]).encoder
         if cfg.get("encoder") is not None:  # labelled by its group option, as the baselines
             chosen = [o.split("=", 1)[1] for o in overrides if o.lstrip("+").startswith("encoder=")]
@@ -299,15 +300,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(format_table(result))
     print(f"wrote {path}")
     if cfg.get("record"):
-        for record in landscape_records(result, cfg.get("record_seed"), cfg.get("record_minutes")):
+        for record in landscape_records(result, cfg.get("record_seed"), cfg.get("record_minutes"),
+                                        cfg.get("record_encoder")):
             append_record(cfg.record, "landscape", record)
         print(f"records added to {cfg.record}")
     return result
 
 
-def landscape_records(result: dict[str, Any], seed: int | None, minutes: float | None) -> list[dict[str, Any]]:
+def landscape_records(result: dict[str, Any], seed: int | None, minutes: float | None,
+                      encoder_name: str | None = None) -> list[dict[str, Any]]:
     """The ``docs/results/landscape.json`` records of a result (``ddpwm.utils.results``), one per measured
-    encoder: ``encoder`` is ``pixels``, ``random`` or the encoder's name; ``seed`` and ``minutes`` (its
+    encoder: ``encoder`` is ``pixels``, ``random`` or the selected encoder's name (``encoder_name`` when given:
+    two objectives train encoders of the same shape, hence the same name); ``seed`` and ``minutes`` (its
     pretraining seed and time) belong to the selected encoder, the baselines get null."""
 
     def num(v: Any) -> float | None:
@@ -318,7 +322,8 @@ def landscape_records(result: dict[str, Any], seed: int | None, minutes: float |
         if "absent" in r:
             continue
         baseline = label in ("pixels", "random")
-        out.append({"task": str(result["env"]), "encoder": label if baseline else str(r["encoder"]),
+        name = label if baseline else str(encoder_name or r["encoder"])
+        out.append({"task": str(result["env"]), "encoder": name,
                     "seed": None if baseline or seed is None else int(seed), "spearman": num(r["spearman"]),
                     "flat_far": num(r["flat_share"]), "change_share": num(r["change_share"]),
                     "minutes": None if baseline or minutes is None else float(minutes)})

@@ -23,7 +23,22 @@ init_from: null
 # encoder checkpoint for encoder=ssl (pretrain.py writes outputs/<experiment_name>/encoder/encoder.pt)
 ckpt: null
 
+# multi-step (rollout) training of the primary and lrm stages (ddpwm/training/ddpwm_stages.py): steps 1 = one step
+# ahead with teacher forcing (the reference); n > 1 unrolls each window n steps on the model's own predictions and
+# trains on the mean of the n losses (windows of num_hist + n frames); detach: cut the gradient at each fed-back frame
+rollout:
+  steps: 1
+  detach: false
+
+# learning rate per model kind, null = optimizer.lr (7e-4, the DDP-WM release's, for every stage). DINO-WM trains
+# its predictor at 5e-4 and its decoder at 3e-4: lr.dense=5e-4 lr.decoder=3e-4 (not the default until measured)
+lr:
+  ddpwm: null
+  dense: null
+  decoder: null
+
 module:
   model: ${model.ddpwm}   # the model this stage trains: DDP-WM's stages; conf/stage/{dense,decoder}.yaml pick theirs
+  lr: ${lr.ddpwm}         # and its learning rate (conf/stage/{dense,decoder}.yaml: lr.dense, lr.decoder)
   init_from: ${init_from}
   experiment_dir: ${paths.experiment_dir}

@@ -180,3 +180,47 @@ def test_env_pretrain_settings_apply_to_pointmaze_pretraining_only(compose_train
     localizer = compose_train(["stage=localizer", "env=pointmaze"])
     assert localizer.data.frameskip == 5 and "sparse_weight" not in localizer.module
     assert compose_pretrain(["env=pointmaze", "data.frameskip=2"]).data.frameskip == 2  # CLI wins
+
+
+@pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if is_cpu(e)])
+def test_cpu_experiments_train_each_stage_to_convergence_with_early_stopping(experiment, compose_train,
+                                                                              compose_pretrain):
+    for stage in ("localizer", "primary", "lrm", "dense", "decoder"):
+        cfg = compose_train([f"experiment={experiment}", f"stage={stage}"])
+        stop, ckpt = cfg.callbacks.early_stopping, cfg.callbacks.model_checkpoint
+        assert stop._target_.endswith("EarlyStoppingToBest")
+        # it stops on, and restores the best of, the metric the checkpoints rank by
+        assert stop.monitor == ckpt.monitor == cfg.stage.monitor and stop.mode == ckpt.mode == "min"
+        assert stop.patience >= 3 and cfg.trainer.max_epochs >= 50, (stage, stop.patience, cfg.trainer.max_epochs)
+    # pretraining keeps its step budget, without early stopping
+    enc = compose_pretrain([f"experiment={experiment}"])
+    assert enc.callbacks.get("early_stopping") is None and enc.trainer.max_steps == 800
+    assert compose_train([f"experiment={experiment.removesuffix('_cpu')}" if experiment != "cpu" else
+                          "experiment=pusht"]).callbacks.get("early_stopping") is None  # the paper scale: 100 epochs
+
+
+def test_each_model_kind_has_a_settable_learning_rate(cfg_train):
+    def lr_of(*overrides):
+        cfg, _ = cfg_train(*overrides)
+        module = hydra.utils.instantiate(cfg.module)
+        opt = module.configure_optimizers()
+        opt = opt["optimizer"] if isinstance(opt, dict) else opt
+        assert {g["lr"] for g in opt.param_groups} == {module.hparams.optimizer["lr"]}  # the checkpoint records it
+        return module.hparams.optimizer["lr"]
+
+    smoke_lr = 1e-2  # debug=smoke's optimizer.lr: every kind's default
+    assert lr_of("stage=dense") == lr_of("stage=decoder") == lr_of("stage=localizer") == smoke_lr
+    # DINO-WM's: predictor 5e-4, decoder 3e-4, each only for its own kind
+    assert lr_of("stage=dense", "lr.dense=5e-4", "lr.decoder=3e-4") == 5e-4
+    assert lr_of("stage=decoder", "lr.dense=5e-4", "lr.decoder=3e-4") == 3e-4
+    assert lr_of("stage=localizer", "lr.dense=5e-4", "lr.decoder=3e-4") == smoke_lr
+    assert lr_of("stage=localizer", "lr.ddpwm=2e-4") == 2e-4
+
+
+def test_rollout_steps_reach_the_primary_and_lrm_stages_of_a_chain(compose_train):
+    for stage in ("primary", "lrm"):
+        cfg = compose_train([f"stage={stage}", "rollout.steps=3"])
+        assert cfg.module.rollout_steps == 3 and cfg.data.num_pred == 3 and cfg.module.rollout_detach is False
+        assert compose_train([f"stage={stage}"]).module.rollout_steps == 1  # the default: one step ahead
+    loc = compose_train(["stage=localizer", "rollout.steps=3"])  # stage=all composes every stage with it
+    assert "rollout_steps" not in loc.module and loc.data.num_pred == 1
