@@ -174,6 +174,7 @@ def evaluate_checkpoint(
         env_kwargs=dict(env.get("kwargs") or {}), dataset=ds, goal_steps=goal_steps if ds is not None else None,
         decoder=decoder, device=device,
     )
+    model = evaluator.planning_model(model)  # the copy it plans with (eval.dtype): the meter hooks that one
     with SparsityMeter(model) as sparsity:
         out = evaluator.run(model, out_dir=out_dir)
     metrics = out["metrics"]

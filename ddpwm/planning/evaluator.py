@@ -276,6 +276,12 @@ class MPCEvaluator:
             slot.frames.append(self._frame(slot, None if self.decoder is None else np.zeros_like(obs["visual"])))
         return slot
 
+    def planning_model(self, model: Any) -> Any:
+        """The model this evaluation plans with: ``model`` itself in fp32 (or when it already runs in ``eval.dtype``),
+        else its cast copy (``ddpwm.models.precision.inference_copy``). ``run`` calls it; a caller that hooks the
+        model (``ddpwm.planning.sparsity.SparsityMeter``) calls it first and hooks what it returns."""
+        return inference_copy(model, resolve_dtype(self.cfg.dtype, self.device))
+
     @torch.no_grad()
     def run(self, model: Any, out_dir: str | Path | None = None, episodes: int | None = None) -> dict[str, Any]:
         """Evaluate ``model`` (see the module docstring for the interface) closed-loop.
@@ -290,7 +296,7 @@ class MPCEvaluator:
         if hasattr(model, "eval"):
             model.eval()
         trained = model
-        model = inference_copy(model, resolve_dtype(c.dtype, self.device))  # itself in fp32, else a cast copy
+        model = self.planning_model(model)
         if self.device.type == "cpu":
             keep_host_memory()  # the fixed-size rollouts reuse their freed activations (ddpwm.utils.memory)
         records: list[EpisodeRecord] = []
