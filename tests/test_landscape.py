@@ -106,8 +106,10 @@ def test_baselines_alone_and_the_objective_named_in_the_records(tmp_path):
     out, rec = tmp_path / "landscape.json", tmp_path / "results.json"
     small = ["env=wall", "image_size=32", "num_states=16", "num_pairs=40", "num_probes=8", "num_transitions=4",
              "pixels.image_size=32", f"output={out}", f"record={rec}"]
-    result = ls.main([*small, "~encoder", "baselines=[pixels]"])
+    result = ls.main([*small, "~encoder", "baselines=[pixels]", "+tasks.wall.parts={x: [0], y: [1]}"])
     assert set(result["encoders"]) == {"pixels"}
+    parts = result["encoders"]["pixels"]["spearman_parts"]  # the cost against each part's distance alone
+    assert set(parts) == {"x", "y"} and all(-1.0 <= v <= 1.0 for v in parts.values())
     ckpt = save_encoder_checkpoint(
         SSLViT(SSLEncoderConfig(image_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2)), tmp_path / "e.pt"
     )

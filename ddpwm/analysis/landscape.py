@@ -10,6 +10,8 @@ For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, t
   correlation between the planning cost MSE(z(state), z(goal)) and the true distance of the states' position
   dimensions (``scipy.stats.spearmanr``) -- or, for the deformable tasks, the task's own metric (``distance:
   chamfer`` in ddpwm/conf/landscape.yaml: ``env.eval_state``'s Chamfer distance of the particle sets).
+* ``spearman_parts``: the same against the distance of each named part of the state alone (``parts`` of a task
+  in ddpwm/conf/landscape.yaml; Push-T: the agent's and the T's position), to see which object the cost orders.
 * ``flat_share``: among the pairs farther apart than ``far``, the share whose cost does not fall -- by more
   than ``eps`` relative -- when the state moves ``probe_step`` straight towards the goal: there the planner
   gets no signal (pixels, for instance, once the agent no longer overlaps its goal).
@@ -185,6 +187,8 @@ def measure(
         "cache_key": encoder.cache_key(),
         "num_patches": int(encoder.num_patches),
         "spearman": rank_correlation(cost, dist),
+        # against each part's distance alone: which object the cost orders (the parts are independent draws)
+        "spearman_parts": {k: rank_correlation(cost, d) for k, d in pairs.get("parts", {}).items()},
         "flat_share": flat_share(cost[:q], cost_closer, dist[:q], float(cfg.task.far), float(cfg.eps)),
         "change_share": share,
         "changed_patch_frac": moved_frac,
@@ -216,12 +220,15 @@ def probe_set(cfg: Any) -> tuple[dict[str, torch.Tensor], dict[str, np.ndarray]]
         closer = pool[state[:q]].copy()
         unit = delta[:q] / np.maximum(distance[:q, None], 1e-12)
         closer[:, dims] += float(cfg.task.probe_step) * unit
+    # the distance of each named part of the state alone (Push-T: the agent's, the T's), for spearman_parts
+    parts = {name: np.linalg.norm(pool[goal][:, list(d)] - pool[state][:, list(d)], axis=1)
+             for name, d in (cfg.task.get("parts") or {}).items()}
     starts = pool[rng.choice(len(pool), int(cfg.num_transitions), replace=len(pool) < int(cfg.num_transitions))]
     before, after = probe.transitions(rng, starts)
     frames = {"pool": probe.render_states(pool), "closer": probe.render_states(closer), "before": before,
               "after": after, "again": probe.render_states(pool[:1])}
     probe.gym_env.close()
-    return frames, {"state": state, "goal": goal, "distance": distance}
+    return frames, {"state": state, "goal": goal, "distance": distance, "parts": parts}
 
 
 def run(cfg: DictConfig, encoder_cfgs: dict[str, Any]) -> dict[str, Any]:
@@ -259,6 +266,9 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(f"{label + ' ' + r['encoder'][:27 - len(label)]:<28}{r['spearman']:>9.3f}{r['flat_share']:>7.2f}"
                      f"{r['change_share']:>10.3f}{r['changed_patch_frac']:>9.3f}{r['cost_identical']:>10.2g}"
                      f"{r['seconds']:>7.1f}")
+        if r.get("spearman_parts"):
+            lines.append(" " * 4 + "spearman against each part: "
+                         + ", ".join(f"{k} {v:.3f}" for k, v in r["spearman_parts"].items()))
     return "\n".join(lines)
 
 

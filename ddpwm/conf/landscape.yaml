@@ -35,7 +35,7 @@ record_encoder: null               # the selected encoder's name in the records 
 tasks:
   wall: {position_dims: [0, 1], far: 12.0, probe_step: 2.0}
   pointmaze: {position_dims: [0, 1], far: 1.0, probe_step: 0.1}
-  pusht: {position_dims: [0, 1, 2, 3], far: 100.0, probe_step: 10.0}
+  pusht: {position_dims: [0, 1, 2, 3], far: 100.0, probe_step: 10.0, parts: {agent: [0, 1], block: [2, 3]}}
   rope: {distance: chamfer, far: 0.5, probe_step: 0.2}
   granular: {distance: chamfer, far: 0.5, probe_step: 0.2}
 task: ${tasks.${env.name}}
