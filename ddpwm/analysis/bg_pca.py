@@ -137,6 +137,15 @@ def encoder_main(args: argparse.Namespace) -> dict:
     return res
 
 
+def write_tables(out, res: dict, first: str, title: str, footer: str) -> None:
+    """``bg_pca.json`` and ``bg_pca.md`` (components for each level, one row per curve) into ``out``; prints it."""
+    write_json(out / "bg_pca.json", res)
+    rows = [[k, *(v[str(l)] for l in LEVELS)] for k, v in res["components_for"].items()]
+    table = markdown_table([first, *(f"components for {int(l * 100)} %" for l in LEVELS)], rows)
+    write_text_atomic(out / "bg_pca.md", f"# {title}\n\n{table}\n\n{footer}\n")
+    print(table)
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ckpt", help="a DDP-WM checkpoint of stage lrm")
@@ -157,13 +166,8 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error("give either --ckpt (a DDP-WM checkpoint) or --encoder label=path (one or more)")
     if args.encoder:
         res = encoder_main(args)
-        out = run_dir(args.out)
-        write_json(out / "bg_pca.json", res)
-        rows = [[k, *(v[str(l)] for l in LEVELS)] for k, v in res["components_for"].items()]
-        table = markdown_table(["encoder", *(f"components for {int(l * 100)} %" for l in LEVELS)], rows)
-        write_text_atomic(out / "bg_pca.md", f"# PCA of background updates of encoders (Appendix A)\n\n{table}\n\n"
-                          f"{args.samples} frame pairs {args.frameskip} env steps apart from {args.data}\n")
-        print(table)
+        write_tables(run_dir(args.out), res, "encoder", "PCA of background updates of encoders (Appendix A)",
+                     f"{args.samples} frame pairs {args.frameskip} env steps apart from {args.data}")
         return res
     gt, pred, meta = updates(args.ckpt, args.data, args.samples, args.seed, args.batch_size)
     if len(gt) < 2:
@@ -191,12 +195,8 @@ def main(argv: list[str] | None = None) -> dict:
     out = run_dir(args.out)
     save_figure(fig, out / "bg_pca.png")
     plt.close(fig)
-    write_json(out / "bg_pca.json", res)
-    rows = [[k, *(v[str(l)] for l in LEVELS)] for k, v in res["components_for"].items()]
-    table = markdown_table(["updates", *(f"components for {int(l * 100)} %" for l in LEVELS)], rows)
-    write_text_atomic(out / "bg_pca.md", f"# PCA of background updates (Appendix A)\n\n{table}\n\n"
-                      f"{res['vectors']} background-patch update vectors from {args.samples} validation windows\n")
-    print(table)
+    write_tables(out, res, "updates", "PCA of background updates (Appendix A)",
+                 f"{res['vectors']} background-patch update vectors from {args.samples} validation windows")
     return res
 
 
