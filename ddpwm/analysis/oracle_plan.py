@@ -315,7 +315,7 @@ def main(argv: list[str] | None = None) -> dict:
             if cost in RECORDED:
                 append_record(args.record, "planning", planning_record(
                     args.env, RECORDED[cost], res["episodes"], chamfer="chamfer_mean" in res["metrics"],
-                    seed=args.record_seed))
+                    seed=None if cost == "nothing" else args.record_seed))  # doing nothing has no seed
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
                                                           "iterations": args.iterations, "horizon": 5},

@@ -158,8 +158,8 @@ def test_nothing_and_the_oracle_write_planning_records(wall_data, tmp_path):
     assert [r["name"] for r in out["rows"]] == ["nothing", "encoder-budget5", "state-budget5"]
     rows = {r["model"]: r for r in json.loads(record.read_text())}
     assert sorted(rows) == ["nothing", "oracle"]
-    assert all(r["seed"] == 4 and r["episodes"] == 2 and r["k"] is None and r["decision_s"] is None
-               for r in rows.values())
+    assert all(r["episodes"] == 2 and r["k"] is None and r["decision_s"] is None for r in rows.values())
+    assert rows["oracle"]["seed"] == 4 and rows["nothing"]["seed"] is None  # the encoder's seed; nothing has none
     # doing nothing ends where each episode starts: the mean start-to-goal distance of the evaluation's instances
     from ddpwm.planning.config import EvalConfig
     from ddpwm.planning.instances import sample_instance
