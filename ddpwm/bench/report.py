@@ -35,7 +35,7 @@ RECORDS = {
     "flops": "flops.json",
 }
 
-#: issue 17's targets: (what, threshold)
+#: the speed targets the report checks against: (what, threshold)
 TARGETS = {
     "ddpwm_fp32": ("DDP-WM fp32 / official fp32", 1.4),
     "ddpwm_bf16": ("DDP-WM bf16 / official bf16", 3.0),
@@ -126,7 +126,7 @@ def render(recs: dict, notes: str | None) -> str:
         "above the core count slows every time; the models alternate within a run, so the ratios suffer less.",
     ]
     if recs:
-        parts += ["", "## Issue 17's targets", "",
+        parts += ["", "## Speed targets", "",
                   "Push-T paper config, history 3, k = 32, one thread. bf16 = the planner's fast path (`eval.dtype`, "
                   "`ddpwm.models.precision`); the official code in bf16 = its model and inputs cast to bf16.", "",
                   markdown_table(["target", "setting", "measured", "target", "status"], target_rows(recs))]
