@@ -40,7 +40,7 @@ from scipy.stats import spearmanr
 from torch import nn
 
 from ddpwm.conf import config_dir
-from ddpwm.models.encoders.base import preprocess
+from ddpwm.models.encoders.base import patch_pixels
 from ddpwm.models.encoders.ssl import changed_patches
 from ddpwm.utils.io import write_text_atomic
 from ddpwm.utils.results import append_record
@@ -61,10 +61,7 @@ class PixelPatches(nn.Module):
         self.name = f"pixels-{image_size}px-p{patch_size}"
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = preprocess(images, self.image_size) * 0.5 + 0.5  # (B, 3, S, S) in [0, 1]
-        p = self.patch_size
-        patches = nn.functional.unfold(x, kernel_size=p, stride=p)  # (B, 3*p*p, N)
-        return patches.transpose(1, 2)  # (B, N, 3*p*p)
+        return patch_pixels(images, self.image_size, self.patch_size) * 0.5 + 0.5  # (B, N, 3*p*p) in [0, 1]
 
     def cache_key(self) -> str:
         return self.name

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ddpwm.models.encoders.base import preprocess
+from ddpwm.models.encoders.base import patch_pixels
 
 
 class LatentPredictor(nn.Module):
@@ -120,13 +120,6 @@ class PatchPixelDecoder(nn.Module):
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         return self.proj(z)  # (B, N, 3*p*p)
-
-
-def patch_pixels(images: torch.Tensor, image_size: int, patch_size: int) -> torch.Tensor:
-    """The frames at the encoder's input size as patches in [-1, 1]: (B, 3, H, W) -> (B, N, 3*p*p), in the order
-    of the encoder's tokens (row-major patches)."""
-    x = preprocess(images, image_size)  # (B, 3, S, S), normalised to [-1, 1]
-    return F.unfold(x, kernel_size=patch_size, stride=patch_size).transpose(1, 2)  # (B, N, 3*p*p)
 
 
 def recon_loss(decoder: PatchPixelDecoder, z: torch.Tensor, images: torch.Tensor, image_size: int) -> torch.Tensor:

@@ -7,6 +7,7 @@ import pytest
 import torch
 from torch import nn
 
+from ddpwm.models.encoders.base import patch_pixels
 from ddpwm.models.encoders.ssl import load_encoder_checkpoint
 from ddpwm.training.encoder_module import EncoderPretrainModule
 from ddpwm.training.encoder_objectives import (
@@ -15,7 +16,6 @@ from ddpwm.training.encoder_objectives import (
     ema_copy,
     ema_update,
     jepa_loss,
-    patch_pixels,
     recon_loss,
     vc_loss,
 )

@@ -78,6 +78,13 @@ def preprocess(images: torch.Tensor, image_size: int, mean: torch.Tensor | float
     return (x - mean) / std
 
 
+def patch_pixels(images: torch.Tensor, image_size: int, patch_size: int) -> torch.Tensor:
+    """The frames at ``image_size`` as non-overlapping patches in [-1, 1], in the token order of a patch encoder
+    (row-major): (B, 3, H, W) -> (B, N, 3*p*p)."""
+    x = preprocess(images, image_size)  # (B, 3, S, S)
+    return F.unfold(x, kernel_size=patch_size, stride=patch_size).transpose(1, 2)  # (B, N, 3*p*p)
+
+
 def state_dict_digest(state_dict: dict[str, torch.Tensor], algorithm: str = "sha1") -> str:
     """Hex digest of a state dict's names and raw tensor bytes, in name order."""
     h = hashlib.new(algorithm)
