@@ -1,7 +1,7 @@
 """The main job at laptop scale: collect Wall data, pretrain the encoder, train DDP-WM, plan with CEM.
 
-    python -m ddpwm.demo                 # about 25 minutes on a 2-core CPU shared with other jobs
-    python -m ddpwm.demo --quick         # a minute and a half: the same pipeline, shrunk (what the slow test runs)
+    python -m ddpwm.demo                 # under 15 minutes on this project's 2-core CPU (docs/reproduction.md)
+    python -m ddpwm.demo --quick         # under a minute: the same pipeline, shrunk (what the slow test runs)
 
 Steps, each the command a user would run (``experiment=wall_cpu``, docs/reproduction.md):
   1. ``ddpwm.data.collect``: random-policy Wall episodes (DINO-WM's Wall data, fewer of them) -> MCAP shards,
@@ -11,14 +11,15 @@ Steps, each the command a user would run (``experiment=wall_cpu``, docs/reproduc
   3. ``train.py experiment=wall_cpu stage=<s>`` for localizer -> primary -> lrm, each loading and freezing the
      previous one, on the frozen encoder;
   4. ``ddpwm.planning.evaluate_checkpoint`` (what plan.py runs): seeded closed-loop CEM episodes whose goal is
-     the state 5 model steps (25 env steps) along a held-out trajectory (DINO-WM's Push-T protocol), results.json
-     and videos.
+     the state 5 model steps (25 env steps) along a held-out trajectory (DINO-WM's Push-T protocol; a start
+     that already meets its goal is drawn again, so doing nothing solves none), results.json and videos;
+  5. one CEM decision timed side by side for the trained DDP-WM and a dense model of the same scale (randomly
+     initialised: timed, not trained), ``decision_time.json``.
 
 Scale, so that it finishes on a CPU (``DemoScale``): the encoder at 64 px (8 x 8 patches), 800 steps; the world
-model of ``experiment=wall_cpu`` trained 2 / 3 / 2 epochs (the reproduction: 8 each); CEM 100 samples x 5
-iterations instead of 300 x 10; a 50-env-step budget (2 decisions). The short training is what limits the
-success rate (a measured run, and the ceiling of the same planner with the true dynamics: docs/reproduction.md,
-"The demo"). The printed success rate is for these settings; it is not the paper's number.
+model of ``experiment=wall_cpu`` trained 5 / 6 / 5 epochs under bf16 autocast; CEM 100 samples x 5 iterations
+instead of 300 x 10, re-planning after every model step (receding horizon; DINO-WM executes all 5 planned steps)
+within a 50-env-step budget. The printed success rate is for these settings; it is not the paper's number.
 """
 
 from __future__ import annotations
@@ -45,18 +46,20 @@ class DemoScale:
     episode_length: int = 50
     image_size: int = 64  # the pretrained encoder's input (8 x 8 patches of 8 px)
     encoder_steps: int = 800  # self-supervised encoder pretraining (pretrain.py)
-    epochs: tuple[int, int, int] = (2, 3, 2)  # localizer, primary, lrm (experiment=wall_cpu: 8 each)
+    epochs: tuple[int, int, int] = (5, 6, 5)  # localizer, primary, lrm (experiment=wall_cpu: early stopping)
     train_batches: int | None = None  # per epoch; None: the whole training split (~190 batches of 32)
     plan_episodes: int = 10
     num_samples: int = 100
     num_elites: int = 10
     iterations: int = 5
-    step_budget: int = 50  # env steps (2 decisions of 5 x frameskip 5)
+    step_budget: int = 50  # env steps
+    n_exec: int = 1  # model steps executed per decision (receding horizon: replan after every model step)
+    precision: str = "bf16-mixed"  # Lightning trainer precision of pretraining and training (bf16 autocast: AMX)
     goal_horizon: int = 5  # goals: the state 5 model steps (25 env steps) along a held-out trajectory
 
 
 QUICK = DemoScale(train_episodes=16, heldout_episodes=4, episode_length=30, encoder_steps=10, epochs=(1, 1, 1),
-                  train_batches=3, plan_episodes=2, num_samples=16, num_elites=4, iterations=2, step_budget=25)
+                  train_batches=3, plan_episodes=2, num_samples=16, num_elites=4, iterations=2, step_budget=10)
 
 
 def _run(script: str, args: list[str], what: str, label: str) -> None:
@@ -77,7 +80,7 @@ def _common(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> list[str]
         "experiment=wall_cpu", f"data.data_dir={data_dir}", f"encoder.image_size={scale.image_size}",
         f"env.kwargs.image_size={scale.image_size}", "experiment_name=demo_wall", f"paths.output_root={out / 'train'}",
         "logger=csv", f"seed={seed}", "trainer.log_every_n_steps=10", "++trainer.enable_model_summary=false",
-        "callbacks.progress_bar.refresh_rate=0", "data.progress=false",
+        "callbacks.progress_bar.refresh_rate=0", "data.progress=false", f"trainer.precision={scale.precision}",
     ]
 
 
@@ -104,6 +107,34 @@ def run_stage_chain(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> P
     return best_checkpoint(stage_checkpoint_dir(out / "train" / "demo_wall", "lrm"))
 
 
+def decision_time_vs_dense(ckpt: Path, scale: DemoScale, changed: float, dtype: str, reps: int = 3) -> dict:
+    """One CEM decision of the demo's size (all its episodes at once), timed side by side in this process for the
+    trained DDP-WM, its localizer flagging ``changed`` patches per frame (the mean it flagged while planning), and
+    for a dense model of the same scale (``model.dense`` of ``experiment=wall_cpu``), randomly initialised: only
+    timed, not trained (``ddpwm.bench.planning``). One CEM iteration is timed (median of ``reps``, the models
+    alternating) and multiplied by the iterations: every iteration is the same batched rollout."""
+    import statistics
+
+    from ddpwm.bench.planning import Setting, decision_times, same_scale_dense
+    from ddpwm.checkpoints import load_world_model
+    from ddpwm.conf import config_dir
+    from ddpwm.models.precision import dtype_name, inference_copy, resolve_dtype
+
+    wm, _ = load_world_model(ckpt, attach_encoder=False)
+    layers = OmegaConf.to_container(OmegaConf.load(config_dir() / "experiment" / "cpu.yaml").model.dense)
+    torch_dtype = resolve_dtype(dtype)
+    models = {"ddpwm": inference_copy(wm, torch_dtype), "dense": inference_copy(same_scale_dense(wm, layers), torch_dtype)}
+    setting = Setting("demo", samples=scale.num_samples, elites=scale.num_elites, horizon=5,
+                      iterations=scale.iterations, episodes=scale.plan_episodes, changed=max(1, round(changed)))
+    times = decision_times(models, setting, setting.samples, 1, reps)
+    decision = {k: statistics.median(v) * setting.iterations for k, v in times.items()}
+    return {"dtype": dtype_name(torch_dtype), "episodes": setting.episodes, "samples": setting.samples,
+            "iterations": setting.iterations, "timed_iterations": 1, "horizon": setting.horizon,
+            "changed_patches": setting.changed, "ddpwm_k": max(setting.changed, wm.cfg.primary.k_min), "reps": reps,
+            "iteration_seconds": times, "ddpwm_s": decision["ddpwm"], "dense_s": decision["dense"],
+            "dense_trained": False, "speedup": decision["dense"] / decision["ddpwm"]}
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m ddpwm.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="outputs/demo", help="output folder (data, train, plan)")
@@ -119,6 +150,7 @@ def main(argv: list[str] | None = None) -> dict:
     from ddpwm.planning.cem import CEMPlanner
     from ddpwm.planning.config import EvalConfig
     from ddpwm.planning.evaluate import evaluate_checkpoint, summary
+    from ddpwm.utils.io import write_json_atomic
 
     scale = QUICK if args.quick else DemoScale()
     out = Path(args.out).resolve()
@@ -145,15 +177,22 @@ def main(argv: list[str] | None = None) -> dict:
     env = OmegaConf.to_container(OmegaConf.load(config_dir() / "env" / "wall.yaml"), resolve=True)
     env["kwargs"]["image_size"] = scale.image_size
     env["goal_horizon"] = scale.goal_horizon
-    settings = EvalConfig.default(episodes=scale.plan_episodes, step_budget=scale.step_budget,
+    settings = EvalConfig.default(episodes=scale.plan_episodes, step_budget=scale.step_budget, n_exec=scale.n_exec,
                                   batch_episodes=scale.plan_episodes, max_rollout_batch=None, record_videos=3,
                                   progress=True)
     planner = CEMPlanner(horizon=5, num_samples=scale.num_samples, num_elites=scale.num_elites,
                          iterations=scale.iterations, seed=settings.seed)
     plan_dir = out / "plan"
     results = evaluate_checkpoint(ckpt, env, planner, plan_dir, settings, dataset=heldout_dir)
+    timing = decision_time_vs_dense(ckpt, scale, results["changed_mean"], settings.dtype)
+    write_json_atomic(plan_dir / "decision_time.json", timing)
     minutes = (time.perf_counter() - t_start) / 60
     print(f"\n[demo] Wall, DDP-WM ({results['encoder']} encoder, CPU demo scale): {summary(results)}")
+    print(f"[demo] one decision ({timing['episodes']} episodes x {timing['samples']} samples x {timing['iterations']} "
+          f"iterations, horizon 5, {timing['dtype']}; one iteration timed x {timing['iterations']}, median of "
+          f"{timing['reps']}, side by side): DDP-WM "
+          f"{timing['ddpwm_s']:.2f} s at k = {timing['ddpwm_k']}, dense model of the same scale {timing['dense_s']:.2f} s "
+          f"(randomly initialised: only timed, not trained) -> DDP-WM {timing['speedup']:.2f}x")
     print(f"[demo] results: {plan_dir / 'results.json'}")
     print(f"[demo] videos:  {plan_dir / 'videos'}  (real | goal, side by side)")
     print(f"[demo] checkpoints: {out / 'train' / 'demo_wall'}  -- plan again with:")

@@ -192,7 +192,7 @@ def do_nothing(env_id: str, env_kwargs: dict, config: EvalConfig, dataset: Any =
     env = make_env(env_id, env_kwargs)
     episodes = []
     for index in range(config.episodes):
-        inst = sample_instance(env, index, config.seed, dataset, goal_steps)
+        inst = sample_instance(env, index, config.seed, dataset, goal_steps, config.redraw_solved)
         env.reset(seed=inst.seed, options={"state": inst.start_state})
         ev = env.eval_state(inst.goal_state, env.get_state())
         episodes.append({"index": index, "seed": inst.seed, "success": bool(ev["success"]), "env_steps": 0,
@@ -231,6 +231,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--step-budget", type=int, nargs="+", default=[50])
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (default: the env config's)")
     p.add_argument("--no-mask", action="store_true", help="plan with the dense cost (no Eq. 4 mask)")
+    p.add_argument("--n-exec", type=int, default=defaults.n_exec, help="model steps executed per decision")
+    p.add_argument("--keep-solved", action="store_true",
+                   help="keep instances whose start already meets the goal (DINO-WM); default: drawn again")
     p.add_argument("--goal-data", default=None,
                    help="held-out dataset: goals are the states reached by replaying --goal-horizon model steps of "
                         "its trajectories (DINO-WM's Push-T protocol) instead of env.sample_start_goal")
@@ -242,6 +245,7 @@ def main(argv: list[str] | None = None) -> dict:
                         "nothing row (model nothing) to; needs a single --step-budget")
     p.add_argument("--record-seed", type=int, default=None, help="the record's seed (null: no trained model)")
     args = p.parse_args(argv)
+    defaults = defaults.replace(n_exec=args.n_exec, redraw_solved=not args.keep_solved)
     if args.record and len(args.step_budget) > 1:
         p.error("--record takes one --step-budget (a record is one row per task, model and seed)")
     if args.data is None and set(args.cost) - {"nothing"}:
@@ -319,7 +323,8 @@ def main(argv: list[str] | None = None) -> dict:
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
                                                           "iterations": args.iterations, "horizon": 5},
-               "episodes": args.episodes, "seed": args.seed, "rows": rows,
+               "episodes": args.episodes, "seed": args.seed, "n_exec": args.n_exec, "redraw_solved": not args.keep_solved,
+               "rows": rows,
                "goals": (f"{args.goal_horizon} model steps along {args.goal_data}" if goal_ds else "env.sample_start_goal")}
     write_text_atomic(out / "summary.json", json.dumps(summary, indent=1))
     return summary

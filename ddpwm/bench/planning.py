@@ -30,6 +30,7 @@ import os
 import statistics
 import time
 from dataclasses import dataclass
+from typing import Any, Mapping
 
 import torch
 
@@ -78,6 +79,18 @@ def demo_models(seed: int = 0) -> dict[str, torch.nn.Module]:
         "ddpwm": build_world_model("ddpwm", ddp).eval().requires_grad_(False),
         "dense": build_world_model("dense", dense).eval().requires_grad_(False),
     }
+
+
+def same_scale_dense(wm, layers: Mapping[str, Any], seed: int = 0) -> torch.nn.Module:
+    """A randomly initialised dense (DINO-WM) model with ``wm``'s token sizes (patches, widths, history) and the
+    transformer ``layers`` (``model.dense`` of the experiment: depth, heads, head_dim, mlp_dim): the dense model
+    of the same scale, for timing only -- decision time does not depend on its weights."""
+    c = wm.cfg
+    sizes = {f: getattr(c, f) for f in ("num_patches", "visual_dim", "proprio_dim", "action_dim", "proprio_emb_dim",
+                                         "action_emb_dim", "num_hist", "token_feedback")}
+    torch.manual_seed(seed)
+    cfg = DenseConfig(**sizes, **{k: v for k, v in layers.items() if k != "kind"})
+    return build_world_model("dense", cfg).eval().requires_grad_(False)
 
 
 def random_problem(wm, episodes: int, gen: torch.Generator):

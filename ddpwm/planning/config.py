@@ -66,6 +66,7 @@ class EvalConfig:
     seed: int
     step_budget: int | None  # env steps per episode
     n_exec: int  # model steps executed per decision
+    redraw_solved: bool  # instances whose start meets the goal are drawn again (``sample_instance``)
     context_frames: int  # observed frames given to the model at each decision (DINO-WM: 1, the current frame)
     alpha: float | None  # proprio weight of the goal cost
     cost_mask: CostMask

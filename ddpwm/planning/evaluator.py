@@ -151,6 +151,7 @@ class MPCEvaluator:
             "batch_episodes": c.batch_episodes,
             "goal": "dataset segment replay" if self.dataset is not None and self.goal_steps else "env.sample_start_goal",
             "goal_steps": self.goal_steps if self.dataset is not None else None,
+            "redraw_solved": c.redraw_solved,
             "planner": planner,
         }
 
@@ -266,7 +267,7 @@ class MPCEvaluator:
     def _start(self, model: Any, index: int, env: TaskEnv) -> _Slot:
         """Episode ``index``: its instance, the env reset to the start, the goal encoded."""
         c = self.cfg
-        inst = sample_instance(env, index, c.seed, self.dataset, self.goal_steps)
+        inst = sample_instance(env, index, c.seed, self.dataset, self.goal_steps, c.redraw_solved)
         obs, info = env.reset(seed=inst.seed, options={"state": inst.start_state})
         goal = ({"visual": inst.goal_visual, "proprio": inst.goal_proprio}, inst.goal_info)
         z_goal = self._encode(model, [[goal]])

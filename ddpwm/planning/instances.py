@@ -44,8 +44,13 @@ def episode_seed(seed: int, n: int) -> int:
     return seed * n + 1
 
 
+#: draws of a start and goal before an evaluation gives up finding one whose goal the start does not already meet
+MAX_DRAWS = 100
+
+
 def sample_instance(
-    env: TaskEnv, index: int, seed: int, dataset: Any | None = None, goal_steps: int | None = None
+    env: TaskEnv, index: int, seed: int, dataset: Any | None = None, goal_steps: int | None = None,
+    redraw_solved: bool = True,
 ) -> Instance:
     """Episode ``index`` of an evaluation seeded with ``seed``.
 
@@ -53,27 +58,44 @@ def sample_instance(
     (= frameskip * goal_H, 25 for Push-T): a random segment of ``goal_steps + 1`` frames, its first state is the
     start and the state reached by replaying its actions in the env is the goal (DINO-WM's Push-T protocol).
     Otherwise ``env.sample_start_goal`` (PointMaze/Wall random states, Rope/Granular goal shapes).
+
+    ``redraw_solved``: on a task scored by success, a start that already meets its goal (``env.eval_state``) is
+    not a planning problem -- doing nothing would solve it -- and is drawn again from the same generator (DINO-WM
+    keeps such instances: ``False``). Instances whose start does not meet the goal are the same either way.
     """
     ep_seed = episode_seed(seed, index)
     rng = np.random.default_rng(ep_seed)
-    if dataset is not None and goal_steps:
-        lengths = np.asarray(dataset.episode_lengths)
-        eligible = np.flatnonzero(lengths >= goal_steps + 1)
-        if eligible.size == 0:
-            raise ValueError(
-                f"dataset has no episode with >= {goal_steps + 1} frames for goal_steps={goal_steps} "
-                f"(longest: {int(lengths.max()) if lengths.size else 0})"
-            )
-        ep = dataset.episode(int(rng.choice(eligible)))
-        t0 = int(rng.integers(0, len(ep.images) - goal_steps))
-        start = np.asarray(ep.states[t0], dtype=np.float64)
-        env.reset(seed=ep_seed, options={"state": start})
-        for a in ep.actions[t0 : t0 + goal_steps]:
-            env.step(np.asarray(a, dtype=np.float64))
-        goal = env.get_state()
+    check = redraw_solved and env.primary_metric == "success_rate"
+    for _ in range(MAX_DRAWS):
+        start, goal = _draw(env, rng, ep_seed, dataset, goal_steps)
+        if not (check and env.eval_state(goal, start)["success"]):
+            break
     else:
-        start, goal = env.sample_start_goal(rng)
+        raise ValueError(f"episode {index} (seed {ep_seed}): {MAX_DRAWS} draws of a start and goal all met the goal "
+                         f"at the start; the goals are too close for this task's success test (a longer goal "
+                         f"horizon, or redraw_solved=False to keep such instances)")
     obs, info = env.reset(seed=ep_seed, options={"state": goal})
     goal = env.get_state()
     return Instance(index, ep_seed, np.asarray(start), goal, obs["visual"].copy(), np.asarray(obs["proprio"]).copy(),
                     dict(info))
+
+
+def _draw(env: TaskEnv, rng: np.random.Generator, ep_seed: int, dataset: Any | None,
+          goal_steps: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """One (start, goal) pair: a replayed held-out segment (``dataset`` and ``goal_steps``) or the env's own."""
+    if not (dataset is not None and goal_steps):
+        return env.sample_start_goal(rng)
+    lengths = np.asarray(dataset.episode_lengths)
+    eligible = np.flatnonzero(lengths >= goal_steps + 1)
+    if eligible.size == 0:
+        raise ValueError(
+            f"dataset has no episode with >= {goal_steps + 1} frames for goal_steps={goal_steps} "
+            f"(longest: {int(lengths.max()) if lengths.size else 0})"
+        )
+    ep = dataset.episode(int(rng.choice(eligible)))
+    t0 = int(rng.integers(0, len(ep.images) - goal_steps))
+    start = np.asarray(ep.states[t0], dtype=np.float64)
+    env.reset(seed=ep_seed, options={"state": start})
+    for a in ep.actions[t0 : t0 + goal_steps]:
+        env.step(np.asarray(a, dtype=np.float64))
+    return start, env.get_state()

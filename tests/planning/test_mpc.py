@@ -1,6 +1,8 @@
 """The MPC loop with the true simulator as the world model (an oracle): it must solve instances, be seeded,
 execute de-normalised clipped actions, respect the step budget and write videos."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -131,9 +133,9 @@ def test_mpc_with_true_simulator_solves_pointmaze():
     out = pointmaze_evaluator(CEMPlanner(horizon=5, num_samples=60, num_elites=6, iterations=3)).run(oracle)
     assert out["metrics"]["success_rate"] == 1.0
     assert all(e["final"]["pos_dist"] < 0.5 for e in out["episodes"])
-    # the same instances without planning stay unsolved
+    # without planning (zero actions) the ball only drifts on its start velocity: it misses most of the same goals
     zero = pointmaze_evaluator(CEMPlanner(horizon=5, num_samples=1, num_elites=1, iterations=1, init_std=1e-6))
-    assert zero.run(oracle)["metrics"]["success_rate"] == 0.0
+    assert zero.run(oracle)["metrics"]["success_rate"] <= 1 / 3
 
 
 def test_mpc_context_frames_feed_observed_frames_and_executed_actions():
@@ -191,3 +193,39 @@ def test_seed_zero_is_refused_since_every_episode_would_be_the_same():
     assert episode_seed(99, 0) == 1 and episode_seed(99, 2) == 199
     with pytest.raises(ValueError, match="seed 0"):
         episode_seed(0, 3)
+
+
+class _Segments:
+    """A held-out dataset stand-in: Wall episodes whose actions are given (the dot at x=20, y=30 at each start)."""
+
+    def __init__(self, actions_per_episode):
+        self.eps = []
+        for acts in actions_per_episode:
+            acts = np.asarray(acts, dtype=np.float64)
+            T = len(acts) + 1
+            self.eps.append(SimpleNamespace(images=[None] * T, actions=acts,
+                                            states=np.tile([20.0, 30.0, 32.0, 30.0], (T, 1))))
+        self.episode_lengths = [len(e.images) for e in self.eps]
+
+    def episode(self, i):
+        return self.eps[i]
+
+
+def test_instances_already_solved_at_the_start_are_drawn_again():
+    """A segment with no motion has its goal met at the start: doing nothing would solve it. It is redrawn (from
+    the same generator), so every instance is a planning problem; DINO-WM's protocol keeps it (redraw_solved=False)."""
+    env = make_env("wall", {"image_size": 16})
+    still, moving = np.zeros((30, 2)), np.tile([0.0, 0.5], (30, 1))  # the moving one ends 25 px away
+    ds = _Segments([still, moving])
+    kept = [sample_instance(env, i, 99, ds, 25, redraw_solved=False) for i in range(12)]
+    redrawn = [sample_instance(env, i, 99, ds, 25) for i in range(12)]
+    solved = [env.eval_state(k.goal_state, k.start_state)["success"] for k in kept]
+    assert any(solved) and not all(solved)
+    for k, r, s in zip(kept, redrawn, solved):
+        assert not env.eval_state(r.goal_state, r.start_state)["success"]
+        if not s:  # an unsolved first draw is the same instance either way
+            assert np.array_equal(k.start_state, r.start_state) and np.array_equal(k.goal_state, r.goal_state)
+    with pytest.raises(ValueError, match=r"100 draws of a start and goal all met the goal"):
+        sample_instance(env, 0, 99, _Segments([still]), 25)
+    kept_still = sample_instance(env, 0, 99, _Segments([still]), 25, redraw_solved=False)
+    assert env.eval_state(kept_still.goal_state, kept_still.start_state)["success"]

@@ -6,6 +6,7 @@ episodes: null            # an integer >= 1; null = env.eval_episodes (50 planar
 seed: 99                  # DINO-WM: seed 99, episode n uses seed * n + 1
 step_budget: null         # env steps per episode, an integer >= 1; null = env.planner.step_budget; 0 is an error
 n_exec: 5                 # model steps executed per decision (DINO-WM executes all 5 planned)
+redraw_solved: true       # an instance whose start already meets its goal is drawn again (DINO-WM keeps it: false)
 context_frames: 1         # observed frames given to the model at each decision (DINO-WM: 1, the current frame)
 alpha: null               # proprio weight of the cost; null = env.planner.alpha
 cost_mask:                # sparse MPC cost mask (Eq. 4)
