@@ -91,10 +91,11 @@ def _plan_task(env_name: str | None, ckpt: str) -> str:
 OmegaConf.register_new_resolver("plan_task", _plan_task, replace=True)
 
 
-def planning_record(task: str, results: dict, seed: int | None) -> dict:
+def planning_record(task: str, results: dict, seed: int | None, setting: str) -> dict:
     """The ``docs/results/planning.json`` record of plan.py's ``results`` (``ddpwm.planning.evaluate.planning_record``):
-    ``seed`` is the training seed of the evaluated model, ``k`` the mean flagged patches of a sparse model."""
-    return evaluate.planning_record(task, results["model_kind"], results["episodes_detail"],
+    ``seed`` is the training seed of the evaluated model, ``setting`` the protocol's name, ``k`` the mean flagged
+    patches of a sparse model."""
+    return evaluate.planning_record(task, results["model_kind"], results["episodes_detail"], setting=setting,
                                     chamfer=results["primary_metric"] == "chamfer", seed=seed,
                                     decision_s=results["decision_time_s"], k=results.get("changed_mean"))
 
@@ -104,6 +105,9 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     message = renamed(list(cfg.keys()) + [f"eval.{k}" for k in cfg.eval.keys()])
     if message:
         raise ValueError(message)
+    if cfg.get("record") and not cfg.get("record_setting"):
+        raise ValueError(f"record={cfg.record} needs record_setting=<name>: the evaluation protocol the row belongs "
+                         f"to (e.g. record_setting=demo; the names are defined in docs/reproduction.md)")
     eval_cfg = hydra.utils.instantiate(cfg.eval)
     if cfg.get("env") is None:
         with open_dict(cfg):
@@ -116,7 +120,8 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     log.info("%s: %s", env["name"], summary(results))
     log.info("results: %s", Path(out_dir) / "results.json")
     if cfg.get("record"):
-        append_record(cfg.record, "planning", planning_record(env["name"], results, cfg.get("record_seed")))
+        append_record(cfg.record, "planning", planning_record(env["name"], results, cfg.get("record_seed"),
+                                                             cfg.record_setting))
         log.info("record: %s", cfg.record)
     if results["videos"]:
         log.info("videos: %s", Path(out_dir) / "videos")

@@ -135,11 +135,31 @@ def decision_time_vs_dense(ckpt: Path, scale: DemoScale, changed: float, dtype: 
             "dense_trained": False, "speedup": decision["dense"] / decision["ddpwm"]}
 
 
+def record_rows(path: str, results: dict, env: dict, settings, heldout_dir: Path, seed: int) -> None:
+    """The demo's rows of the planning results (setting ``demo``): its DDP-WM (seed ``seed``) and doing nothing on
+    the same instances (``ddpwm.analysis.oracle_plan.do_nothing``), whose row carries the seed too: the demo's
+    seed also draws its held-out episodes, so each seed has its own goals."""
+    from ddpwm.analysis.oracle_plan import do_nothing
+    from ddpwm.data import TrajectoryDataset
+    from ddpwm.planning.evaluate import planning_record
+    from ddpwm.utils.results import append_record
+
+    append_record(path, "planning", planning_record(
+        "wall", "ddpwm", results["episodes_detail"], setting="demo", chamfer=False, seed=seed,
+        decision_s=results["decision_time_s"], k=results["changed_mean"]))
+    nothing = do_nothing("wall", env["kwargs"], settings, TrajectoryDataset(heldout_dir), env["frameskip"] * env["goal_horizon"])
+    append_record(path, "planning", planning_record("wall", "nothing", nothing["episodes"], setting="demo",
+                                                    chamfer=False, seed=seed))
+    print(f"[demo] records: {path}")
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m ddpwm.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="outputs/demo", help="output folder (data, train, plan)")
     parser.add_argument("--quick", action="store_true", help="a tiny run of the same pipeline (about a minute)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--record", default=None, help="a results file (docs/results/planning.json) to add the "
+                        "demo's rows to: DDP-WM and doing nothing on the same goals, setting 'demo'")
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
@@ -186,6 +206,8 @@ def main(argv: list[str] | None = None) -> dict:
     results = evaluate_checkpoint(ckpt, env, planner, plan_dir, settings, dataset=heldout_dir)
     timing = decision_time_vs_dense(ckpt, scale, results["changed_mean"], settings.dtype)
     write_json_atomic(plan_dir / "decision_time.json", timing)
+    if args.record:
+        record_rows(args.record, results, env, settings, heldout_dir, args.seed)
     minutes = (time.perf_counter() - t_start) / 60
     print(f"\n[demo] Wall, DDP-WM ({results['encoder']} encoder, CPU demo scale): {summary(results)}")
     print(f"[demo] one decision ({timing['episodes']} episodes x {timing['samples']} samples x {timing['iterations']} "

@@ -244,8 +244,12 @@ def main(argv: list[str] | None = None) -> dict:
                    help="results file (docs/results/planning.json) to add the encoder-cost row (model oracle) and the "
                         "nothing row (model nothing) to; needs a single --step-budget")
     p.add_argument("--record-seed", type=int, default=None, help="the record's seed (null: no trained model)")
+    p.add_argument("--record-setting", default=None,
+                   help="the records' protocol name (required with --record; docs/reproduction.md defines them)")
     args = p.parse_args(argv)
     defaults = defaults.replace(n_exec=args.n_exec, redraw_solved=not args.keep_solved)
+    if args.record and not args.record_setting:
+        p.error("--record needs --record-setting NAME: the evaluation protocol the rows belong to")
     if args.record and len(args.step_budget) > 1:
         p.error("--record takes one --step-budget (a record is one row per task, model and seed)")
     if args.data is None and set(args.cost) - {"nothing"}:
@@ -318,7 +322,8 @@ def main(argv: list[str] | None = None) -> dict:
         for cost, res in records:
             if cost in RECORDED:
                 append_record(args.record, "planning", planning_record(
-                    args.env, RECORDED[cost], res["episodes"], chamfer="chamfer_mean" in res["metrics"],
+                    args.env, RECORDED[cost], res["episodes"], setting=args.record_setting,
+                    chamfer="chamfer_mean" in res["metrics"],
                     seed=None if cost == "nothing" else args.record_seed))  # doing nothing has no seed
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,

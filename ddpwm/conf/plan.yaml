@@ -17,9 +17,11 @@ decoder_ckpt: null        # a decoder-stage checkpoint: adds the decoded imagine
 dataset: null
 device: cpu
 # a results file (e.g. docs/results/planning.json) to add this evaluation's record to (ddpwm.utils.results:
-# task, model, seed, episodes, successes, final_distance, decision_s, k); record_seed: the model's training seed
+# task, setting, model, seed, episodes, successes, final_distance, decision_s, k); record_seed: the model's
+# training seed
 record: null
 record_seed: null
+record_setting: null      # the record's protocol name (required with record), e.g. demo (docs/reproduction.md)
 
 hydra:
   run:

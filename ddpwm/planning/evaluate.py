@@ -201,11 +201,12 @@ def evaluate_checkpoint(
     return results
 
 
-def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]], *, chamfer: bool,
+def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]], *, setting: str, chamfer: bool,
                     seed: int | None = None, decision_s: float | None = None, k: float | None = None) -> dict:
     """The ``docs/results/planning.json`` record (``ddpwm.utils.results``, table "planning") of an evaluation,
     what plan.py and ``ddpwm.analysis.oracle_plan`` (models ``oracle`` and ``nothing``) write.
 
+    ``setting``: the name of the evaluation protocol the row belongs to (rows of one setting compare);
     ``episodes``: the evaluator's episode dicts (``success``, ``final`` = the env's ``eval_state``); ``chamfer``:
     the task's metric is the Chamfer distance (``successes`` is then null and ``final_distance`` the mean final
     Chamfer distance; else the mean final ``state_dist``); ``seed``: the training seed of the evaluated model;
@@ -215,7 +216,8 @@ def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]]
     finals = [e["final"].get("chamfer" if chamfer else "state_dist") for e in episodes]
     finals = [float(f) for f in finals if f is not None]
     return {
-        "task": task, "model": model, "seed": None if seed is None else int(seed), "episodes": len(episodes),
+        "task": task, "setting": str(setting), "model": model, "seed": None if seed is None else int(seed),
+        "episodes": len(episodes),
         "successes": None if chamfer else int(sum(bool(e["success"]) for e in episodes)),
         "final_distance": sum(finals) / len(finals) if finals else None,
         "decision_s": None if decision_s is None else float(decision_s),

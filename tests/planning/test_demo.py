@@ -1,4 +1,5 @@
-"""The main job end to end, shrunk (``python -m ddpwm.demo --quick``): collect, train three stages, plan."""
+"""The main job end to end, shrunk (``python -m ddpwm.demo --quick``): collect, train three stages, plan, time a
+decision beside a dense model of the same scale, record the rows."""
 
 import json
 
@@ -9,9 +10,19 @@ import pytest
 def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
     from ddpwm.demo import main
 
-    results = main(["--quick", "--out", str(tmp_path)])
+    record = tmp_path / "results" / "planning.json"
+    results = main(["--quick", "--out", str(tmp_path), "--record", str(record)])
     saved = json.loads((tmp_path / "plan" / "results.json").read_text())
     assert saved["model_kind"] == "ddpwm" and saved["stage"] == "lrm"
     assert saved["success_rate"] == results["success_rate"]
+    assert saved["settings"]["n_exec"] == 1 and saved["settings"]["redraw_solved"]
     assert list((tmp_path / "plan" / "videos").glob("*.mp4"))
-    assert "success rate" in capsys.readouterr().out
+    timing = json.loads((tmp_path / "plan" / "decision_time.json").read_text())
+    assert timing["ddpwm_s"] > 0 and timing["dense_s"] > 0 and timing["dense_trained"] is False
+    assert timing["speedup"] == pytest.approx(timing["dense_s"] / timing["ddpwm_s"])
+    rows = {r["model"]: r for r in json.loads(record.read_text())}
+    assert sorted(rows) == ["ddpwm", "nothing"] and {r["setting"] for r in rows.values()} == {"demo"}
+    assert rows["ddpwm"]["successes"] == round(results["success_rate"] * saved["episodes"])
+    assert rows["nothing"]["successes"] == 0  # starts that already meet their goal are drawn again
+    out = capsys.readouterr().out
+    assert "success rate" in out and "dense model of the same scale" in out

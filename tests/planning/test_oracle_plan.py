@@ -154,10 +154,10 @@ def test_nothing_and_the_oracle_write_planning_records(wall_data, tmp_path):
                    "--encoder", json.dumps({"kind": "ssl", "ckpt": str(enc), "image_size": 16, "patch_size": 8}),
                    "--data", str(wall_data), "--episodes", "2", "--samples", "6", "--elites", "2",
                    "--iterations", "1", "--step-budget", "5", "--out", str(tmp_path / "out"),
-                   "--record", str(record), "--record-seed", "4"])
+                   "--record", str(record), "--record-seed", "4", "--record-setting", "tiny"])
     assert [r["name"] for r in out["rows"]] == ["nothing", "encoder-budget5", "state-budget5"]
     rows = {r["model"]: r for r in json.loads(record.read_text())}
-    assert sorted(rows) == ["nothing", "oracle"]
+    assert sorted(rows) == ["nothing", "oracle"] and {r["setting"] for r in rows.values()} == {"tiny"}
     assert all(r["episodes"] == 2 and r["k"] is None and r["decision_s"] is None for r in rows.values())
     assert rows["oracle"]["seed"] == 4 and rows["nothing"]["seed"] is None  # the encoder's seed; nothing has none
     # doing nothing ends where each episode starts: the mean start-to-goal distance of the evaluation's instances
@@ -170,8 +170,11 @@ def test_nothing_and_the_oracle_write_planning_records(wall_data, tmp_path):
     dist = [env.eval_state(inst.goal_state, inst.start_state)["state_dist"] for inst in starts]
     assert rows["nothing"]["final_distance"] == pytest.approx(np.mean(dist))
     assert rows["nothing"]["successes"] == sum(env.eval_state(i.goal_state, i.start_state)["success"] for i in starts)
-    with pytest.raises(SystemExit):  # one record per task, model and seed: one budget
-        op.main(["--env", "wall", "--cost", "nothing", "--step-budget", "5", "10", "--record", str(record)])
+    with pytest.raises(SystemExit):  # one record per task, setting, model and seed: one budget
+        op.main(["--env", "wall", "--cost", "nothing", "--step-budget", "5", "10", "--record", str(record),
+                 "--record-setting", "tiny"])
+    with pytest.raises(SystemExit):  # a record names its protocol
+        op.main(["--env", "wall", "--cost", "nothing", "--record", str(record)])
 
 
 def test_nothing_needs_no_dataset_or_encoder(tmp_path):

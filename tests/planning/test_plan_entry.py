@@ -250,9 +250,12 @@ def test_the_cost_mask_normalisation_reaches_the_planner(smoke_dense_ckpt, tmp_p
 
 def test_plan_adds_its_record(smoke_dense_ckpt, tmp_path):
     record = tmp_path / "results" / "planning.json"
-    res = run_plan(smoke_dense_ckpt, tmp_path / "run", [f"record={record}", "record_seed=3"])
+    with pytest.raises(ValueError, match="needs record_setting=<name>"):
+        run_plan(smoke_dense_ckpt, tmp_path / "refused", [f"record={record}", "record_seed=3"])
+    assert not record.exists()
+    res = run_plan(smoke_dense_ckpt, tmp_path / "run", [f"record={record}", "record_seed=3", "record_setting=tiny"])
     [row] = json.loads(record.read_text())
-    assert row["task"] == "wall" and row["model"] == "dense" and row["seed"] == 3
+    assert row["task"] == "wall" and row["model"] == "dense" and row["seed"] == 3 and row["setting"] == "tiny"
     assert row["episodes"] == len(res["episodes_detail"]) == 2
     assert row["successes"] == sum(e["success"] for e in res["episodes_detail"])
     assert row["decision_s"] == pytest.approx(res["decision_time_s"]) and row["final_distance"] >= 0
@@ -262,7 +265,7 @@ def test_plan_adds_its_record(smoke_dense_ckpt, tmp_path):
 def test_a_sparse_models_record_carries_the_patches_its_localizer_flagged(smoke_ssl_chain, tmp_path):
     record = tmp_path / "planning.json"
     res = run_plan(smoke_ssl_chain / "lrm" / "checkpoints" / "last.ckpt", tmp_path / "run",
-                   [f"record={record}", "eval.record_videos=0"])
+                   [f"record={record}", "record_setting=tiny", "eval.record_videos=0"])
     [row] = json.loads(record.read_text())
     assert row["model"] == "ddpwm" and row["seed"] is None
     # every predicted frame of the run: per decision, its episodes x 8 samples x 5 steps (one CEM iteration)
