@@ -3,6 +3,7 @@ weights_only=True from its own folder (encoder included) and plans; float16 roun
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -103,3 +104,22 @@ def test_names_in_use_are_refused_unless_forced_and_each_kind_exports(smoke_ssl_
     assert not (dense / "encoder.pt").exists() and ck.load_world_model(dense)[0].kind == "dense"
     with pytest.raises(ck.CheckpointError, match="cannot plan"):
         zoo.export(smoke_ssl_chain / "localizer", "loc", root=tmp_path)
+
+
+COMMITTED = sorted(p.parent for p in (Path(__file__).resolve().parents[2] / "zoo").glob("*/*/model.ckpt"))
+
+
+@pytest.mark.parametrize("entry", COMMITTED, ids=[f"{p.parent.name}/{p.name}" for p in COMMITTED])
+def test_each_committed_entry_loads_weights_only_and_plans_an_episode(entry, tmp_path):
+    """What a fresh clone ships: every ``zoo/<task>/<name>`` verifies its files, loads with weights_only and plans
+    one episode of its task at its image size (the table rows come from the full command in zoo/README.md)."""
+    assert set(torch.load(entry / "model.ckpt", weights_only=True)) == {"state_dict", "hyper_parameters"}
+    info = zoo.check_entry(entry)
+    import plan
+
+    cfg = compose("plan", [f"ckpt={entry}", "eval.episodes=1", "eval.step_budget=5", "eval.n_exec=1",
+                           "planner.num_samples=8", "planner.num_elites=2", "planner.iterations=1",
+                           "eval.progress=false", "eval.record_videos=0"])
+    res = plan.plan(cfg, tmp_path / "plan")
+    assert res["model_kind"] == info["kind"] and res["episodes"] == 1
+    assert res["encoder_cache_key"] == ck.read_checkpoint(entry / "model.ckpt")["hyper_parameters"]["encoder"]["cache_key"]
