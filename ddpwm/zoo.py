@@ -165,6 +165,9 @@ def export(ckpt: str | Path, name: str, root: str | Path = "zoo", dtype: str = "
         hp["encoder"] = {**hp["encoder"], "ckpt": ENCODER_FILE}
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.tmp-"))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private (0700); the entry is a folder like any other
     try:
         torch.save({"state_dict": _round_fp16(state) if use_fp16 else state, "hyper_parameters": hp},
                    tmp / ck.ZOO_MODEL_FILE)

@@ -37,6 +37,10 @@ def test_a_zoo_entry_loads_weights_only_from_its_folder_and_plans(smoke_ssl_chai
     assert metrics["export"]["dtype"] == hp["zoo"]["dtype"] and metrics["export"]["size_mb"] < 5
     assert set(metrics["files"]) == {"config.yaml", "encoder.pt", "model.ckpt"}
     assert zoo.check_entry(entry)["kind"] == "ddpwm"
+    import os
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (made.stat().st_mode & 0o777) == 0o777 & ~umask  # a folder like any other, not mkdtemp's private one
 
     import plan
 
