@@ -2,7 +2,8 @@
 
 Dependencies point downward; a package may import only the packages listed for it in ``ALLOWED``:
 
-    entry points   train.py, plan.py, ddpwm.demo                         (nothing in ddpwm imports them)
+    entry points   train.py, plan.py, ddpwm.demo                         (the top: they may use every layer below,
+                                                                          tools included; nothing imports them)
     callbacks      Lightning callbacks (callbacks/ or ddpwm.callbacks)   (use planning; only entry points import them)
     bench          ddpwm.bench: the benchmarks of every layer            (the top: nothing in ddpwm imports it)
     analysis       ddpwm.analysis: the paper's analyses                  (may not import bench)
@@ -42,7 +43,7 @@ ALLOWED = {
     "zoo": {"zoo", "checkpoints", "models", "envs", "planning", "utils"},  # a tool: python -m ddpwm.zoo
     "analysis": LIBRARY | {"analysis"},
     "bench": LIBRARY | {"analysis", "bench", "datamodules"},
-    "demo": LIBRARY,
+    "demo": LIBRARY | {"analysis", "bench"},  # the main job: doing nothing (analysis), the decision timing (bench)
     "callbacks": LIBRARY | {"callbacks"},  # a row for when callbacks/ moves into the package
 }
 #: top-level names outside the package that ddpwm must never import
