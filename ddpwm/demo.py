@@ -219,7 +219,10 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"[demo] videos:  {plan_dir / 'videos'}  (real | goal, side by side)")
     print(f"[demo] checkpoints: {out / 'train' / 'demo_wall'}  -- plan again with:")
     print(f"         python plan.py ckpt={ckpt} env=wall env.kwargs.image_size={scale.image_size} "
-          f"env.goal_horizon={scale.goal_horizon} dataset={heldout_dir}")
+          f"env.goal_horizon={scale.goal_horizon} dataset={heldout_dir} planner.num_samples={scale.num_samples} "
+          f"planner.num_elites={scale.num_elites} planner.iterations={scale.iterations} "
+          f"eval.episodes={scale.plan_episodes} eval.step_budget={scale.step_budget} eval.n_exec={scale.n_exec} "
+          f"eval.max_rollout_batch=null")
     print(f"[demo] total {minutes:.1f} min")
     return results
 
