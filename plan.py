@@ -91,15 +91,6 @@ def _plan_task(env_name: str | None, ckpt: str) -> str:
 OmegaConf.register_new_resolver("plan_task", _plan_task, replace=True)
 
 
-def planning_record(task: str, results: dict, seed: int | None, setting: str) -> dict:
-    """The ``docs/results/planning.json`` record of plan.py's ``results`` (``ddpwm.planning.evaluate.planning_record``):
-    ``seed`` is the training seed of the evaluated model, ``setting`` the protocol's name, ``k`` the mean flagged
-    patches of a sparse model."""
-    return evaluate.planning_record(task, results["model_kind"], results["episodes_detail"], setting=setting,
-                                    chamfer=results["primary_metric"] == "chamfer", seed=seed,
-                                    decision_s=results["decision_time_s"], k=results.get("changed_mean"))
-
-
 def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     """Run the evaluation of ``cfg`` into ``out_dir``; returns the results dict."""
     message = renamed(list(cfg.keys()) + [f"eval.{k}" for k in cfg.eval.keys()])
@@ -120,8 +111,8 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     log.info("%s: %s", env["name"], summary(results))
     log.info("results: %s", Path(out_dir) / "results.json")
     if cfg.get("record"):
-        append_record(cfg.record, "planning", planning_record(env["name"], results, cfg.get("record_seed"),
-                                                             cfg.record_setting))
+        append_record(cfg.record, "planning", evaluate.results_record(
+            env["name"], results, setting=cfg.record_setting, seed=cfg.get("record_seed")))
         log.info("record: %s", cfg.record)
     if results["videos"]:
         log.info("videos: %s", Path(out_dir) / "videos")

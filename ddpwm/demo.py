@@ -141,12 +141,10 @@ def record_rows(path: str, results: dict, env: dict, settings, heldout_dir: Path
     seed also draws its held-out episodes, so each seed has its own goals."""
     from ddpwm.analysis.oracle_plan import do_nothing
     from ddpwm.data import TrajectoryDataset
-    from ddpwm.planning.evaluate import planning_record
+    from ddpwm.planning.evaluate import planning_record, results_record
     from ddpwm.utils.results import append_record
 
-    append_record(path, "planning", planning_record(
-        "wall", "ddpwm", results["episodes_detail"], setting="demo", chamfer=False, seed=seed,
-        decision_s=results["decision_time_s"], k=results["changed_mean"]))
+    append_record(path, "planning", results_record("wall", results, setting="demo", seed=seed))
     nothing = do_nothing("wall", env["kwargs"], settings, TrajectoryDataset(heldout_dir), env["frameskip"] * env["goal_horizon"])
     append_record(path, "planning", planning_record("wall", "nothing", nothing["episodes"], setting="demo",
                                                     chamfer=False, seed=seed))

@@ -25,6 +25,7 @@ same batched rollout) and says so.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -39,6 +40,7 @@ from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
 from ddpwm.models.precision import inference_copy
+from ddpwm.models.world_model import WorldModelConfig
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.rollout import rollout_cost
 from ddpwm.utils.io import write_text_atomic
@@ -85,9 +87,7 @@ def same_scale_dense(wm, layers: Mapping[str, Any], seed: int = 0) -> torch.nn.M
     """A randomly initialised dense (DINO-WM) model with ``wm``'s token sizes (patches, widths, history) and the
     transformer ``layers`` (``model.dense`` of the experiment: depth, heads, head_dim, mlp_dim): the dense model
     of the same scale, for timing only -- decision time does not depend on its weights."""
-    c = wm.cfg
-    sizes = {f: getattr(c, f) for f in ("num_patches", "visual_dim", "proprio_dim", "action_dim", "proprio_emb_dim",
-                                         "action_emb_dim", "num_hist", "token_feedback")}
+    sizes = {f.name: getattr(wm.cfg, f.name) for f in dataclasses.fields(WorldModelConfig)}
     torch.manual_seed(seed)
     cfg = DenseConfig(**sizes, **{k: v for k, v in layers.items() if k != "kind"})
     return build_world_model("dense", cfg).eval().requires_grad_(False)

@@ -225,6 +225,15 @@ def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]]
     }
 
 
+def results_record(task: str, results: Mapping[str, Any], *, setting: str, seed: int | None = None) -> dict:
+    """The planning record of an ``evaluate_checkpoint`` result (what plan.py's ``record=`` and ``ddpwm.demo
+    --record`` write): its model kind and episodes, the mean batched decision time and, for a sparse model, the
+    mean patches its localizer flagged."""
+    return planning_record(task, results["model_kind"], results["episodes_detail"], setting=setting,
+                           chamfer=results["primary_metric"] == "chamfer", seed=seed,
+                           decision_s=results["decision_time_s"], k=results.get("changed_mean"))
+
+
 def summary(results: Mapping[str, Any]) -> str:
     """One line: the primary metric with its spread, the budget, and the decision time."""
     n = int(results["episodes"])
