@@ -20,6 +20,9 @@ defaults:
 
 # previous-stage checkpoint to load and freeze; null = best checkpoint of that stage in this experiment
 init_from: null
+# a checkpoint of the same stage to start its trained modules from (DDP-WM stages; null = fresh initialisation),
+# e.g. fine-tuning a one-step primary with rollout.steps=3: init_from=<localizer ckpt> warm_start=<primary ckpt>
+warm_start: null
 # encoder checkpoint for encoder=ssl (pretrain.py writes outputs/<experiment_name>/encoder/encoder.pt)
 ckpt: null
 

@@ -29,13 +29,15 @@ primary and lrm stage configs pass to the module and to ``data.num_pred``).
 
 from __future__ import annotations
 
+import logging
 from typing import Any, ClassVar
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ddpwm.models.ddpwm import DDPWM, DDPWMConfig, stage_prefixes
+from ddpwm import checkpoints as ck
+from ddpwm.models.ddpwm import DDPWM, STAGE_MODULES, DDPWMConfig, stage_prefixes
 from ddpwm.models.embeddings import tile_tokens
 from ddpwm.models.labels import subpatch_change_labels
 from ddpwm.models.lrm import assemble
@@ -45,6 +47,8 @@ from ddpwm.training.metrics import mask_metrics, masked_mse
 
 HISTORY_MODES = ("all", "last")
 
+log = logging.getLogger(__name__)
+
 
 class DDPWMStageModule(StageModule):
     """Shared by the three DDP-WM stages: the model, the history windows, labels and mask metrics.
@@ -53,6 +57,9 @@ class DDPWMStageModule(StageModule):
         history: "all" (every history length 1..num_hist, as the reference) or "last" (num_hist only).
         labels: ``{"mode": "pixel" | "feature", "threshold": float | None, "granularity": "subpatch" | "patch"}``
             for ``subpatch_change_labels`` ("patch": the patch-level localizer of Table 7).
+        warm_start: a checkpoint of this same stage whose trained modules (``stage_prefixes(stage)``) start this
+            run instead of a fresh initialisation, e.g. to fine-tune a one-step primary with ``rollout.steps=3``;
+            the frozen earlier stages still come from ``init_from`` (or the experiment's previous stage).
     """
 
     #: model parameters (prefixes) and model-config keys loaded from the previous stage
@@ -62,7 +69,7 @@ class DDPWMStageModule(StageModule):
     def __init__(self, model: dict, encoder: dict, settings: dict, optimizer: dict, scheduler: dict | None = None,
                  init_from: str | None = None, experiment_dir: str | None = None, history: str = "all",
                  labels: dict | None = None, rollout_steps: int = 1, rollout_detach: bool = False,
-                 **stage_args: Any):
+                 warm_start: str | None = None, **stage_args: Any):
         if history not in HISTORY_MODES:
             raise ValueError(f"module.history must be one of {HISTORY_MODES}, got {history!r}")
         if isinstance(rollout_steps, bool) or not isinstance(rollout_steps, int) or rollout_steps < 1:
@@ -72,17 +79,37 @@ class DDPWMStageModule(StageModule):
                              "real frames (its labels need them)")
         labels = dict({"mode": "pixel", "threshold": None, "granularity": "subpatch"}, **(labels or {}))
         rollout = {} if rollout_steps == 1 else {"rollout_steps": rollout_steps, "rollout_detach": bool(rollout_detach)}
+        warm = {} if not warm_start else {"warm_start": str(warm_start)}
         super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir,
-                         history=history, labels=labels, **rollout, **stage_args)
+                         history=history, labels=labels, **rollout, **warm, **stage_args)
         self.rollout_steps, self.rollout_detach = rollout_steps, bool(rollout_detach)
         cfg = self.model_config("ddpwm", "DDP-WM")
         self.model = DDPWM(DDPWMConfig(**{**cfg, **self.model_sizes()}))
         self.hparams["model"] = {"kind": "ddpwm", **self.model.cfg.to_dict()}
         if self.loaded_prefixes:
             self.load_previous(self.loaded_prefixes, self.loaded_model_keys)
+        if warm_start:
+            self.load_warm_start(str(warm_start))
         self.freeze_all_but_trainable()
         self.train_mask_metrics = mask_metrics("train/")
         self.val_mask_metrics = mask_metrics("val/")
+
+    def load_warm_start(self, path: str) -> None:
+        """Start this stage's modules from ``path``, a checkpoint of the same stage, encoder, data settings and
+        model architecture (refused otherwise). Warns when its frozen earlier stages differ from the ones loaded
+        here: its modules were then trained on another localizer's masks or another primary's foreground."""
+        ckpt = ck.read_checkpoint(path, "warm_start=")
+        meta = ckpt["hyper_parameters"]
+        ck.check_compatible(path, meta, stage=self.stage, data=self.settings,
+                            encoder_key=self.hparams.encoder["cache_key"], model=self.hparams.model)
+        ck.load_parts(self.model, ckpt, stage_prefixes(self.stage), path)
+        state = ck.model_state(ckpt)
+        differ = sorted({k.split(".")[0] for k, v in self.model.state_dict().items()
+                         if k.startswith(self.loaded_prefixes) and not torch.equal(state[k], v)})
+        if differ:
+            log.warning("warm_start %s was trained with other %s than the ones loaded from %s", path,
+                        ", ".join(differ), self.previous_path)
+        log.info("Warm start of %s from %s", ", ".join(STAGE_MODULES[self.stage]), path)
 
     # ---- windows -------------------------------------------------------------------------------------------
     def history_lengths(self) -> list[int]:

@@ -131,3 +131,26 @@ def test_rollout_training_lowers_the_loss(stage, previous, exp, compose_train, s
     assert len(_epochs(run, "val/loss_step2")) == 3 and not _epochs(run, "val/loss_step3")
     meta = ck.read_checkpoint(run / "checkpoints" / "last.ckpt")["hyper_parameters"]
     assert meta["rollout_steps"] == 2 and meta["rollout_detach"] is False
+
+
+def test_warm_start_fine_tunes_the_stage_from_its_own_checkpoint(exp, compose_train, smoke_overrides,
+                                                                  smoke_data_root, caplog):
+    primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
+    trained = ck.model_state(ck.read_checkpoint(primary))
+    m, _ = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", "rollout.steps=2",
+                            f"warm_start={primary}")
+    state = m.model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in trained.items() if k.startswith(("primary.", "localizer.")))
+    assert m.hparams["warm_start"] == str(primary)
+    assert [p.requires_grad for p in m.model.primary.parameters()] and all(
+        p.requires_grad for p in m.model.primary.parameters())
+    fresh, _ = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary")
+    assert not any(torch.equal(fresh.model.state_dict()[k], v) for k, v in trained.items()
+                   if k.startswith("primary.") and v.ndim == 2)  # without it the primary starts afresh
+    # a checkpoint of another stage is refused, and so is one of another architecture
+    localizer = ck.best_checkpoint(exp / "smoke" / "localizer" / "checkpoints")
+    with pytest.raises(Exception, match="checkpoint of stage 'localizer', but stage 'primary'"):
+        module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", f"warm_start={localizer}")
+    with pytest.raises(Exception, match="incompatible with this run: model.primary"):
+        module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", f"warm_start={primary}",
+                         "model.ddpwm.primary.depth=2")

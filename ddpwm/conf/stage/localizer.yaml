@@ -7,6 +7,7 @@ stage:
   monitor: val/loss
 module:
   _target_: ddpwm.training.LocalizerModule
+  warm_start: ${warm_start}          # train.yaml's: a checkpoint of this stage to fine-tune from
   history: all            # all: h = 1..num_hist per window (reference); last: h = num_hist only
   labels: {mode: pixel, threshold: null, granularity: subpatch}   # pixel (0.1) from the frames, or feature (45) from the tokens;
   # granularity=patch trains the patch-level localizer of Table 7 (the baseline of python -m ddpwm.analysis.mask_quality)

@@ -7,6 +7,7 @@ stage:
   monitor: val/loss
 module:
   _target_: ddpwm.training.LRMModule
+  warm_start: ${warm_start}          # train.yaml's: a checkpoint of this stage to fine-tune from
   history: all
   labels: {mode: pixel, threshold: null}
   rollout_steps: ${rollout.steps}     # train.yaml's rollout: 1 = one step ahead (teacher forcing)
