@@ -3,6 +3,7 @@
     python plan.py ckpt=PATH                                   # the task and image size come from the checkpoint
     python plan.py ckpt=PATH eval.episodes=50 planner=gradient
     python plan.py ckpt=PATH env=pusht dataset=DATA/pusht_val decoder_ckpt=DECODER.ckpt
+    python plan.py ckpt=PATH dataset=DATA/wall_val goal_horizon=5     # Wall goals replayed from held-out data
 
 Writes ``results.json`` (success rate or Chamfer distance with its spread, per-episode outcomes, decision times,
 every setting) and ``videos/`` to the run folder (``outputs/plan/<env>/<time>``).
@@ -11,7 +12,8 @@ The evaluation's settings are the ``eval`` node (ddpwm/conf/eval/default.yaml, s
 Without ``env=`` the env config is ddpwm/conf/env/<task>.yaml of the checkpoint's task, rendering at its image size;
 ``env=<task>`` uses that config as it is (override its keys as ``env.kwargs.image_size=64``), and a task other
 than the checkpoint's is an error. ``eval.episodes`` and ``eval.step_budget`` are integers >= 1 or null (the
-task's default); ``dataset`` is read only by goal_horizon tasks (Push-T) and is an error elsewhere
+task's default); ``dataset`` is read only by goal_horizon tasks (Push-T, or any task given
+``goal_horizon=N``: goals replay N model steps of a held-out trajectory) and is an error elsewhere
 (``ddpwm.planning.evaluate.resolve_run_settings``).
 """
 
@@ -104,6 +106,9 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
         with open_dict(cfg):
             cfg.env = checkpoint_env(cfg.ckpt)
         log.info("env=%s (%s px) from the checkpoint", cfg.env.name, cfg.env.kwargs.image_size)
+    if cfg.get("goal_horizon") is not None:  # goals from dataset= segments of this many model steps
+        with open_dict(cfg):
+            cfg.env.goal_horizon = int(cfg.goal_horizon)
     planner = hydra.utils.instantiate(cfg.planner)
     env = OmegaConf.to_container(cfg.env, resolve=True)
     results = evaluate_checkpoint(cfg.ckpt, env, planner, out_dir, eval_cfg, dataset=cfg.dataset,

@@ -15,6 +15,9 @@ decoder_ckpt: null        # a decoder-stage checkpoint: adds the decoded imagine
 # them; null = env.sample_start_goal. A missing path, or a dataset given to a task that does not use one
 # (wall, pointmaze, rope, granular), is an error rather than silently ignored
 dataset: null
+# model steps of a goal segment replayed from dataset= (sets env.goal_horizon, also on the checkpoint's env);
+# null = the env config's (5 for pusht, null = env.sample_start_goal elsewhere), e.g. Wall data goals: goal_horizon=5
+goal_horizon: null
 device: cpu
 # a results file (e.g. docs/results/planning.json) to add this evaluation's record to (ddpwm.utils.results:
 # task, setting, model, seed, episodes, successes, final_distance, decision_s, k); record_seed: the model's

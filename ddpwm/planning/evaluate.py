@@ -108,7 +108,8 @@ def resolve_run_settings(env: Mapping[str, Any], config: EvalConfig, dataset: An
         raise ValueError(
             f"dataset={dataset} was given{missing}, but env={env.get('name')} does not use a dataset: its goals come "
             f"from env.sample_start_goal (its config has goal_horizon: null); only goal_horizon tasks (pusht) replay "
-            f"held-out trajectories for their goals. Drop dataset= for this task"
+            f"held-out trajectories for their goals. Drop dataset= for this task, or give goal_horizon=N (plan.py) to "
+            f"replay N model steps of its trajectories"
         )
     from ddpwm.data import TrajectoryDataset
 

@@ -333,6 +333,11 @@ class MPCEvaluator:
                         if s.done:
                             records.append(self._record(s, ev, out_dir, videos, video_frames))
                             bar_ep.update(1)
+                            if not c.progress:  # without the bars, a line per episode shows a long run's progress
+                                log.info("episode %d done (%d/%d): %s after %d env steps, %d decisions; %d successes"
+                                         " so far, %.0f s of decisions", s.inst.index, len(records), n_episodes,
+                                         "success" if s.success else "failure", s.steps, s.decisions,
+                                         sum(r.success for r in records), sum(t["seconds"] for t in decision_times))
         finally:
             bar_dec.close()
             bar_ep.close()

@@ -272,3 +272,19 @@ def test_a_sparse_models_record_carries_the_patches_its_localizer_flagged(smoke_
     assert res["predictions"] == sum(d["episodes"] for d in res["decision_times"]) * 8 * 5
     assert row["k"] == pytest.approx(res["changed_mean"]) and 0 <= row["k"] <= 16  # of 4 x 4 patches
     assert row["k"] <= res["k_mean"] and res["k_mean"] >= 4  # k = max(k_min = 4, the batch's most flagged)
+
+
+def test_goal_horizon_gives_the_checkpoints_task_data_goals(smoke_dense_run, smoke_dense_ckpt, tmp_path):
+    """Wall's goals come from env.sample_start_goal; goal_horizon=N replays N model steps of dataset= instead, on
+    the env plan.py takes from the checkpoint (no env= needed)."""
+    import plan
+    from ddpwm.training.smoke_data import ensure_smoke_dataset
+
+    data = ensure_smoke_dataset(smoke_dense_run[0])
+    small = [p for p in PLAN_SMALL if not p.startswith("env.")] + ["eval.episodes=1", "eval.record_videos=0"]
+    with pytest.raises(ValueError, match="or give goal_horizon=N"):
+        plan.plan(compose("plan", [f"ckpt={smoke_dense_ckpt}", f"dataset={data}", *small]), tmp_path / "a")
+    res = plan.plan(compose("plan", [f"ckpt={smoke_dense_ckpt}", f"dataset={data}", "goal_horizon=1", *small]),
+                    tmp_path / "b")
+    saved = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert saved["goal_dataset"] == str(data) and res["episodes"] == 1

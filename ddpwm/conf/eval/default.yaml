@@ -19,4 +19,4 @@ dtype: auto               # the model's inference precision: auto (bf16 on CUDA 
 max_rollout_batch: 1500   # rows per rollout call, a memory bound (estimate: a dense Push-T step at 1500 rows holds ~7 GB of MLP activations); null = one call
 record_videos: 3          # the first this many episodes get a video (real | goal | decoded imagined frame)
 video_fps: 10
-progress: true
+progress: true            # tqdm bars; false: one log line per finished episode instead
