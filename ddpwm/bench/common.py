@@ -16,7 +16,7 @@ import platform
 import shlex
 import sys
 import subprocess
-from typing import Iterator
+from typing import Callable, Iterator
 
 import torch
 
@@ -111,3 +111,27 @@ def run_record(prog: str, argv: list[str] | None) -> dict:
 def finish_record(record: dict) -> dict:
     record.update(finished=now(), load_average_end=os.getloadavg()[0])
     return record
+
+
+def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[Callable[[str], dict], str]:
+    """``["dense=CKPT", "ddpwm=CKPT"]`` -> (models_for, task): the trained models of one experiment (``--model`` of
+    the throughput and decision-time benchmarks); ``error`` reports a bad spec (``argparse``'s ``parser.error``)."""
+    from ddpwm.checkpoints import load_world_model
+
+    models, envs = {}, set()
+    for spec in specs:
+        kind, sep, path = spec.partition("=")
+        if not sep or kind not in ("dense", "ddpwm"):
+            error(f"--model {spec!r}: expected dense=CKPT or ddpwm=CKPT")
+        wm, meta = load_world_model(path, attach_encoder=False)
+        if meta["kind"] != kind:
+            error(f"--model {spec!r}: {path} holds a {meta['kind']!r} model (stage {meta['stage']!r}), not {kind!r}")
+        models[kind] = wm
+        envs.add(meta["data"]["env_id"])
+    if set(models) != {"dense", "ddpwm"}:
+        error(f"--model needs both dense=CKPT and ddpwm=CKPT, got {sorted(models)}")
+    if len(envs) != 1:
+        error(f"--model checkpoints come from different envs: {sorted(envs)}")
+    env = envs.pop().lower()
+    task = next((t for t in ("pusht", "pointmaze", "wall", "rope", "granular") if t in env), env)
+    return (lambda _task: models), task

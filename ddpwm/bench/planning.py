@@ -2,6 +2,8 @@
 
     python -m ddpwm.bench.planning --settings pusht --iterations 1 --reps 3 --threads 1 --json plan.json
     python -m ddpwm.bench.planning --settings pusht demo --samples 30 --iterations 2    # a shorter measurement
+    python -m ddpwm.bench.planning --model ddpwm=E/lrm/checkpoints/BEST.ckpt --model dense=E/dense/checkpoints/BEST.ckpt \
+        --changed 9.3 --samples 100 --iterations 1           # trained models of one experiment, at their k
 
 A decision is what ``MPCEvaluator`` does per re-plan after encoding: ``CEMPlanner.plan`` over
 ``rollout_cost`` (all episodes x samples in one batched rollout, last-frame goal cost with the sparse cost
@@ -15,6 +17,10 @@ Settings:
          CEM 300 samples, horizon 5, 30 iterations, one episode (the paper's Table "MPC decision time").
   demo   the ``python -m ddpwm.demo`` models (16 patches of a 64-d random ViT, history 1) and its planner
          (100 samples, 5 iterations) with its 10 episodes planned at once, plus a dense model of the same width.
+
+``--model ddpwm=CKPT --model dense=CKPT`` times the trained models of one experiment instead (setting
+``<task>-trained``: the Push-T setting's planner, 300 x 30, one episode): DDP-WM's localizer is pinned to
+``--changed`` patches per sample, the mean it flagged while planning (the ``k`` of its planning record).
 
 ``--samples`` / ``--iterations`` shorten a setting (a full Push-T dense plan is about 1 PFLOP: hours on a CPU).
 The printed decision time is always the one measured for the settings printed beside it; the "full plan"
@@ -35,7 +41,7 @@ from typing import Any, Mapping
 
 import torch
 
-from ddpwm.bench.common import changed_patches, finish_record, paper_models, run_record
+from ddpwm.bench.common import changed_patches, checkpoint_models, finish_record, paper_models, run_record
 from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
@@ -142,7 +148,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--settings", nargs="+", default=["pusht"], choices=list(SETTINGS))
     parser.add_argument("--samples", type=int, default=None, help="override the setting's CEM samples")
     parser.add_argument("--iterations", type=int, default=None, help="override the setting's CEM iterations")
-    parser.add_argument("--changed", type=int, default=None, help="patches DDP-WM's localizer flags per sample")
+    parser.add_argument("--changed", type=float, default=None,
+                        help="patches DDP-WM's localizer flags per sample (rounded; required with --model)")
+    parser.add_argument("--model", action="append", default=[], metavar="KIND=CKPT",
+                        help="trained checkpoints instead of the settings' random models: ddpwm=CKPT and dense=CKPT")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes planned at once (override)")
     parser.add_argument("--dtypes", nargs="+", default=["bf16", "fp32"], choices=["fp32", "bf16"],
                         help="bf16: the planner's fast path (ddpwm.models.precision.inference_copy)")
     parser.add_argument("--reps", type=int, default=3, help="timed plans per model (median reported)")
@@ -150,20 +160,32 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", default=None, help="also write the record to this JSON file")
     args = parser.parse_args(argv)
+    trained, settings = None, dict(SETTINGS)
+    if args.model:
+        if args.changed is None:
+            parser.error("--model needs --changed: the patches the trained localizer flagged per sample while "
+                         "planning (the k of its planning record)")
+        models_for, task = checkpoint_models(args.model, parser.error)
+        trained = models_for(task)
+        settings[f"{task}-trained"] = dataclasses.replace(SETTINGS["pusht"], name=f"{task}-trained")
+        args.settings = [f"{task}-trained"]
     if args.threads:
         torch.set_num_threads(args.threads)
     record = run_record("python -m ddpwm.bench.planning", argv)
     info = record["machine"]
     print(f"machine: {info['cpu']} ({info['cores']} cores, torch threads {info['torch_threads']}, "
-          f"load average {record['load_average_start']:.1f}), gpu {info['gpu']}; randomly initialised models")
+          f"load average {record['load_average_start']:.1f}), gpu {info['gpu']}; "
+          f"{'trained models: ' + ', '.join(args.model) if trained else 'randomly initialised models'}")
     rows = []
     for name in args.settings:
-        s = SETTINGS[name]
+        s = settings[name]
         if args.changed is not None:
-            s = Setting(**{**s.__dict__, "changed": args.changed})
+            s = Setting(**{**s.__dict__, "changed": max(1, round(args.changed))})
+        if args.episodes is not None:
+            s = Setting(**{**s.__dict__, "episodes": args.episodes})
         samples, iterations = args.samples or s.samples, args.iterations or s.iterations
         scale = (s.samples * s.iterations) / (samples * iterations)
-        base = paper_models("pusht") if name == "pusht" else demo_models()
+        base = trained if trained is not None else paper_models("pusht") if name == "pusht" else demo_models()
         for dtype in args.dtypes:
             dt = torch.bfloat16 if dtype == "bf16" else torch.float32
             models = {k: inference_copy(m.to(args.device), dt) for k, m in base.items()}
@@ -178,6 +200,9 @@ def main(argv: list[str] | None = None) -> dict:
                     "changed_patches": s.changed if kind == "ddpwm" else None, "seconds": secs,
                     "measured_s": med[kind], "full_plan_s": med[kind] * scale, "full_plan_extrapolated": scale != 1.0,
                     "full_samples": s.samples, "full_iterations": s.iterations, "load_average": load,
+                    "trained": trained is not None,
+                    **({"checkpoint": dict(m.partition("=")[::2] for m in args.model)[kind]} if trained else {}),
+                    **({"k": max(s.changed, base[kind].cfg.primary.k_min)} if kind == "ddpwm" else {}),
                 })
             speedup = med["dense"] / med["ddpwm"]
             rows.append({"setting": name, "dtype": dtype, "speedup": speedup})

@@ -39,7 +39,8 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 
-from ddpwm.bench.common import changed_patches, finish_record, machine, paper_models, run_record, step_inputs
+from ddpwm.bench.common import (changed_patches, checkpoint_models, finish_record, machine, paper_models, run_record,
+                                step_inputs)
 from ddpwm.models import DDPWM, WorldModel
 from ddpwm.models.precision import inference_copy
 from ddpwm.models.primary import sparse_size
@@ -259,29 +260,6 @@ def localizer_counts(ckpt: str, data: str, samples: int, seed: int) -> np.ndarra
             tokens = wm.tokens(z, win["action"])  # (B, h, N, D), each frame with the action leading from it
             counts.append(wm.mask(wm.localize(wm.fuse(tokens))).sum(1).numpy())
     return np.concatenate(counts)
-
-
-def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[Callable[[str], dict], str]:
-    """``["dense=CKPT", "ddpwm=CKPT"]`` -> (models_for, task): the trained models of one experiment."""
-    from ddpwm.checkpoints import load_world_model
-
-    models, envs = {}, set()
-    for spec in specs:
-        kind, sep, path = spec.partition("=")
-        if not sep or kind not in ("dense", "ddpwm"):
-            error(f"--model {spec!r}: expected dense=CKPT or ddpwm=CKPT")
-        wm, meta = load_world_model(path, attach_encoder=False)
-        if meta["kind"] != kind:
-            error(f"--model {spec!r}: {path} holds a {meta['kind']!r} model (stage {meta['stage']!r}), not {kind!r}")
-        models[kind] = wm
-        envs.add(meta["data"]["env_id"])
-    if set(models) != {"dense", "ddpwm"}:
-        error(f"--model needs both dense=CKPT and ddpwm=CKPT, got {sorted(models)}")
-    if len(envs) != 1:
-        error(f"--model checkpoints come from different envs: {sorted(envs)}")
-    env = envs.pop().lower()
-    task = next((t for t in ("pusht", "pointmaze", "wall", "rope", "granular") if t in env), env)
-    return (lambda _task: models), task
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -84,3 +84,24 @@ def test_main_refuses_a_model_of_the_wrong_kind(tiny_world):
 
     with pytest.raises(SystemExit):
         tp.main(["--model", f"dense={tiny_world['ckpt']['lrm']}", "--model", f"ddpwm={tiny_world['ckpt']['lrm']}"])
+
+
+def test_decision_time_of_trained_checkpoints_at_a_given_k(tiny_world, tmp_path):
+    import json
+
+    import pytest
+
+    from ddpwm.bench import planning
+
+    ck = tiny_world["ckpt"]
+    models = ["--model", f"dense={ck['dense']}", "--model", f"ddpwm={ck['lrm']}"]
+    with pytest.raises(SystemExit):  # the trained localizer's k must be given
+        planning.main([*models, "--samples", "4", "--iterations", "1"])
+    out = tmp_path / "plan.json"
+    res = planning.main([*models, "--changed", "2.6", "--samples", "4", "--iterations", "1", "--reps", "1",
+                         "--dtypes", "fp32", "--json", str(out)])
+    rows = {r.get("kind", "speedup"): r for r in res["rows"]}
+    assert rows["ddpwm"]["setting"] == "wall-trained" and rows["ddpwm"]["trained"] is True
+    assert rows["ddpwm"]["changed_patches"] == 3 and rows["ddpwm"]["checkpoint"] == ck["lrm"]
+    assert rows["dense"]["checkpoint"] == ck["dense"] and rows["ddpwm"]["full_plan_extrapolated"] is True
+    assert rows["speedup"]["speedup"] > 0 and json.loads(out.read_text())["rows"] == res["rows"]
