@@ -117,7 +117,8 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     log.info("results: %s", Path(out_dir) / "results.json")
     if cfg.get("record"):
         append_record(cfg.record, "planning", evaluate.results_record(
-            env["name"], results, setting=cfg.record_setting, seed=cfg.get("record_seed")))
+            env["name"], results, setting=cfg.record_setting, seed=cfg.get("record_seed"),
+            variant=cfg.get("record_variant")))
         log.info("record: %s", cfg.record)
     if results["videos"]:
         log.info("videos: %s", Path(out_dir) / "videos")

@@ -4,7 +4,7 @@ import pytest
 
 from ddpwm.utils.results import ResultsError, append_record, read_records, render_doc
 
-ROW = {"task": "wall", "setting": "demo", "model": "ddpwm", "seed": 0, "episodes": 50, "successes": 41, "final_distance": 2.5,
+ROW = {"task": "wall", "setting": "demo", "model": "ddpwm", "variant": None, "seed": 0, "episodes": 50, "successes": 41, "final_distance": 2.5,
        "decision_s": 1.25, "k": 14.0}
 
 
@@ -14,9 +14,11 @@ def test_records_are_checked_and_a_rerun_replaces_its_row(tmp_path):
     append_record(path, "planning", {**ROW, "model": "dense", "successes": 30, "k": None})
     append_record(path, "planning", {**ROW, "successes": 44})  # the same task/setting/model/seed: replaces
     append_record(path, "planning", {**ROW, "setting": "cpu112", "successes": 7})  # another protocol: a new row
+    append_record(path, "planning", {**ROW, "variant": "rollout3", "successes": 45})  # a model variant: a new row
     records = read_records(path)
-    assert [(r["setting"], r["model"], r["successes"]) for r in records] == [
-        ("cpu112", "ddpwm", 7), ("demo", "ddpwm", 44), ("demo", "dense", 30)]
+    assert [(r["setting"], r["model"], r["variant"], r["successes"]) for r in records] == [
+        ("cpu112", "ddpwm", None, 7), ("demo", "ddpwm", None, 44), ("demo", "ddpwm", "rollout3", 45),
+        ("demo", "dense", None, 30)]
     assert not [p for p in path.parent.iterdir() if p.name.startswith(".")]  # no temp file left
     with pytest.raises(ResultsError, match=r"field 'episodes' = '50' is a str, expected int"):
         append_record(path, "planning", {**ROW, "episodes": "50"})
@@ -24,7 +26,7 @@ def test_records_are_checked_and_a_rerun_replaces_its_row(tmp_path):
         append_record(path, "planning", {k: v for k, v in ROW.items() if k != "k"})
     with pytest.raises(ResultsError, match="model 'dreamer'"):
         append_record(path, "planning", {**ROW, "model": "dreamer"})
-    assert len(read_records(path)) == 3  # refused records changed nothing
+    assert len(read_records(path)) == 4  # refused records changed nothing
     path.write_text("{oops")
     with pytest.raises(ResultsError, match="planning.json: not valid JSON"):
         read_records(path)
@@ -36,7 +38,7 @@ def test_a_doc_renders_its_tables_from_the_data(tmp_path):
     doc.write_text("# Results\n<!-- results:planning -->\nstale table\n<!-- /results:planning -->\nafter\n")
     assert render_doc(doc) == ["planning"]
     text = doc.read_text()
-    assert "stale" not in text and "| wall | demo | ddpwm | 0 | 50 | 41 | 2.500 | 1.250 | 14.000 |" in text
+    assert "stale" not in text and "| wall | demo | ddpwm | — | 0 | 50 | 41 | 2.500 | 1.250 | 14.000 |" in text
     assert text.endswith("<!-- /results:planning -->\nafter\n")
     before = doc.read_text()
     render_doc(doc)  # rendering again changes nothing

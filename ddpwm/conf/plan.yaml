@@ -25,6 +25,7 @@ device: cpu
 record: null
 record_seed: null
 record_setting: null      # the record's protocol name (required with record), e.g. demo (docs/reproduction.md)
+record_variant: null      # a change to the model against the setting's default, e.g. rollout3 (null: none)
 
 hydra:
   run:

@@ -203,7 +203,8 @@ def evaluate_checkpoint(
 
 
 def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]], *, setting: str, chamfer: bool,
-                    seed: int | None = None, decision_s: float | None = None, k: float | None = None) -> dict:
+                    seed: int | None = None, decision_s: float | None = None, k: float | None = None,
+                    variant: str | None = None) -> dict:
     """The ``docs/results/planning.json`` record (``ddpwm.utils.results``, table "planning") of an evaluation,
     what plan.py and ``ddpwm.analysis.oracle_plan`` (models ``oracle`` and ``nothing``) write.
 
@@ -212,12 +213,14 @@ def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]]
     the task's metric is the Chamfer distance (``successes`` is then null and ``final_distance`` the mean final
     Chamfer distance; else the mean final ``state_dist``); ``seed``: the training seed of the evaluated model;
     ``decision_s``: the mean batched decision time; ``k``: the mean number of patches the localizer flagged per
-    predicted frame (``SparsityMeter``; null for models without one).
+    predicted frame (``SparsityMeter``; null for models without one); ``variant``: the name of a change to the
+    model's training or config against the setting's default (null: none), so that its row sits beside the default's.
     """
     finals = [e["final"].get("chamfer" if chamfer else "state_dist") for e in episodes]
     finals = [float(f) for f in finals if f is not None]
     return {
-        "task": task, "setting": str(setting), "model": model, "seed": None if seed is None else int(seed),
+        "task": task, "setting": str(setting), "model": model, "variant": None if variant is None else str(variant),
+        "seed": None if seed is None else int(seed),
         "episodes": len(episodes),
         "successes": None if chamfer else int(sum(bool(e["success"]) for e in episodes)),
         "final_distance": sum(finals) / len(finals) if finals else None,
@@ -226,13 +229,14 @@ def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]]
     }
 
 
-def results_record(task: str, results: Mapping[str, Any], *, setting: str, seed: int | None = None) -> dict:
+def results_record(task: str, results: Mapping[str, Any], *, setting: str, seed: int | None = None,
+                   variant: str | None = None) -> dict:
     """The planning record of an ``evaluate_checkpoint`` result (what plan.py's ``record=`` and ``ddpwm.demo
     --record`` write): its model kind and episodes, the mean batched decision time and, for a sparse model, the
     mean patches its localizer flagged."""
     return planning_record(task, results["model_kind"], results["episodes_detail"], setting=setting,
                            chamfer=results["primary_metric"] == "chamfer", seed=seed,
-                           decision_s=results["decision_time_s"], k=results.get("changed_mean"))
+                           decision_s=results["decision_time_s"], k=results.get("changed_mean"), variant=variant)
 
 
 def summary(results: Mapping[str, Any]) -> str:

@@ -21,12 +21,15 @@ from ddpwm.utils.io import write_json_atomic, write_text_atomic
 #: the tables: field -> allowed types, the fields that identify a row, and the columns shown
 TABLES: dict[str, dict[str, Any]] = {
     # closed-loop planning; "setting" names the evaluation protocol (image size, goals, budget, re-planning,
-    # planner), defined where the rows are shown (docs/reproduction.md), so rows of one setting compare
+    # planner), defined where the rows are shown (docs/reproduction.md), so rows of one setting compare;
+    # "variant" names a change to the model's training or config against the setting's default (null: none),
+    # e.g. rollout3 (multi-step fine-tuning), defined beside its measurement
     "planning": {
-        "fields": {"task": (str,), "setting": (str,), "model": (str,), "seed": (int, type(None)), "episodes": (int,),
+        "fields": {"task": (str,), "setting": (str,), "model": (str,), "variant": (str, type(None)),
+                   "seed": (int, type(None)), "episodes": (int,),
                    "successes": (int, type(None)), "final_distance": (float, int, type(None)),
                    "decision_s": (float, int, type(None)), "k": (float, int, type(None))},
-        "key": ("task", "setting", "model", "seed"),
+        "key": ("task", "setting", "model", "variant", "seed"),
         "models": ("ddpwm", "dense", "naive_sparse", "nothing", "oracle"),
     },
     "landscape": {

@@ -260,6 +260,11 @@ def test_plan_adds_its_record(smoke_dense_ckpt, tmp_path):
     assert row["successes"] == sum(e["success"] for e in res["episodes_detail"])
     assert row["decision_s"] == pytest.approx(res["decision_time_s"]) and row["final_distance"] >= 0
     assert row["k"] is None and res["changed_mean"] is None  # a dense model flags no patches
+    assert row["variant"] is None
+    run_plan(smoke_dense_ckpt, tmp_path / "variant", [f"record={record}", "record_seed=3", "record_setting=tiny",
+                                                      "record_variant=lr5e-4", "eval.record_videos=0"])
+    rows = json.loads(record.read_text())  # a variant of the model: its own row beside the default's
+    assert [r["variant"] for r in rows] == [None, "lr5e-4"] and rows[0] == row
 
 
 def test_a_sparse_models_record_carries_the_patches_its_localizer_flagged(smoke_ssl_chain, tmp_path):
