@@ -50,6 +50,7 @@ from ddpwm.models.world_model import WorldModelConfig
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.rollout import rollout_cost
 from ddpwm.utils.io import write_text_atomic
+from ddpwm.utils.results import append_record
 
 
 @dataclass
@@ -159,6 +160,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", default=None, help="also write the record to this JSON file")
+    parser.add_argument("--record", default=None,
+                        help="a results file (e.g. docs/results/decision_time.json) to add one row per setting and "
+                             "dtype to (ddpwm.utils.results, table decision_time)")
     args = parser.parse_args(argv)
     trained, settings = None, dict(SETTINGS)
     if args.model:
@@ -206,6 +210,13 @@ def main(argv: list[str] | None = None) -> dict:
                 })
             speedup = med["dense"] / med["ddpwm"]
             rows.append({"setting": name, "dtype": dtype, "speedup": speedup})
+            if args.record:
+                append_record(args.record, "decision_time", {
+                    "task": task if trained is not None else "pusht" if name == "pusht" else "wall", "setting": name,
+                    "dtype": dtype, "trained": trained is not None, "episodes": s.episodes, "samples": s.samples,
+                    "iterations": s.iterations, "timed_samples": samples, "timed_iterations": iterations,
+                    "k": max(s.changed, base["ddpwm"].cfg.primary.k_min), "ddpwm_s": med["ddpwm"] * scale,
+                    "dense_s": med["dense"] * scale, "speedup": speedup})
             print(f"\n[{name}, {dtype}] {s.episodes} episode(s) x {samples} samples, horizon {s.horizon}, {iterations} "
                   f"iterations{'' if scale == 1 else f' (setting: {s.samples} x {s.iterations})'}, DDP-WM flags "
                   f"{s.changed} patches, median of {args.reps}, load average {load[0]:.1f} -> {load[1]:.1f}")

@@ -32,6 +32,17 @@ TABLES: dict[str, dict[str, Any]] = {
         "key": ("task", "setting", "model", "variant", "seed"),
         "models": ("ddpwm", "dense", "naive_sparse", "nothing", "oracle"),
     },
+    # one CEM decision of DDP-WM and of the dense model, timed side by side in one process (python -m
+    # ddpwm.bench.planning --record): "setting" the benchmark setting (e.g. pusht-trained: trained checkpoints),
+    # seconds of the full plan (samples x iterations; timed at timed_samples x timed_iterations and rescaled
+    # linearly), the medians of the run's repetitions
+    "decision_time": {
+        "fields": {"task": (str,), "setting": (str,), "dtype": (str,), "trained": (bool,), "episodes": (int,),
+                   "samples": (int,), "iterations": (int,), "timed_samples": (int,), "timed_iterations": (int,),
+                   "k": (int,),
+                   "ddpwm_s": (float,), "dense_s": (float,), "speedup": (float,)},
+        "key": ("task", "setting", "dtype"),
+    },
     "landscape": {
         "fields": {"task": (str,), "encoder": (str,), "seed": (int, type(None)), "spearman": (float, type(None)),
                    "flat_far": (float, type(None)), "change_share": (float, type(None)),
@@ -63,7 +74,7 @@ def check_record(name: str, record: Mapping[str, Any]) -> dict[str, Any]:
         raise ResultsError(f"{name} record: missing fields {missing}, unknown fields {extra} (expected {list(spec)})")
     for field, types in spec.items():
         value = record[field]
-        if isinstance(value, bool) or not isinstance(value, types):
+        if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
             raise ResultsError(f"{name} record: field {field!r} = {value!r} is a {type(value).__name__}, expected "
                                f"{' or '.join(t.__name__ for t in types)}")
     models = TABLES[name].get("models")

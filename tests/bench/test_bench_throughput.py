@@ -98,10 +98,15 @@ def test_decision_time_of_trained_checkpoints_at_a_given_k(tiny_world, tmp_path)
     with pytest.raises(SystemExit):  # the trained localizer's k must be given
         planning.main([*models, "--samples", "4", "--iterations", "1"])
     out = tmp_path / "plan.json"
+    record = tmp_path / "results" / "decision_time.json"
     res = planning.main([*models, "--changed", "2.6", "--samples", "4", "--iterations", "1", "--reps", "1",
-                         "--dtypes", "fp32", "--json", str(out)])
+                         "--dtypes", "fp32", "--json", str(out), "--record", str(record)])
     rows = {r.get("kind", "speedup"): r for r in res["rows"]}
     assert rows["ddpwm"]["setting"] == "wall-trained" and rows["ddpwm"]["trained"] is True
     assert rows["ddpwm"]["changed_patches"] == 3 and rows["ddpwm"]["checkpoint"] == ck["lrm"]
     assert rows["dense"]["checkpoint"] == ck["dense"] and rows["ddpwm"]["full_plan_extrapolated"] is True
     assert rows["speedup"]["speedup"] > 0 and json.loads(out.read_text())["rows"] == res["rows"]
+    [row] = json.loads(record.read_text())
+    assert row["task"] == "wall" and row["setting"] == "wall-trained" and row["trained"] is True
+    assert (row["samples"], row["iterations"], row["timed_samples"], row["timed_iterations"]) == (300, 30, 4, 1)
+    assert row["ddpwm_s"] == pytest.approx(rows["ddpwm"]["full_plan_s"]) and row["speedup"] == rows["speedup"]["speedup"]
