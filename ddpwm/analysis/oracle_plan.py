@@ -246,6 +246,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--record-seed", type=int, default=None, help="the record's seed (null: no trained model)")
     p.add_argument("--record-setting", default=None,
                    help="the records' protocol name (required with --record; docs/reproduction.md defines them)")
+    p.add_argument("--record-variant", default=None,
+                   help="the oracle record's variant, e.g. the encoder whose cost it plans with when it is not the "
+                        "setting's (doing nothing gets none)")
     args = p.parse_args(argv)
     defaults = defaults.replace(n_exec=args.n_exec, redraw_solved=not args.keep_solved)
     if args.record and not args.record_setting:
@@ -324,7 +327,8 @@ def main(argv: list[str] | None = None) -> dict:
                 append_record(args.record, "planning", planning_record(
                     args.env, RECORDED[cost], res["episodes"], setting=args.record_setting,
                     chamfer="chamfer_mean" in res["metrics"],
-                    seed=None if cost == "nothing" else args.record_seed))  # doing nothing has no seed
+                    seed=None if cost == "nothing" else args.record_seed,  # doing nothing has no seed
+                    variant=None if cost == "nothing" else args.record_variant))
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
                                                           "iterations": args.iterations, "horizon": 5},

@@ -154,12 +154,14 @@ def test_nothing_and_the_oracle_write_planning_records(wall_data, tmp_path):
                    "--encoder", json.dumps({"kind": "ssl", "ckpt": str(enc), "image_size": 16, "patch_size": 8}),
                    "--data", str(wall_data), "--episodes", "2", "--samples", "6", "--elites", "2",
                    "--iterations", "1", "--step-budget", "5", "--out", str(tmp_path / "out"),
-                   "--record", str(record), "--record-seed", "4", "--record-setting", "tiny"])
+                   "--record", str(record), "--record-seed", "4", "--record-setting", "tiny",
+                   "--record-variant", "tiny-encoder"])
     assert [r["name"] for r in out["rows"]] == ["nothing", "encoder-budget5", "state-budget5"]
     rows = {r["model"]: r for r in json.loads(record.read_text())}
     assert sorted(rows) == ["nothing", "oracle"] and {r["setting"] for r in rows.values()} == {"tiny"}
     assert all(r["episodes"] == 2 and r["k"] is None and r["decision_s"] is None for r in rows.values())
     assert rows["oracle"]["seed"] == 4 and rows["nothing"]["seed"] is None  # the encoder's seed; nothing has none
+    assert rows["oracle"]["variant"] == "tiny-encoder" and rows["nothing"]["variant"] is None
     # doing nothing ends where each episode starts: the mean start-to-goal distance of the evaluation's instances
     from ddpwm.planning.config import EvalConfig
     from ddpwm.planning.instances import sample_instance
