@@ -134,3 +134,22 @@ def test_landscape_on_rope_scores_against_the_chamfer_distance(tmp_path):
     # pixels of a moved rope against its goal: farther shapes overlap less, so the ranks agree
     assert px["spearman"] > 0.3
     assert 0.0 <= px["flat_share"] <= 1.0 or np.isnan(px["flat_share"])
+
+
+def test_the_planning_cost_adds_the_z_scored_proprio(tmp_path, cfg_train):
+    """alpha=A stats_data=DIR also scores the oracle planner's cost MSE(z) + A x MSE(proprio): alpha 0 is the visual
+    cost itself; a large alpha orders Wall's pairs by the agent's position, which is its proprio."""
+    from ddpwm.training.smoke_data import ensure_smoke_dataset
+
+    data = ensure_smoke_dataset(cfg_train()[0])
+    small = ["env=wall", "image_size=32", "num_states=16", "num_pairs=40", "num_probes=8", "num_transitions=4",
+             "pixels.image_size=32", f"output={tmp_path / 'l.json'}", "~encoder", "baselines=[pixels]"]
+    with pytest.raises(ValueError, match="alpha=... needs stats_data=DIR"):
+        ls.main([*small, "alpha=1"])
+    zero = ls.main([*small, "alpha=0", f"stats_data={data}"])["encoders"]["pixels"]
+    assert zero["planning"]["alpha"] == 0.0 and zero["planning"]["spearman"] == zero["spearman"]
+    big = ls.main([*small, "alpha=1000", f"stats_data={data}"])["encoders"]["pixels"]
+    assert big["planning"]["spearman"] > 0.9 > big["spearman"]
+    task = ls.main([*small, "alpha=task", f"stats_data={data}"])["encoders"]["pixels"]
+    assert task["planning"]["alpha"] == 1.0  # env.planner.alpha of wall
+    assert "planning" not in ls.main(small)["encoders"]["pixels"]

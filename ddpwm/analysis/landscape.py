@@ -15,6 +15,11 @@ For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, t
 * ``flat_share``: among the pairs farther apart than ``far``, the share whose cost does not fall -- by more
   than ``eps`` relative -- when the state moves ``probe_step`` straight towards the goal: there the planner
   gets no signal (pixels, for instance, once the agent no longer overlaps its goal).
+* ``planning`` (with ``alpha=A stats_data=DIR``): the same Spearman and flat share for the cost the planner with the
+  true dynamics (``analysis.oracle_plan``) minimises, MSE(z) + A x MSE(proprio) with the proprio z-scored by the
+  training split of DIR (``alpha=task``: the task's ``env.planner.alpha``). On Push-T the proprio (the agent's
+  position) competes with the visual term for the order: which object the planning cost orders shows in its
+  ``spearman_parts``.
 * ``change_share`` (the paper's Fig. 1b premise): over data-policy transitions of one model step (frameskip
   env steps), the share of the token-change energy sum_i ||z'_i - z_i||^2 that falls in the patches whose
   pixels changed, next to ``changed_patch_frac``, the share of patches that changed at all (what the energy
@@ -132,6 +137,14 @@ class TaskProbe:
             frames.append(np.asarray(self.env.render()))
         return torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).contiguous()
 
+    def proprio_of(self, states: np.ndarray) -> np.ndarray:
+        """(M, state_dim) -> (M, P) raw proprio of each state placed with ``set_state``."""
+        out = []
+        for s in states:
+            self.env.set_state(s)
+            out.append(np.asarray(self.env.proprio(), np.float64))
+        return np.stack(out)
+
     def sample_states(self, rng: np.random.Generator, n: int) -> np.ndarray:
         """``n`` states from the task's evaluation sampler (starts and goals pooled)."""
         states: list[np.ndarray] = []
@@ -179,6 +192,17 @@ def measure(
         encode(encoder, frames["before"], bs), encode(encoder, frames["after"], bs), moved
     )
     dist = pairs["distance"]
+    planning = None
+    if pairs.get("proprio") is not None:  # the oracle planner's cost: + alpha x MSE of the z-scored proprio
+        alpha, pro, pro_closer = pairs["alpha"], pairs["proprio"], pairs["proprio_closer"]
+        plan_cost = cost + alpha * ((pro[pairs["state"]] - pro[pairs["goal"]]) ** 2).mean(1)
+        plan_closer = cost_closer + alpha * ((pro_closer - pro[pairs["goal"][:q]]) ** 2).mean(1)
+        planning = {
+            "alpha": alpha,
+            "spearman": rank_correlation(plan_cost, dist),
+            "spearman_parts": {k: rank_correlation(plan_cost, d) for k, d in pairs.get("parts", {}).items()},
+            "flat_share": flat_share(plan_cost[:q], plan_closer, dist[:q], float(cfg.task.far), float(cfg.eps)),
+        }
     return {
         "encoder": encoder.name,
         "cache_key": encoder.cache_key(),
@@ -192,6 +216,7 @@ def measure(
         # the first pool state rendered a second time: placing the same state again must cost exactly 0
         "cost_identical": float(pair_costs(encode(encoder, frames["again"], bs), z_pool[:1])[0]),
         "cost_median": float(np.median(cost)),
+        **({"planning": planning} if planning is not None else {}),
         "seconds": round(time.perf_counter() - t0, 2),
     }
 
@@ -224,8 +249,21 @@ def probe_set(cfg: Any) -> tuple[dict[str, torch.Tensor], dict[str, np.ndarray]]
     before, after = probe.transitions(rng, starts)
     frames = {"pool": probe.render_states(pool), "closer": probe.render_states(closer), "before": before,
               "after": after, "again": probe.render_states(pool[:1])}
+    out = {"state": state, "goal": goal, "distance": distance, "parts": parts}
+    alpha = cfg.get("alpha")
+    if alpha is not None:  # the planning cost's proprio term, z-scored as the planner does
+        if not cfg.get("stats_data"):
+            raise ValueError("landscape: alpha=... needs stats_data=DIR, the training dataset whose split's "
+                             "statistics z-score the proprio as the planner does")
+        from ddpwm.data.split import dataset_stats
+        from ddpwm.planning.normalize import Normalizer
+
+        norm = Normalizer.from_stats(dataset_stats(str(cfg.stats_data)))
+        out["alpha"] = float(cfg.env.planner.alpha) if alpha == "task" else float(alpha)
+        out["proprio"] = norm.proprio(probe.proprio_of(pool)).astype(np.float64)
+        out["proprio_closer"] = norm.proprio(probe.proprio_of(closer)).astype(np.float64)
     probe.gym_env.close()
-    return frames, {"state": state, "goal": goal, "distance": distance, "parts": parts}
+    return frames, out
 
 
 def run(cfg: DictConfig, encoder_cfgs: dict[str, Any]) -> dict[str, Any]:
@@ -266,6 +304,11 @@ def format_table(result: dict[str, Any]) -> str:
         if r.get("spearman_parts"):
             lines.append(" " * 4 + "spearman against each part: "
                          + ", ".join(f"{k} {v:.3f}" for k, v in r["spearman_parts"].items()))
+        if r.get("planning"):
+            pl = r["planning"]
+            parts = "".join(f", {k} {v:.3f}" for k, v in pl["spearman_parts"].items())
+            lines.append(" " * 4 + f"planning cost (+ {pl['alpha']:g} x proprio MSE): spearman {pl['spearman']:.3f}"
+                         f"{parts}, flat {pl['flat_share']:.2f}")
     return "\n".join(lines)
 
 

@@ -15,6 +15,10 @@ num_probes: 240                    # pairs also probed one step closer to the go
 num_transitions: 96                # data-policy model steps, for change_share (Fig. 1b)
 eps: 0.01                          # relative cost drop below which a probe counts as flat
 change_threshold: 0.02             # pixel change in [0, 1] that marks a patch as changed
+# the planning cost's proprio term (the `planning` metrics): alpha = its weight (a number, or `task` for
+# env.planner.alpha; null = not measured), stats_data = the training dataset whose split z-scores the proprio
+alpha: null
+stats_data: null
 batch_size: 64
 num_threads: null
 # compared with the selected encoder: pixels, random (DINOv2 architecture, random weights), dinov2 (when present)
