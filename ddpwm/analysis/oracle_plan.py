@@ -43,8 +43,10 @@ from ddpwm.planning.normalize import Normalizer
 from ddpwm.utils.io import write_text_atomic
 from ddpwm.utils.results import append_record
 
-#: the planning-results model name of each --cost that is recorded (--cost state is a planner ablation, not recorded)
-RECORDED = {"encoder": "oracle", "nothing": "nothing"}
+#: the planning-results model name of each --cost (--cost state: the oracle row of variant "state-cost", the
+#: planner's own ceiling: true dynamics and the true state's cost, no encoder, hence no seed)
+RECORDED = {"encoder": "oracle", "state": "oracle", "nothing": "nothing"}
+STATE_COST_VARIANT = "state-cost"
 
 
 def state_from_proprio(env_name: str, env: Any) -> Callable[[np.ndarray], np.ndarray]:
@@ -327,8 +329,8 @@ def main(argv: list[str] | None = None) -> dict:
                 append_record(args.record, "planning", planning_record(
                     args.env, RECORDED[cost], res["episodes"], setting=args.record_setting,
                     chamfer="chamfer_mean" in res["metrics"],
-                    seed=None if cost == "nothing" else args.record_seed,  # doing nothing has no seed
-                    variant=None if cost == "nothing" else args.record_variant))
+                    seed=args.record_seed if cost == "encoder" else None,  # the encoder's; the others have none
+                    variant={"encoder": args.record_variant, "state": STATE_COST_VARIANT}.get(cost)))
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
                                                           "iterations": args.iterations, "horizon": 5},

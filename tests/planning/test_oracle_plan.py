@@ -145,7 +145,8 @@ def test_oracle_plan_command_solves_near_goals_with_the_state_cost(wall_data, tm
 
 def test_nothing_and_the_oracle_write_planning_records(wall_data, tmp_path):
     # the floor (no action: each instance scored at its start) and the ceiling (true dynamics, the encoder's
-    # cost) go to the planning results with the writer plan.py uses; the state-cost ablation is not recorded
+    # cost) go to the planning results with the writer plan.py uses; the state cost as the oracle's variant
+    # "state-cost"
     enc = tmp_path / "encoder.pt"
     save_encoder_checkpoint(SSLViT(SSLEncoderConfig(image_size=16, patch_size=8, embed_dim=16, depth=1, num_heads=2)),
                             enc)
@@ -157,8 +158,9 @@ def test_nothing_and_the_oracle_write_planning_records(wall_data, tmp_path):
                    "--record", str(record), "--record-seed", "4", "--record-setting", "tiny",
                    "--record-variant", "tiny-encoder"])
     assert [r["name"] for r in out["rows"]] == ["nothing", "encoder-budget5", "state-budget5"]
-    rows = {r["model"]: r for r in json.loads(record.read_text())}
-    assert sorted(rows) == ["nothing", "oracle"] and {r["setting"] for r in rows.values()} == {"tiny"}
+    rows = {r["model"] if r["variant"] != "state-cost" else "state": r for r in json.loads(record.read_text())}
+    assert sorted(rows) == ["nothing", "oracle", "state"] and {r["setting"] for r in rows.values()} == {"tiny"}
+    assert rows["state"]["model"] == "oracle" and rows["state"]["seed"] is None  # the planner's own ceiling
     assert all(r["episodes"] == 2 and r["k"] is None and r["decision_s"] is None for r in rows.values())
     assert rows["oracle"]["seed"] == 4 and rows["nothing"]["seed"] is None  # the encoder's seed; nothing has none
     assert rows["oracle"]["variant"] == "tiny-encoder" and rows["nothing"]["variant"] is None
