@@ -115,13 +115,13 @@ def decision_time_vs_dense(ckpt: Path, scale: DemoScale, changed: float, dtype: 
     alternating) and multiplied by the iterations: every iteration is the same batched rollout."""
     import statistics
 
-    from ddpwm.bench.planning import Setting, decision_times, same_scale_dense
+    from ddpwm.bench.common import cpu_dense_layers, same_scale_dense
+    from ddpwm.bench.planning import Setting, decision_times
     from ddpwm.checkpoints import load_world_model
-    from ddpwm.conf import config_dir
     from ddpwm.models.precision import dtype_name, inference_copy, resolve_dtype
 
     wm, _ = load_world_model(ckpt, attach_encoder=False)
-    layers = OmegaConf.to_container(OmegaConf.load(config_dir() / "experiment" / "cpu.yaml").model.dense)
+    layers = cpu_dense_layers()
     torch_dtype = resolve_dtype(dtype)
     models = {"ddpwm": inference_copy(wm, torch_dtype), "dense": inference_copy(same_scale_dense(wm, layers), torch_dtype)}
     setting = Setting("demo", samples=scale.num_samples, elites=scale.num_elites, horizon=5,

@@ -16,7 +16,7 @@ import platform
 import shlex
 import sys
 import subprocess
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator, Mapping
 
 import torch
 
@@ -115,7 +115,9 @@ def finish_record(record: dict) -> dict:
 
 def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[Callable[[str], dict], str]:
     """``["dense=CKPT", "ddpwm=CKPT"]`` -> (models_for, task): the trained models of one experiment (``--model`` of
-    the throughput and decision-time benchmarks); ``error`` reports a bad spec (``argparse``'s ``parser.error``)."""
+    the throughput and decision-time benchmarks); ``dense=same-scale``: a randomly initialised dense model of the
+    DDP-WM checkpoint's scale instead (attribute ``trained`` False); ``error`` reports a bad spec
+    (``argparse``'s ``parser.error``)."""
     from ddpwm.checkpoints import load_world_model
 
     models, envs = {}, set()
@@ -123,15 +125,48 @@ def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[C
         kind, sep, path = spec.partition("=")
         if not sep or kind not in ("dense", "ddpwm"):
             error(f"--model {spec!r}: expected dense=CKPT or ddpwm=CKPT")
+        if kind == "dense" and path == SAME_SCALE:
+            continue  # built below from the DDP-WM checkpoint
         wm, meta = load_world_model(path, attach_encoder=False)
         if meta["kind"] != kind:
             error(f"--model {spec!r}: {path} holds a {meta['kind']!r} model (stage {meta['stage']!r}), not {kind!r}")
         models[kind] = wm
         envs.add(meta["data"]["env_id"])
+    if f"dense={SAME_SCALE}" in specs and "ddpwm" in models:
+        models["dense"] = same_scale_dense(models["ddpwm"], cpu_dense_layers())
+        models["dense"].trained = False
     if set(models) != {"dense", "ddpwm"}:
-        error(f"--model needs both dense=CKPT and ddpwm=CKPT, got {sorted(models)}")
+        error(f"--model needs both dense=CKPT (or dense={SAME_SCALE}) and ddpwm=CKPT, got {sorted(models)}")
     if len(envs) != 1:
         error(f"--model checkpoints come from different envs: {sorted(envs)}")
     env = envs.pop().lower()
     task = next((t for t in ("pusht", "pointmaze", "wall", "rope", "granular") if t in env), env)
     return (lambda _task: models), task
+
+
+#: ``--model dense=same-scale``: time a dense model of the DDP-WM checkpoint's scale (randomly initialised)
+SAME_SCALE = "same-scale"
+
+
+def cpu_dense_layers() -> dict:
+    """The CPU scale's dense transformer layers (``model.dense`` of ddpwm/conf/experiment/cpu.yaml)."""
+    from omegaconf import OmegaConf
+
+    from ddpwm.conf import config_dir
+
+    return OmegaConf.to_container(OmegaConf.load(config_dir() / "experiment" / "cpu.yaml").model.dense)
+
+
+def same_scale_dense(wm, layers: Mapping[str, Any], seed: int = 0) -> torch.nn.Module:
+    """A randomly initialised dense (DINO-WM) model with ``wm``'s token sizes (patches, widths, history) and the
+    transformer ``layers`` (``model.dense`` of the experiment: depth, heads, head_dim, mlp_dim): the dense model
+    of the same scale, for timing only -- decision time does not depend on its weights."""
+    import dataclasses
+
+    from ddpwm.models.dense import DenseConfig
+    from ddpwm.models.world_model import WorldModelConfig
+
+    sizes = {f.name: getattr(wm.cfg, f.name) for f in dataclasses.fields(WorldModelConfig)}
+    torch.manual_seed(seed)
+    cfg = DenseConfig(**sizes, **{k: v for k, v in layers.items() if k != "kind"})
+    return build_world_model("dense", cfg).eval().requires_grad_(False)

@@ -21,6 +21,9 @@ Settings:
 ``--model ddpwm=CKPT --model dense=CKPT`` times the trained models of one experiment instead (setting
 ``<task>-trained``: the Push-T setting's planner, 300 x 30, one episode): DDP-WM's localizer is pinned to
 ``--changed`` patches per sample, the mean it flagged while planning (the ``k`` of its planning record).
+``dense=same-scale`` times a randomly initialised dense model of the DDP-WM checkpoint's token sizes with the
+CPU scale's dense layers (``bench.common.same_scale_dense``) where no dense model was trained; its rows say so
+(``trained`` false).
 
 ``--samples`` / ``--iterations`` shorten a setting (a full Push-T dense plan is about 1 PFLOP: hours on a CPU).
 The printed decision time is always the one measured for the settings printed beside it; the "full plan"
@@ -37,7 +40,6 @@ import os
 import statistics
 import time
 from dataclasses import dataclass
-from typing import Any, Mapping
 
 import torch
 
@@ -46,7 +48,6 @@ from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
 from ddpwm.models.precision import inference_copy
-from ddpwm.models.world_model import WorldModelConfig
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.rollout import rollout_cost
 from ddpwm.utils.io import write_text_atomic
@@ -88,16 +89,6 @@ def demo_models(seed: int = 0) -> dict[str, torch.nn.Module]:
         "ddpwm": build_world_model("ddpwm", ddp).eval().requires_grad_(False),
         "dense": build_world_model("dense", dense).eval().requires_grad_(False),
     }
-
-
-def same_scale_dense(wm, layers: Mapping[str, Any], seed: int = 0) -> torch.nn.Module:
-    """A randomly initialised dense (DINO-WM) model with ``wm``'s token sizes (patches, widths, history) and the
-    transformer ``layers`` (``model.dense`` of the experiment: depth, heads, head_dim, mlp_dim): the dense model
-    of the same scale, for timing only -- decision time does not depend on its weights."""
-    sizes = {f.name: getattr(wm.cfg, f.name) for f in dataclasses.fields(WorldModelConfig)}
-    torch.manual_seed(seed)
-    cfg = DenseConfig(**sizes, **{k: v for k, v in layers.items() if k != "kind"})
-    return build_world_model("dense", cfg).eval().requires_grad_(False)
 
 
 def random_problem(wm, episodes: int, gen: torch.Generator):
@@ -204,7 +195,7 @@ def main(argv: list[str] | None = None) -> dict:
                     "changed_patches": s.changed if kind == "ddpwm" else None, "seconds": secs,
                     "measured_s": med[kind], "full_plan_s": med[kind] * scale, "full_plan_extrapolated": scale != 1.0,
                     "full_samples": s.samples, "full_iterations": s.iterations, "load_average": load,
-                    "trained": trained is not None,
+                    "trained": trained is not None and getattr(base[kind], "trained", True),
                     **({"checkpoint": dict(m.partition("=")[::2] for m in args.model)[kind]} if trained else {}),
                     **({"k": max(s.changed, base[kind].cfg.primary.k_min)} if kind == "ddpwm" else {}),
                 })
@@ -213,7 +204,9 @@ def main(argv: list[str] | None = None) -> dict:
             if args.record:
                 append_record(args.record, "decision_time", {
                     "task": task if trained is not None else "pusht" if name == "pusht" else "wall", "setting": name,
-                    "dtype": dtype, "trained": trained is not None, "episodes": s.episodes, "samples": s.samples,
+                    "dtype": dtype, "ddpwm_trained": trained is not None,
+                    "dense_trained": trained is not None and getattr(base["dense"], "trained", True),
+                    "episodes": s.episodes, "samples": s.samples,
                     "iterations": s.iterations, "timed_samples": samples, "timed_iterations": iterations,
                     "k": max(s.changed, base["ddpwm"].cfg.primary.k_min), "ddpwm_s": med["ddpwm"] * scale,
                     "dense_s": med["dense"] * scale, "speedup": speedup})

@@ -33,11 +33,13 @@ TABLES: dict[str, dict[str, Any]] = {
         "models": ("ddpwm", "dense", "naive_sparse", "nothing", "oracle"),
     },
     # one CEM decision of DDP-WM and of the dense model, timed side by side in one process (python -m
-    # ddpwm.bench.planning --record): "setting" the benchmark setting (e.g. pusht-trained: trained checkpoints),
+    # ddpwm.bench.planning --record): "setting" the benchmark setting (e.g. pusht-trained: trained checkpoints;
+    # dense_trained false: a dense model of the same scale, randomly initialised, timed only),
     # seconds of the full plan (samples x iterations; timed at timed_samples x timed_iterations and rescaled
     # linearly), the medians of the run's repetitions
     "decision_time": {
-        "fields": {"task": (str,), "setting": (str,), "dtype": (str,), "trained": (bool,), "episodes": (int,),
+        "fields": {"task": (str,), "setting": (str,), "dtype": (str,), "ddpwm_trained": (bool,),
+                   "dense_trained": (bool,), "episodes": (int,),
                    "samples": (int,), "iterations": (int,), "timed_samples": (int,), "timed_iterations": (int,),
                    "k": (int,),
                    "ddpwm_s": (float,), "dense_s": (float,), "speedup": (float,)},

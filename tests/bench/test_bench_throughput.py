@@ -107,6 +107,14 @@ def test_decision_time_of_trained_checkpoints_at_a_given_k(tiny_world, tmp_path)
     assert rows["dense"]["checkpoint"] == ck["dense"] and rows["ddpwm"]["full_plan_extrapolated"] is True
     assert rows["speedup"]["speedup"] > 0 and json.loads(out.read_text())["rows"] == res["rows"]
     [row] = json.loads(record.read_text())
-    assert row["task"] == "wall" and row["setting"] == "wall-trained" and row["trained"] is True
+    assert row["task"] == "wall" and row["setting"] == "wall-trained" and row["ddpwm_trained"] and row["dense_trained"]
     assert (row["samples"], row["iterations"], row["timed_samples"], row["timed_iterations"]) == (300, 30, 4, 1)
     assert row["ddpwm_s"] == pytest.approx(rows["ddpwm"]["full_plan_s"]) and row["speedup"] == rows["speedup"]["speedup"]
+    # where no dense model was trained: one of the DDP-WM checkpoint's scale, randomly initialised, timed only
+    same = planning.main(["--model", "dense=same-scale", "--model", f"ddpwm={ck['lrm']}", "--changed", "3",
+                          "--samples", "4", "--iterations", "1", "--reps", "1", "--dtypes", "fp32",
+                          "--record", str(record)])
+    dense = next(r for r in same["rows"] if r.get("kind") == "dense")
+    assert dense["trained"] is False and dense["checkpoint"] == "same-scale"
+    [row] = json.loads(record.read_text())  # the same task, setting and dtype: the row replaced
+    assert row["ddpwm_trained"] is True and row["dense_trained"] is False
