@@ -232,6 +232,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--iterations", type=int, default=5)
     p.add_argument("--step-budget", type=int, nargs="+", default=[50])
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (default: the env config's)")
+    p.add_argument("--keep-elites", type=int, default=0,
+                   help="CEM's elite carry-over between iterations (CEMPlanner.keep_elites; 0 = off)")
     p.add_argument("--no-mask", action="store_true", help="plan with the dense cost (no Eq. 4 mask)")
     p.add_argument("--n-exec", type=int, default=defaults.n_exec, help="model steps executed per decision")
     p.add_argument("--keep-solved", action="store_true",
@@ -305,7 +307,7 @@ def main(argv: list[str] | None = None) -> dict:
                 continue
             model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=cost)
             planner = CEMPlanner(horizon=5, num_samples=args.samples, num_elites=args.elites,
-                                 iterations=args.iterations, seed=args.seed)
+                                 iterations=args.iterations, seed=args.seed, keep_elites=args.keep_elites)
             settings = defaults.replace(
                 episodes=args.episodes, seed=args.seed, step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
                 cost_mask=dataclasses.replace(defaults.cost_mask, enabled=cost == "encoder" and not args.no_mask),
@@ -333,6 +335,7 @@ def main(argv: list[str] | None = None) -> dict:
                     variant={"encoder": args.record_variant, "state": STATE_COST_VARIANT}.get(cost)))
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
+                                                          "keep_elites": args.keep_elites,
                                                           "iterations": args.iterations, "horizon": 5},
                "episodes": args.episodes, "seed": args.seed, "n_exec": args.n_exec, "redraw_solved": not args.keep_solved,
                "rows": rows,

@@ -63,6 +63,10 @@ class CEMPlanner:
     ``iterations`` draws ``num_samples`` sequences (sample 0 is mu itself), keeps the ``num_elites`` cheapest and
     sets mu, sigma to the elites' mean and standard deviation. The output is the final mu.
 
+    ``keep_elites`` (iCEM, Pinneri et al. 2020: 0 = off, as DINO-WM): the cheapest ``keep_elites`` sequences of an
+    iteration replace the last samples of the next one, so a good sequence found early is not lost when the
+    distribution moves; the other samples are drawn exactly as without it.
+
     A non-finite cost is logged with its problem and sample index and never becomes an elite; if every sample
     of a problem is non-finite the planner raises.
     """
@@ -76,9 +80,13 @@ class CEMPlanner:
         init_std: float = 1.0,
         seed: int = 0,
         generator: torch.Generator | None = None,
+        keep_elites: int = 0,
     ) -> None:
         if not 1 <= num_elites <= num_samples:
             raise ValueError(f"CEMPlanner: need 1 <= num_elites <= num_samples, got {num_elites}, {num_samples}")
+        if not 0 <= keep_elites <= min(num_elites, num_samples - 1):
+            raise ValueError(f"CEMPlanner: keep_elites must be in 0..min(num_elites, num_samples - 1) = "
+                             f"0..{min(num_elites, num_samples - 1)}, got {keep_elites}")
         if horizon < 1 or iterations < 1 or init_std <= 0:
             raise ValueError(
                 f"CEMPlanner: horizon, iterations must be >= 1 and init_std > 0, got {horizon}, {iterations}, {init_std}"
@@ -88,6 +96,7 @@ class CEMPlanner:
         self.num_elites = num_elites
         self.iterations = iterations
         self.init_std = init_std
+        self.keep_elites = keep_elites
         self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
 
     @torch.no_grad()
@@ -110,11 +119,14 @@ class CEMPlanner:
         if mu.shape != (B, H, action_dim):
             raise ValueError(f"CEMPlanner: init_mean must be ({B}, {H}, {action_dim}), got {tuple(mu.shape)}")
         sigma = torch.full_like(mu, self.init_std)  # (B, H, Da)
-        history, nonfinite, elite_cost = [], 0, None
+        history, nonfinite, elite_cost, kept = [], 0, None, None
+        K = self.keep_elites
         for it in range(self.iterations):
             eps = _randn((B, S, H, action_dim), gens, device, mu.dtype)  # (B, S, H, Da)
             samples = mu[:, None] + sigma[:, None] * eps
             samples[:, 0] = mu
+            if kept is not None:  # the previous iteration's best, re-scored beside the new draws
+                samples[:, S - K :] = kept
             cost = _check_costs(rollout_cost(samples), B, S).float()  # (B, S)
             finite = torch.isfinite(cost)
             if not finite.all():
@@ -138,6 +150,8 @@ class CEMPlanner:
             sigma = var.sqrt()
             elite_cost = (torch.where(valid, elite_val, 0.0)).sum(dim=1) / valid.sum(dim=1)  # (B,)
             history.append(elite_cost.cpu())
+            # topk is sorted: the K cheapest; carried only when they are all finite
+            kept = elites[:, :K].clone() if K and valid[:, :K].all() else None
         return PlanResult(actions=mu, cost=elite_cost, cost_history=history, nonfinite=nonfinite)
 
 

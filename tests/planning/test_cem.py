@@ -100,3 +100,29 @@ def test_gradient_planner_finds_quadratic_minimum():
     target = torch.randn(2, 4, 2, generator=torch.Generator().manual_seed(3))
     res = GradientPlanner(horizon=4, num_samples=2, iterations=100, lr=0.1, seed=0).plan(quadratic(target), 2, 2)
     assert torch.allclose(res.actions, target, atol=1e-2)
+
+
+def test_cem_keep_elites_carries_the_best_sequences_into_the_next_iteration():
+    target = torch.randn(2, 5, 2, generator=torch.Generator().manual_seed(3))
+    seen = []
+
+    def cost(actions):
+        seen.append(actions.clone())
+        return quadratic(target)(actions)
+
+    cem = CEMPlanner(horizon=5, num_samples=20, num_elites=6, iterations=3, seed=4, keep_elites=4)
+    res = cem.plan(cost, batch=2, action_dim=2)
+    c0 = quadratic(target)(seen[0])
+    best = seen[0].gather(1, c0.topk(4, dim=1, largest=False).indices[..., None, None].expand(-1, -1, 5, 2))
+    assert torch.equal(seen[1][:, -4:], best)  # the 4 cheapest of iteration 0 are the last samples of iteration 1
+    # the other samples are the same draws as without carry-over; the best cost seen never rises
+    seen_off = []
+    CEMPlanner(horizon=5, num_samples=20, num_elites=6, iterations=3, seed=4).plan(
+        lambda a: (seen_off.append(a.clone()), quadratic(target)(a))[1], batch=2, action_dim=2)
+    assert torch.equal(seen[0], seen_off[0]) and torch.equal(seen[1][:, :-4], seen_off[1][:, :-4])
+    assert not torch.equal(seen[1], seen_off[1])
+    best_per_it = [quadratic(target)(s).min(dim=1).values for s in seen]
+    assert all((b <= a).all() for a, b in zip(best_per_it, best_per_it[1:]))
+    assert res.actions.shape == (2, 5, 2)
+    with pytest.raises(ValueError, match=r"keep_elites must be in 0..min\(num_elites, num_samples - 1\) = 0..6, got 7"):
+        CEMPlanner(num_samples=20, num_elites=6, keep_elites=7)
