@@ -116,7 +116,7 @@ def finish_record(record: dict) -> dict:
 def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[Callable[[str], dict], str]:
     """``["dense=CKPT", "ddpwm=CKPT"]`` -> (models_for, task): the trained models of one experiment (``--model`` of
     the throughput and decision-time benchmarks); ``dense=same-scale``: a randomly initialised dense model of the
-    DDP-WM checkpoint's scale instead (attribute ``trained`` False); ``error`` reports a bad spec
+    DDP-WM checkpoint's scale instead; ``error`` reports a bad spec
     (``argparse``'s ``parser.error``)."""
     from ddpwm.checkpoints import load_world_model
 
@@ -134,7 +134,6 @@ def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[C
         envs.add(meta["data"]["env_id"])
     if f"dense={SAME_SCALE}" in specs and "ddpwm" in models:
         models["dense"] = same_scale_dense(models["ddpwm"], cpu_dense_layers())
-        models["dense"].trained = False
     if set(models) != {"dense", "ddpwm"}:
         error(f"--model needs both dense=CKPT (or dense={SAME_SCALE}) and ddpwm=CKPT, got {sorted(models)}")
     if len(envs) != 1:

@@ -43,7 +43,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ddpwm.bench.common import changed_patches, checkpoint_models, finish_record, paper_models, run_record
+from ddpwm.bench.common import (SAME_SCALE, changed_patches, checkpoint_models, finish_record, paper_models,
+                                run_record)
 from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
@@ -155,13 +156,14 @@ def main(argv: list[str] | None = None) -> dict:
                         help="a results file (e.g. docs/results/decision_time.json) to add one row per setting and "
                              "dtype to (ddpwm.utils.results, table decision_time)")
     args = parser.parse_args(argv)
-    trained, settings = None, dict(SETTINGS)
+    trained, untrained, settings = None, set(), dict(SETTINGS)
     if args.model:
         if args.changed is None:
             parser.error("--model needs --changed: the patches the trained localizer flagged per sample while "
                          "planning (the k of its planning record)")
         models_for, task = checkpoint_models(args.model, parser.error)
         trained = models_for(task)
+        untrained = {kind for kind, _, path in (m.partition("=") for m in args.model) if path == SAME_SCALE}
         settings[f"{task}-trained"] = dataclasses.replace(SETTINGS["pusht"], name=f"{task}-trained")
         args.settings = [f"{task}-trained"]
     if args.threads:
@@ -195,7 +197,7 @@ def main(argv: list[str] | None = None) -> dict:
                     "changed_patches": s.changed if kind == "ddpwm" else None, "seconds": secs,
                     "measured_s": med[kind], "full_plan_s": med[kind] * scale, "full_plan_extrapolated": scale != 1.0,
                     "full_samples": s.samples, "full_iterations": s.iterations, "load_average": load,
-                    "trained": trained is not None and getattr(base[kind], "trained", True),
+                    "trained": trained is not None and kind not in untrained,
                     **({"checkpoint": dict(m.partition("=")[::2] for m in args.model)[kind]} if trained else {}),
                     **({"k": max(s.changed, base[kind].cfg.primary.k_min)} if kind == "ddpwm" else {}),
                 })
@@ -205,7 +207,7 @@ def main(argv: list[str] | None = None) -> dict:
                 append_record(args.record, "decision_time", {
                     "task": task if trained is not None else "pusht" if name == "pusht" else "wall", "setting": name,
                     "dtype": dtype, "ddpwm_trained": trained is not None,
-                    "dense_trained": trained is not None and getattr(base["dense"], "trained", True),
+                    "dense_trained": trained is not None and "dense" not in untrained,
                     "episodes": s.episodes, "samples": s.samples,
                     "iterations": s.iterations, "timed_samples": samples, "timed_iterations": iterations,
                     "k": max(s.changed, base["ddpwm"].cfg.primary.k_min), "ddpwm_s": med["ddpwm"] * scale,
