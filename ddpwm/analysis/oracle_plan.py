@@ -186,6 +186,21 @@ class SimulatorWorldModel:
         return {"visual": vis, "proprio": torch.from_numpy(pro), "state": torch.from_numpy(states)}
 
 
+def env_settings(env: str, env_kwargs_json: str = "{}") -> tuple[dict, int, float]:
+    """A task's env config (``ddpwm/conf/env/<env>.yaml``) -> (its kwargs updated by the JSON ones, its frameskip,
+    its planner's proprio weight alpha); an unknown task exits with the path it looked for."""
+    from omegaconf import OmegaConf
+
+    from ddpwm.conf import config_dir
+
+    conf = config_dir() / "env" / f"{env}.yaml"
+    if not conf.is_file():
+        raise SystemExit(f"--env {env!r}: no config {conf}")
+    env_cfg = OmegaConf.to_container(OmegaConf.load(conf), resolve=True)
+    kwargs = {**env_cfg.get("kwargs", {}), **json.loads(env_kwargs_json)}
+    return kwargs, int(env_cfg["frameskip"]), float(env_cfg["planner"]["alpha"])
+
+
 def do_nothing(env_id: str, env_kwargs: dict, config: EvalConfig, dataset: Any = None,
                goal_steps: int | None = None) -> dict[str, Any]:
     """The floor of planning: each of ``config.episodes`` evaluation instances (``sample_instance``, the seeds of
@@ -263,17 +278,9 @@ def main(argv: list[str] | None = None) -> dict:
         p.error("--data is required for --cost encoder / state (the action and proprio scaling)")
     torch.set_num_threads(args.threads)
 
-    from omegaconf import OmegaConf
-
-    from ddpwm.conf import config_dir
-
-    conf = config_dir() / "env" / f"{args.env}.yaml"
-    if not conf.is_file():
-        raise SystemExit(f"--env {args.env!r}: no config {conf}")
-    env_cfg = OmegaConf.to_container(OmegaConf.load(conf), resolve=True)
-    env_kwargs = {**env_cfg.get("kwargs", {}), **json.loads(args.env_kwargs)}
-    frameskip = args.frameskip or int(env_cfg["frameskip"])
-    alpha = float(env_cfg["planner"]["alpha"]) if args.alpha is None else args.alpha
+    env_kwargs, env_frameskip, env_alpha = env_settings(args.env, args.env_kwargs)
+    frameskip = args.frameskip or env_frameskip
+    alpha = env_alpha if args.alpha is None else args.alpha
 
     stats = dataset_stats(args.data) if args.data else None
     encoder = None

@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 
 from ddpwm.models import DDPWM, WorldModel, build_world_model, paper_config
+from ddpwm.models.precision import cpu_has_fast_bf16
 from ddpwm.utils.memory import keep_host_memory
 
 #: the model kinds compared by the benchmarks (naive sparse costs DDP-WM minus the LRM)
@@ -86,6 +87,8 @@ def machine() -> dict[str, str | int]:
         pass
     return {
         "cpu": name,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),  # the widest vector ISA torch dispatches to
+        "fast_bf16": cpu_has_fast_bf16(),
         "cores": os.cpu_count() or 0,
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,

@@ -6,8 +6,10 @@
 Nothing is measured here: every figure of the page is in one of the JSON records of ``RECORDS``, each written by
 the command it carries (``command``), with the machine, the start and end time and the load average (1 min) of
 its run; the page prints them beside each table. ``notes.md`` of the same folder (hand-written reading notes:
-profiles, what was removed and why) is included verbatim. Run from the repository root (or give ``--records`` and
-``--out``).
+profiles, what was removed and why) is included verbatim. Each sub-folder holding records is another run (another
+machine, or the same one rerun): its tables follow the main ones, and a last table sets every target ratio of each
+run beside the main run's, with the relative difference against ``AGREEMENT``. Run from the repository root (or
+give ``--records`` and ``--out``).
 """
 
 from __future__ import annotations
@@ -44,6 +46,9 @@ TARGETS = {
     "decision": ("CEM decision, dense s / DDP-WM s", 10.0),
 }
 
+#: how far a rerun's ratio may lie from the main run's and still count as reproducing it
+AGREEMENT = 0.15
+
 #: the paper's single-step speedups (Table 3, 2080 Ti, batch 128) and decision times (Table 4, A5880)
 PAPER_SPEEDUP = {"pusht": 9.2, "wall": 2.7}
 
@@ -51,6 +56,16 @@ PAPER_SPEEDUP = {"pusht": 9.2, "wall": 2.7}
 def load_records(folder: str | Path) -> dict[str, Any]:
     folder = Path(folder)
     return {name: json.loads((folder / f).read_text()) for name, f in RECORDS.items() if (folder / f).is_file()}
+
+
+def load_runs(folder: str | Path) -> dict[str, dict[str, Any]]:
+    """The records of each sub-folder of ``folder`` that holds any (another run), by the sub-folder's name."""
+    runs = {}
+    for sub in sorted(p for p in Path(folder).iterdir() if p.is_dir()):
+        recs = load_records(sub)
+        if recs:
+            runs[sub.name] = recs
+    return runs
 
 
 def provenance(rec: dict) -> str:
@@ -61,13 +76,12 @@ def provenance(rec: dict) -> str:
             f"{rec.get('load_average_end', float('nan')):.1f} at the end, with:\n\n    {rec.get('command', '?')}")
 
 
-def target_rows(recs: dict) -> list[list[Any]]:
+def target_values(recs: dict) -> list[tuple[str, str, float]]:
+    """Every target ratio the records measure: (key of ``TARGETS``, setting, value)."""
     rows = []
 
     def add(key, setting, value):
-        what, thr = TARGETS[key]
-        rows.append([what, setting, f"{value:.2f}x", f">= {thr}x", "met" if value >= thr else
-                     f"missed ({value / thr:.0%} of the target)"])
+        rows.append((key, setting, float(value)))
 
     for r in official.ratios(recs.get("official_ddpwm", {"runs": []})):
         if r["dtype"] == "fp32":
@@ -81,6 +95,59 @@ def target_rows(recs: dict) -> list[list[Any]]:
     for r in recs.get("planning", {}).get("rows", []):
         if "speedup" in r:
             add("decision", f"{r['setting']}, {r['dtype']}", r["speedup"])
+    return rows
+
+
+def target_rows(recs: dict) -> list[list[Any]]:
+    rows = []
+    for key, setting, value in target_values(recs):
+        what, thr = TARGETS[key]
+        rows.append([what, setting, f"{value:.2f}x", f">= {thr}x", "met" if value >= thr else
+                     f"missed ({value / thr:.0%} of the target)"])
+    return rows
+
+
+def machine_name(recs: dict) -> str:
+    """The CPU (and GPU) the records were measured on, from the first record that says."""
+    for rec in recs.values():
+        m = rec.get("machine") or {}
+        if m:
+            gpu, isa = m.get("gpu"), m.get("cpu_capability")
+            return (f"{m.get('cpu', '?')}" + (f", {isa}" if isa else "")
+                    + ("" if "fast_bf16" not in m else ", bf16 units" if m["fast_bf16"] else ", no bf16 units")
+                    + (f", GPU {gpu}" if gpu and gpu != "none" else ""))
+    return "?"
+
+
+#: the single-step speedup of the throughput records, compared across runs beside the targets
+STEP_SPEEDUP = "single step, dense s / DDP-WM s (k_min)"
+
+
+def ratio_values(recs: dict) -> list[tuple[str, str, float]]:
+    """The target ratios (``target_values``) and the throughput record's single-step speedups: (what, setting,
+    value)."""
+    rows = [(TARGETS[k][0], st, v) for k, st, v in target_values(recs)]
+    for r in sorted(recs.get("throughput", {}).get("runs", []), key=lambda r: (r["task"], r["batch"], r["dtype"])):
+        v = r["results"].get("ddpwm@k_min")
+        if v and "speedup" in v:
+            rows.append((STEP_SPEEDUP, f"{r['task']}, batch {r['batch']}, {r['dtype']}", float(v["speedup"])))
+    return rows
+
+
+def agreement_rows(main: dict, runs: dict[str, dict]) -> list[list[Any]]:
+    """Each run's ratios (``ratio_values``) beside the main run's: the relative difference and whether it is
+    within ``AGREEMENT``; a ratio only the other run measured is listed with a dash."""
+    base = {(w, st): v for w, st, v in ratio_values(main)}
+    rows = []
+    for name, recs in runs.items():
+        for what, setting, value in ratio_values(recs):
+            ref = base.get((what, setting))
+            if ref is None:
+                rows.append([name, what, setting, "-", f"{value:.2f}x", "-", "not in the main run"])
+                continue
+            diff = value / ref - 1
+            rows.append([name, what, setting, f"{ref:.2f}x", f"{value:.2f}x", f"{diff:+.0%}",
+                         "yes" if abs(diff) <= AGREEMENT else "no"])
     return rows
 
 
@@ -114,7 +181,9 @@ def throughput_summary(rec: dict) -> str:
     return "\n".join(out)
 
 
-def render(recs: dict, notes: str | None) -> str:
+def render(recs: dict, notes: str | None, runs: dict[str, dict] | None = None) -> str:
+    """The page: the main records' sections, then each other run's (``runs``, by folder name) and the agreement
+    of their ratios, then the notes."""
     parts = [
         "# Efficiency benchmarks",
         "",
@@ -125,8 +194,28 @@ def render(recs: dict, notes: str | None) -> str:
         "(`ddpwm.bench.common.changed_patches`). The machine's cores are shared with other jobs: a load average "
         "above the core count slows every time; the models alternate within a run, so the ratios suffer less.",
     ]
+    parts += sections(recs, "##")
+    for name, other in (runs or {}).items():
+        parts += ["", f"## Another run: `{name}` ({machine_name(other)})", "",
+                  f"The records in `docs/results/bench/{name}/`, rendered as the ones above."]
+        parts += sections(other, "###")
+    if runs:
+        parts += ["", "## The ratios across runs", "",
+                  f"Each target ratio and single-step speedup of another run beside the main run's (the tables at "
+                  f"the top); a rerun "
+                  f"reproduces a ratio when it lies within {AGREEMENT:.0%} of it.", "",
+                  markdown_table(["run", "target", "setting", "main run", "this run", "difference",
+                                  f"within {AGREEMENT:.0%}"], agreement_rows(recs, runs))]
+    if notes:
+        parts += ["", notes.rstrip()]
+    return "\n".join(parts) + "\n"
+
+
+def sections(recs: dict, h: str) -> list[str]:
+    """The tables of one run's records, under headings of level ``h``."""
+    parts: list[str] = []
     if recs:
-        parts += ["", "## Speed targets", "",
+        parts += ["", f"{h} Speed targets", "",
                   "Push-T paper config, history 3, k = 32, one thread. bf16 = the planner's fast path (`eval.dtype`, "
                   "`ddpwm.models.precision`); the official code in bf16 = its model and inputs cast to bf16.", "",
                   markdown_table(["target", "setting", "measured", "target", "status"], target_rows(recs))]
@@ -134,39 +223,37 @@ def render(recs: dict, notes: str | None) -> str:
                        ("official_dense", "The dense model against DINO-WM's ViTPredictor")):
         if key in recs:
             rec = recs[key]
-            parts += ["", f"## {title}", "", provenance(rec), "",
+            parts += ["", f"{h} {title}", "", provenance(rec), "",
                       f"References: {', '.join(f'{k} @ {v}' for k, v in rec.get('references', {}).items())}; median "
                       f"of {rec['reps']} calls per model, {rec['warmup']} first; samples/s = batch / median s.", "",
                       official.format_table(rec)]
     if "throughput" in recs:
         rec = recs["throughput"]
-        parts += ["", "## Single-step throughput, DDP-WM vs dense (Table 3)", "", provenance(rec), "",
+        parts += ["", f"{h} Single-step throughput, DDP-WM vs dense (Table 3)", "", provenance(rec), "",
                   "samples/s = batch / median seconds of one `wm.predict` step from a full history window; the models "
                   f"alternate in one process, median of {rec['reps']}, warm-up at the timed batch. The paper: 2080 Ti, "
                   "batch 128, Push-T 170 vs 1563 (9.2x), Wall 802 vs 2170 (2.7x).", "",
                   throughput.format_table(rec), "", throughput_summary(rec)]
     if "planning" in recs:
         rec = recs["planning"]
-        parts += ["", "## MPC decision time (Table 4)", "", provenance(rec), "",
+        parts += ["", f"{h} MPC decision time (Table 4)", "", provenance(rec), "",
                   "One CEM plan (`CEMPlanner.plan` over `rollout_cost`: grouped rollouts, the sparse cost mask), "
                   "horizon 5, DDP-WM flagging 20 patches (k = k_min = 32). The full-plan column rescales the measured "
                   "iterations linearly to 300 samples x 30 iterations (each iteration is the same batched rollout) "
                   "and says so. The paper (A5880): Push-T 120 s vs 16 s (7.5x).", "", planning_table(rec)]
     if "accuracy" in recs:
         rec = recs["accuracy"]
-        parts += ["", "## Accuracy of the bf16 fast path", "", provenance(rec), "",
+        parts += ["", f"{h} Accuracy of the bf16 fast path", "", provenance(rec), "",
                   f"Rollouts of horizon {rec['horizon']} in bf16 (`inference_copy`) against the same model in fp32, "
                   "seeded fixed inputs; errors of the visual tokens per predicted step (relative RMS: "
                   "||bf16 - fp32|| / ||fp32||).", "", accuracy.format_table(rec["rows"])]
     if "flops" in recs:
         rec = recs["flops"]
-        parts += ["", "## FLOPs per forward, one sample (Table 2)", "", provenance(rec), "",
+        parts += ["", f"{h} FLOPs per forward, one sample (Table 2)", "", provenance(rec), "",
                   "G = 10^9 FLOPs, 2 per multiply-add, DDP-WM at k = k_min = 32; the dense model's full forward over "
                   "the window (its `predict` skips the last block's outputs at the earlier frames).", "",
                   flops.format_table(rec["results"]), "", flops.PAPER_NOTE]
-    if notes:
-        parts += ["", notes.rstrip()]
-    return "\n".join(parts) + "\n"
+    return parts
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -176,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--check", action="store_true", help="only compare: exit 1 when the page differs")
     args = ap.parse_args(argv)
     notes = Path(args.records) / "notes.md"
-    text = render(load_records(args.records), notes.read_text() if notes.is_file() else None)
+    text = render(load_records(args.records), notes.read_text() if notes.is_file() else None, load_runs(args.records))
     out = Path(args.out)
     if args.check:
         same = out.is_file() and out.read_text() == text

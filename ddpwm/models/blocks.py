@@ -81,6 +81,23 @@ class SelfAttention(nn.Module):
         return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)))
 
 
+    def attend_frames(self, q, k, v, frame_len: int, first: int = 0) -> torch.Tensor:
+        """Frame-causal attention without a mask: the queries (B, h, Lq, hd) of frames ``first``, ``first + 1``, ...
+        (``frame_len`` tokens each) attend to the keys / values (B, h, Lk, hd) of frames 0 .. their own -> the
+        projected output (B, Lq, dim). It equals ``attend`` with the frame-causal mask (a masked key's weight is
+        exactly zero), but the keys a frame may not see are never scored: at 3 frames, 2/3 of the masked work."""
+        B, _, Lq, _ = q.shape
+        if Lq % frame_len:
+            raise ValueError(f"{Lq} queries are not whole frames of {frame_len}")
+        drop, pad = self.dropout if self.training else 0.0, 8 if q.is_cuda else 1
+        y = q.new_empty(B, Lq, self.heads, self.head_dim)  # (B, Lq, h, hd): each frame's output written once
+        for i, s in enumerate(range(0, Lq, frame_len)):
+            n = (first + i + 1) * frame_len  # keys of frames 0 .. first + i
+            y[:, s : s + frame_len] = attention(q[:, :, s : s + frame_len], k[:, :, :n], v[:, :, :n], None, drop,
+                                                pad_to=pad).transpose(1, 2)
+        return self.proj_drop(self.proj(y.view(B, Lq, self.heads * self.head_dim)))
+
+
 class Attention(nn.Module):
     """Multi-head attention of queries ``x`` (B, Lq, dim) over keys/values ``context`` (B, Lk, dim).
 
@@ -152,6 +169,18 @@ class Transformer(nn.Module):
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         for block in self.blocks:
             x = block(x, attn_mask)
+        return self.ln_f(x)
+
+
+class FrameCausalTransformer(Transformer):
+    """The ViT body over a window of frames with frame-causal attention (full within a frame, causal across
+    frames), computed frame by frame (``SelfAttention.attend_frames``); the parameters are ``Transformer``'s."""
+
+    def forward(self, x: torch.Tensor, frame_len: int) -> torch.Tensor:
+        """x (B, T * frame_len, dim) -> (B, T * frame_len, dim)."""
+        for blk in self.blocks:
+            x = x + blk.attn.attend_frames(*blk.attn.project(blk.ln1(x)), frame_len)
+            x = x + blk.mlp(blk.ln2(x))
         return self.ln_f(x)
 
 

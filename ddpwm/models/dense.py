@@ -1,4 +1,4 @@
-"""The DINO-WM dense baseline: a ViT over all tokens of the history window with a frame-causal block mask.
+"""The DINO-WM dense baseline: a ViT over all tokens of the history window with frame-causal attention.
 
 Tokens of frames 0..T-1 (T <= num_hist) get a learned position embedding over (frame, patch); attention is full
 within a frame and causal across frames; the output at frame t is the prediction of frame t + 1. Training uses
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn as nn
 
-from ddpwm.models.blocks import Transformer, init_weights
+from ddpwm.models.blocks import FrameCausalTransformer, init_weights
 from ddpwm.models.world_model import WorldModel, WorldModelConfig
 
 
@@ -26,7 +26,8 @@ class DenseConfig(WorldModelConfig):
 
 
 def frame_causal_mask(num_frames: int, num_patches: int, device=None) -> torch.Tensor:
-    """(T*N, T*N) bool, True where query frame >= key frame."""
+    """(T*N, T*N) bool, True where query frame >= key frame (the attention's pattern; the model itself computes it
+    frame by frame, ``SelfAttention.attend_frames``, and the interop with DINO-WM's masked ViT uses this)."""
     frame = torch.arange(num_frames, device=device).repeat_interleave(num_patches)  # (T*N,)
     return frame[:, None] >= frame[None, :]
 
@@ -38,17 +39,10 @@ class DenseWM(WorldModel):
         super().__init__(cfg, encoder)
         D, N = cfg.token_dim, cfg.num_patches
         self.pos = nn.Parameter(torch.zeros(cfg.num_hist * N, D))  # (frames x patches, D)
-        self.vit = Transformer(D, cfg.depth, cfg.heads, cfg.head_dim, cfg.mlp_dim, cfg.dropout)
+        self.vit = FrameCausalTransformer(D, cfg.depth, cfg.heads, cfg.head_dim, cfg.mlp_dim, cfg.dropout)
         nn.init.trunc_normal_(self.pos, std=0.02)
         for m in (self.proprio_encoder, self.action_encoder, self.vit):
             init_weights(m)
-        self._masks: dict = {}
-
-    def _mask(self, T: int, device) -> torch.Tensor:
-        key = (T, str(device))
-        if key not in self._masks:
-            self._masks[key] = frame_causal_mask(T, self.cfg.num_patches, device)
-        return self._masks[key]
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens (B, T, N, D), T <= num_hist -> predictions (B, T, N, D); output t predicts frame t + 1."""
@@ -56,8 +50,7 @@ class DenseWM(WorldModel):
         if not 1 <= T <= self.num_hist:
             raise ValueError(f"dense predictor takes 1..num_hist={self.num_hist} frames, got {T}")
         x = tokens.reshape(B, T * N, D) + self.pos[: T * N]
-        mask = None if T == 1 else self._mask(T, tokens.device)  # one frame: full attention, fused kernels
-        return self.vit(x, mask).view(B, T, N, D)
+        return self.vit(x, N).view(B, T, N, D)
 
     def predict_next(self, tokens: torch.Tensor) -> dict:
         B, T, N, D = tokens.shape
@@ -86,14 +79,12 @@ class DenseWM(WorldModel):
 
         xs (G, Ls, D): tokens (+ positions) of the leading frames common to each group of ``group`` rows of
         xo (R, Lo, D), the rows' own frames (None: none shared). The result equals ``self(tokens)[:, -1]`` on the
-        full window: the same ops on the same rows, with two savings. The shared rows run once per group; they
-        attend to their own keys padded with masked zero keys to the full window length, so that the attention
-        kernel sees the same key length and mask as in the full pass. In the last block only the last frame's
-        queries, MLP and final norm are computed: the other outputs of the last block are never used.
+        full window: the same ops on the same rows, with two savings. The shared rows run once per group: under
+        the frame-causal attention they see only each other. In the last block only the last frame's queries,
+        MLP and final norm are computed: the other outputs of the last block are never used.
         """
         N = self.cfg.num_patches
-        mask = None if T == 1 else self._mask(T, xo.device)  # (T*N, T*N)
-        Ls = 0 if xs is None else xs.shape[1]
+        P = 0 if xs is None else xs.shape[1] // N  # shared frames
         blocks = self.vit.blocks
         for i, blk in enumerate(blocks):
             last = i == len(blocks) - 1
@@ -103,15 +94,13 @@ class DenseWM(WorldModel):
                 k = torch.cat([ks.repeat_interleave(group, dim=0), ko], dim=2)  # (R, h, T*N, hd)
                 v = torch.cat([vs.repeat_interleave(group, dim=0), vo], dim=2)
                 if not last:
-                    pad = ks.new_zeros(ks.shape[0], ks.shape[1], xo.shape[1], ks.shape[3])
-                    ys = blk.attn.attend(qs, torch.cat([ks, pad], 2), torch.cat([vs, pad], 2), mask[:Ls])
-                    xs = xs + ys
+                    xs = xs + blk.attn.attend_frames(qs, ks, vs, N)
                     xs = xs + blk.mlp(blk.ln2(xs))
             else:
                 k, v = ko, vo
-            rows = slice(Ls, None)
+            first = P
             if last:  # only the last frame's outputs are needed
-                qo, xo, rows = qo[:, :, -N:], xo[:, -N:], slice(T * N - N, None)
-            xo = xo + blk.attn.attend(qo, k, v, None if mask is None else mask[rows])
+                qo, xo, first = qo[:, :, -N:], xo[:, -N:], T - 1
+            xo = xo + blk.attn.attend_frames(qo, k, v, N, first)
             xo = xo + blk.mlp(blk.ln2(xo))
         return self.vit.ln_f(xo)

@@ -31,6 +31,8 @@ class Instance:
     goal_visual: np.ndarray  # (S, S, 3) uint8
     goal_proprio: np.ndarray  # (P,)
     goal_info: dict[str, Any] = field(default_factory=dict)  # the env's info dict at the goal (its full state)
+    # (goal_steps, A) env actions that reach the goal from the start (a replayed held-out segment), else None
+    reference_actions: np.ndarray | None = None
 
 
 def episode_seed(seed: int, n: int) -> int:
@@ -67,7 +69,7 @@ def sample_instance(
     rng = np.random.default_rng(ep_seed)
     check = redraw_solved and env.primary_metric == "success_rate"
     for _ in range(MAX_DRAWS):
-        start, goal = _draw(env, rng, ep_seed, dataset, goal_steps)
+        start, goal, reference = _draw(env, rng, ep_seed, dataset, goal_steps)
         if not (check and env.eval_state(goal, start)["success"]):
             break
     else:
@@ -77,14 +79,15 @@ def sample_instance(
     obs, info = env.reset(seed=ep_seed, options={"state": goal})
     goal = env.get_state()
     return Instance(index, ep_seed, np.asarray(start), goal, obs["visual"].copy(), np.asarray(obs["proprio"]).copy(),
-                    dict(info))
+                    dict(info), reference)
 
 
 def _draw(env: TaskEnv, rng: np.random.Generator, ep_seed: int, dataset: Any | None,
-          goal_steps: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """One (start, goal) pair: a replayed held-out segment (``dataset`` and ``goal_steps``) or the env's own."""
+          goal_steps: int | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """One (start, goal, reference actions) triple: a replayed held-out segment (``dataset`` and ``goal_steps``;
+    the reference is its actions) or the env's own pair (no reference)."""
     if not (dataset is not None and goal_steps):
-        return env.sample_start_goal(rng)
+        return (*env.sample_start_goal(rng), None)
     lengths = np.asarray(dataset.episode_lengths)
     eligible = np.flatnonzero(lengths >= goal_steps + 1)
     if eligible.size == 0:
@@ -96,6 +99,7 @@ def _draw(env: TaskEnv, rng: np.random.Generator, ep_seed: int, dataset: Any | N
     t0 = int(rng.integers(0, len(ep.images) - goal_steps))
     start = np.asarray(ep.states[t0], dtype=np.float64)
     env.reset(seed=ep_seed, options={"state": start})
-    for a in ep.actions[t0 : t0 + goal_steps]:
-        env.step(np.asarray(a, dtype=np.float64))
-    return start, env.get_state()
+    reference = np.asarray(ep.actions[t0 : t0 + goal_steps], dtype=np.float64)  # (goal_steps, A)
+    for a in reference:
+        env.step(a)
+    return start, env.get_state(), reference

@@ -21,8 +21,9 @@ def test_attention_counted_and_quadratic_in_tokens():
         r = count_step(dense(T))
         L = T * N
         attention = r["total"] - r["linear_total"]
-        # QK^T and AV: 2 matmuls of L x L x inner per layer, 2 FLOPs per multiply-add (masked keys still computed)
-        assert attention == depth * 2 * 2 * L * L * inner
+        # QK^T and AV: 2 matmuls per layer, 2 FLOPs per multiply-add; frame i's N queries score the keys of
+        # frames 1..i only (frame-causal, computed frame by frame): N x iN keys, T(T+1)/2 x N^2 in all
+        assert attention == depth * 2 * 2 * N * N * T * (T + 1) // 2 * inner
         per_token_linear = 2 * (D * inner * 3 + inner * D + 2 * D * 32)  # q, kv, proj, MLP
         embed = 2 * T * 4 * 5  # the action embedding (proprio is embedded when the latent state is encoded)
         assert r["linear_total"] == depth * L * per_token_linear + embed

@@ -93,6 +93,27 @@ def test_dense_mask_keeps_later_frames_from_earlier_predictions():
     assert m.tolist()[2] == [True] * 4 + [False] * 2  # token 2 is in frame 1
 
 
+@pytest.mark.parametrize("first", [0, 1])
+def test_frame_by_frame_attention_is_the_masked_attention(first):
+    """SelfAttention.attend_frames equals attend with the frame-causal mask, values and gradients."""
+    from ddpwm.models.blocks import SelfAttention
+
+    torch.manual_seed(0)
+    attn = SelfAttention(16, heads=2, head_dim=8).eval()
+    N, T = 5, 3
+    x = torch.randn(2, T * N, 16, requires_grad=True)
+    q, k, v = attn.project(x)
+    rows = slice(first * N, None)  # queries of frames first.. over the keys of all T frames
+    masked = attn.attend(q[:, :, rows], k, v, frame_causal_mask(T, N)[rows])
+    split = attn.attend_frames(q[:, :, rows], k, v, N, first)
+    torch.testing.assert_close(split, masked, rtol=1e-5, atol=1e-6)
+    g1, = torch.autograd.grad(masked.square().sum(), x, retain_graph=True)
+    g2, = torch.autograd.grad(split.square().sum(), x)
+    torch.testing.assert_close(g2, g1, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="whole frames of 4"):
+        attn.attend_frames(q, k, v, 4)
+
+
 def test_dense_teacher_forcing_matches_step_by_step():
     """One teacher-forced pass gives every frame's prediction: output t equals predicting from frames 0..t."""
     wm = DenseWM(tiny_dense()).eval()

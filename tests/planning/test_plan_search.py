@@ -1,0 +1,77 @@
+"""The planner's search against a known solution (ddpwm.analysis.plan_search), true Push-T dynamics."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ddpwm.analysis import plan_search as ps
+from ddpwm.analysis.oracle_plan import SimulatorWorldModel
+from ddpwm.data import TrajectoryDataset
+from ddpwm.data.collect import collect
+from ddpwm.data.split import dataset_stats
+from ddpwm.planning.instances import make_env, sample_instance
+from ddpwm.planning.normalize import Normalizer
+
+KW = {"image_size": 16}
+
+
+@pytest.fixture(scope="module")
+def pusht_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pusht16")
+    collect(env="pusht", episodes=3, output_dir=out, episode_length=30, env_kwargs=KW, workers=0, seed=0,
+            progress=False)
+    return out
+
+
+def test_data_goal_instances_carry_the_actions_that_reach_them(pusht_data):
+    env = make_env("pusht", KW)
+    inst = sample_instance(env, 0, 3, TrajectoryDataset(pusht_data), 10)
+    assert inst.reference_actions.shape == (10, 2)
+    env.reset(seed=inst.seed, options={"state": inst.start_state})
+    for a in inst.reference_actions:
+        env.step(a)
+    np.testing.assert_array_equal(env.get_state(), inst.goal_state)
+    # env goals (no dataset) have none
+    assert sample_instance(make_env("wall", KW), 0, 3).reference_actions is None
+
+
+def test_the_reference_replays_to_its_goal_and_costs_nothing(pusht_data):
+    stats = dataset_stats(pusht_data)
+    norm = Normalizer.from_stats(stats)
+    env = make_env("pusht", KW)
+    insts = [sample_instance(env, i, 3, TrajectoryDataset(pusht_data), 10) for i in range(2)]
+    model = SimulatorWorldModel("pusht", KW, stats, 5, None, cost="state")
+    rows = ps.search_gap(model, env, insts, norm, 5, [(8, 2)], horizon=2)
+    ref = [r for r in rows if r["planner"] == ps.REFERENCE]
+    assert len(ref) == 2 and all(r["success"] for r in ref)
+    assert all(r["cost"] == pytest.approx(0.0, abs=1e-6) and r["pos_dist"] < 1e-6 for r in ref)
+    cem = [r for r in rows if r["planner"] == "cem8x2"]
+    assert len(cem) == 2 and all(r["cost"] >= -1e-6 for r in cem)  # nothing beats an exact solution
+    s = {x["planner"]: x for x in ps.summarise(rows)}
+    assert s[ps.REFERENCE]["successes"] == 2 and s[ps.REFERENCE]["costlier_than_reference"] == 0
+    assert s["cem8x2"]["costlier_than_reference"] == sum(r["cost"] > 0 for r in cem)
+
+
+def test_the_reference_is_the_segment_in_model_actions(pusht_data):
+    stats = dataset_stats(pusht_data)
+    norm = Normalizer.from_stats(stats)
+    inst = sample_instance(make_env("pusht", KW), 1, 3, TrajectoryDataset(pusht_data), 10)
+    ref = ps.reference_plan(inst, norm, 5, 2)
+    assert ref.shape == (2, 10)
+    np.testing.assert_allclose(norm.env_actions(ref, 5).reshape(10, 2), inst.reference_actions, atol=1e-5)
+    with pytest.raises(ValueError, match="horizon 3 x frameskip 5 = 15"):
+        ps.reference_plan(inst, norm, 5, 3)
+
+
+def test_command_writes_the_rows_and_summary(pusht_data, tmp_path):
+    out = tmp_path / "search.json"
+    ps.main(["--env", "pusht", "--env-kwargs", json.dumps(KW), "--data", str(pusht_data), "--goal-data",
+             str(pusht_data), "--goal-horizon", "2", "--episodes", "1", "--cem", "6x1", "--json", str(out)])
+    d = json.loads(out.read_text())
+    assert [s["planner"] for s in d["summary"]] == [ps.REFERENCE, "cem6x1"]
+    assert len(d["rows"]) == 2 and d["settings"]["cost"] == "state"
+    with pytest.raises(SystemExit):
+        ps.main(["--data", str(pusht_data), "--goal-data", str(pusht_data), "--cem", "300", "--json", str(out)])
