@@ -17,7 +17,7 @@ Steps, each the command a user would run (``experiment=wall_cpu``, docs/reproduc
      initialised: timed, not trained), ``decision_time.json``.
 
 Scale, so that it finishes on a CPU (``DemoScale``): the encoder at 64 px (8 x 8 patches), 800 steps; the world
-model of ``experiment=wall_cpu`` trained 5 / 6 / 5 epochs under bf16 autocast; CEM 100 samples x 5 iterations
+model of ``experiment=wall_cpu`` trained 5 / 6 / 5 epochs (bf16 autocast where the CPU has bf16 units); CEM 100 samples x 5 iterations
 instead of 300 x 10, re-planning after every model step (receding horizon; DINO-WM executes all 5 planned steps)
 within a 50-env-step budget. The printed success rate is for these settings; it is not the paper's number.
 """
@@ -54,7 +54,9 @@ class DemoScale:
     iterations: int = 5
     step_budget: int = 50  # env steps
     n_exec: int = 1  # model steps executed per decision (receding horizon: replan after every model step)
-    precision: str = "bf16-mixed"  # Lightning trainer precision of pretraining and training (bf16 autocast: AMX)
+    # Lightning trainer precision of pretraining and training; auto: bf16 autocast where the CPU has bf16 units
+    # (AMX / AVX512-BF16), fp32 elsewhere (ddpwm.models.precision.training_precision)
+    precision: str = "auto"
     goal_horizon: int = 5  # goals: the state 5 model steps (25 env steps) along a held-out trajectory
 
 
@@ -76,11 +78,14 @@ def _run(script: str, args: list[str], what: str, label: str) -> None:
 
 
 def _common(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> list[str]:
+    from ddpwm.models.precision import training_precision
+
     return [
         "experiment=wall_cpu", f"data.data_dir={data_dir}", f"encoder.image_size={scale.image_size}",
         f"env.kwargs.image_size={scale.image_size}", "experiment_name=demo_wall", f"paths.output_root={out / 'train'}",
         "logger=csv", f"seed={seed}", "trainer.log_every_n_steps=10", "++trainer.enable_model_summary=false",
-        "callbacks.progress_bar.refresh_rate=0", "data.progress=false", f"trainer.precision={scale.precision}",
+        "callbacks.progress_bar.refresh_rate=0", "data.progress=false",
+        f"trainer.precision={training_precision(scale.precision)}",
     ]
 
 

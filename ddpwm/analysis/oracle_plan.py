@@ -249,6 +249,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (default: the env config's)")
     p.add_argument("--keep-elites", type=int, default=0,
                    help="CEM's elite carry-over between iterations (CEMPlanner.keep_elites; 0 = off)")
+    p.add_argument("--return-best", action="store_true",
+                   help="CEM returns the cheapest sequence scored, not the final mean (CEMPlanner.return_best)")
     p.add_argument("--no-mask", action="store_true", help="plan with the dense cost (no Eq. 4 mask)")
     p.add_argument("--n-exec", type=int, default=defaults.n_exec, help="model steps executed per decision")
     p.add_argument("--keep-solved", action="store_true",
@@ -314,7 +316,8 @@ def main(argv: list[str] | None = None) -> dict:
                 continue
             model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=cost)
             planner = CEMPlanner(horizon=5, num_samples=args.samples, num_elites=args.elites,
-                                 iterations=args.iterations, seed=args.seed, keep_elites=args.keep_elites)
+                                 iterations=args.iterations, seed=args.seed, keep_elites=args.keep_elites,
+                                 return_best=args.return_best)
             settings = defaults.replace(
                 episodes=args.episodes, seed=args.seed, step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
                 cost_mask=dataclasses.replace(defaults.cost_mask, enabled=cost == "encoder" and not args.no_mask),

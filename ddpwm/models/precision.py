@@ -57,6 +57,15 @@ def resolve_dtype(setting: str, device: torch.device | str = "cpu") -> torch.dty
     return torch.float32
 
 
+def training_precision(setting: str = "auto", device: torch.device | str = "cpu") -> str:
+    """A Lightning ``trainer.precision`` for ``setting``: ``"auto"`` is bf16 autocast (``"bf16-mixed"``) where
+    ``resolve_dtype("auto", device)`` is bf16, ``"32-true"`` elsewhere; anything else is returned as given. On a CPU
+    without bf16 units, bf16 is emulated and several times slower than fp32."""
+    if setting != "auto":
+        return setting
+    return "bf16-mixed" if resolve_dtype("auto", device) == torch.bfloat16 else "32-true"
+
+
 def dtype_name(dtype: torch.dtype) -> str:
     return {v: k for k, v in _TORCH.items()}.get(dtype, str(dtype).replace("torch.", ""))
 

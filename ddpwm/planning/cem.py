@@ -67,6 +67,10 @@ class CEMPlanner:
     iteration replace the last samples of the next one, so a good sequence found early is not lost when the
     distribution moves; the other samples are drawn exactly as without it.
 
+    ``return_best`` (False = the final mu, as DINO-WM): return the cheapest sequence scored in any iteration
+    instead, and its cost. The mean of the elites is not itself an elite: where the cost is sharp (contacts), it
+    can cost more than each of them, and a re-planning MPC that warm-starts from it loses ground each decision.
+
     A non-finite cost is logged with its problem and sample index and never becomes an elite; if every sample
     of a problem is non-finite the planner raises.
     """
@@ -81,6 +85,7 @@ class CEMPlanner:
         seed: int = 0,
         generator: torch.Generator | None = None,
         keep_elites: int = 0,
+        return_best: bool = False,
     ) -> None:
         if not 1 <= num_elites <= num_samples:
             raise ValueError(f"CEMPlanner: need 1 <= num_elites <= num_samples, got {num_elites}, {num_samples}")
@@ -97,6 +102,7 @@ class CEMPlanner:
         self.iterations = iterations
         self.init_std = init_std
         self.keep_elites = keep_elites
+        self.return_best = bool(return_best)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
 
     @torch.no_grad()
@@ -120,6 +126,8 @@ class CEMPlanner:
             raise ValueError(f"CEMPlanner: init_mean must be ({B}, {H}, {action_dim}), got {tuple(mu.shape)}")
         sigma = torch.full_like(mu, self.init_std)  # (B, H, Da)
         history, nonfinite, elite_cost, kept = [], 0, None, None
+        best_cost = torch.full((B,), float("inf"), device=device)  # (B,) the cheapest sequence scored so far
+        best = mu.clone()  # (B, H, Da)
         K = self.keep_elites
         for it in range(self.iterations):
             eps = _randn((B, S, H, action_dim), gens, device, mu.dtype)  # (B, S, H, Da)
@@ -143,6 +151,9 @@ class CEMPlanner:
             elite_val, elite_idx = ranked.topk(E, dim=1, largest=False)  # (B, E)
             valid = torch.isfinite(elite_val)  # (B, E): fewer than E finite samples -> fewer elites
             elites = samples.gather(1, elite_idx[..., None, None].expand(-1, -1, H, action_dim))  # (B, E, H, Da)
+            better = elite_val[:, 0] < best_cost  # (B,) topk is sorted: elite 0 is the iteration's cheapest
+            best_cost = torch.where(better, elite_val[:, 0], best_cost)
+            best = torch.where(better[:, None, None], elites[:, 0], best)
             w = valid.float()[..., None, None]  # (B, E, 1, 1)
             n = w.sum(dim=1)  # (B, 1, 1)
             mu = (elites * w).sum(dim=1) / n
@@ -152,6 +163,8 @@ class CEMPlanner:
             history.append(elite_cost.cpu())
             # topk is sorted: the K cheapest; carried only when they are all finite
             kept = elites[:, :K].clone() if K and valid[:, :K].all() else None
+        if self.return_best:
+            return PlanResult(actions=best, cost=best_cost, cost_history=history, nonfinite=nonfinite)
         return PlanResult(actions=mu, cost=elite_cost, cost_history=history, nonfinite=nonfinite)
 
 

@@ -6,6 +6,7 @@ import torch
 from models_tiny import spread_localizer, tiny_ddpwm, tiny_dense
 
 from ddpwm.models import build_world_model
+from ddpwm.models import precision
 from ddpwm.models.precision import inference_copy, resolve_dtype, token_error
 
 #: relative RMS error of the bf16 visual tokens against fp32, per rollout step: bf16 keeps 8 bits of mantissa
@@ -20,6 +21,14 @@ def test_resolve_dtype():
     assert resolve_dtype("auto", "cpu") in (torch.float32, torch.bfloat16)
     with pytest.raises(ValueError, match="dtype must be one of"):
         resolve_dtype("fp16", "cpu")
+
+
+def test_training_precision_is_bf16_autocast_only_on_bf16_hardware(monkeypatch):
+    monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: True)
+    assert precision.training_precision("auto") == "bf16-mixed"
+    monkeypatch.setattr(precision, "cpu_has_fast_bf16", lambda: False)
+    assert precision.training_precision("auto") == "32-true"
+    assert precision.training_precision("bf16-mixed") == "bf16-mixed"  # an explicit setting is kept
 
 
 @pytest.mark.parametrize("kind", ["ddpwm", "dense"])

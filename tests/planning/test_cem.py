@@ -126,3 +126,24 @@ def test_cem_keep_elites_carries_the_best_sequences_into_the_next_iteration():
     assert res.actions.shape == (2, 5, 2)
     with pytest.raises(ValueError, match=r"keep_elites must be in 0..min\(num_elites, num_samples - 1\) = 0..6, got 7"):
         CEMPlanner(num_samples=20, num_elites=6, keep_elites=7)
+
+
+def test_cem_return_best_gives_the_cheapest_scored_sequence():
+    """With two equally good optima the elites' mean lands between them and costs more than either;
+    return_best returns the cheapest sequence actually scored, and its cost."""
+    scored = []
+
+    def two_wells(a):  # (B, S, H, Da): cheap near +1 or -1, expensive at 0
+        c = torch.minimum((a - 1).square().sum((-1, -2)), (a + 1).square().sum((-1, -2)))
+        scored.append((a.clone(), c.clone()))
+        return c
+
+    kw = dict(horizon=1, num_samples=64, num_elites=16, iterations=1, init_std=1.5, seed=3)
+    mean = CEMPlanner(**kw).plan(two_wells, 1, 1)
+    scored.clear()
+    best = CEMPlanner(**kw, return_best=True).plan(two_wells, 1, 1)
+    (a, c), = scored
+    i = int(c[0].argmin())
+    assert torch.equal(best.actions[0], a[0, i]) and float(best.cost[0]) == float(c[0, i])
+    as_cost = lambda x: float(two_wells(x[None, None])[0, 0])
+    assert as_cost(best.actions[0]) < as_cost(mean.actions[0])

@@ -6,4 +6,5 @@ num_elites: 30
 iterations: ${env.planner.iterations}
 init_std: 1.0
 keep_elites: 0                # iCEM's elite carry-over: the best this many of an iteration join the next (0 = off)
+return_best: false            # return the cheapest sequence scored instead of the final mean (false: DINO-WM)
 seed: ${..eval.seed}          # its default generator; the evaluator gives each episode its own (seed * n + 1)
