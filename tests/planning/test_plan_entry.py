@@ -33,6 +33,12 @@ def test_plan_writes_results_and_video(smoke_dense_ckpt, tmp_path):
     assert not [p for p in tmp_path.rglob(".*") if p.is_file()]
 
 
+def test_plan_takes_the_cem_options_and_records_them(smoke_dense_ckpt, tmp_path):
+    run_plan(smoke_dense_ckpt, tmp_path, ["planner.return_best=true", "planner.keep_elites=1", "eval.record_videos=0"])
+    planner = json.loads((tmp_path / "results.json").read_text())["settings"]["planner"]
+    assert planner["return_best"] is True and planner["keep_elites"] == 1
+
+
 def test_plan_rejects_a_checkpoint_that_cannot_plan(smoke_dense_ckpt, tmp_path):
     ckpt = torch.load(smoke_dense_ckpt, map_location="cpu", weights_only=True)
     ckpt["hyper_parameters"]["stage"] = "localizer"
