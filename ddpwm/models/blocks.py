@@ -80,7 +80,6 @@ class SelfAttention(nn.Module):
                       pad_to=8 if q.is_cuda else 1)  # (B, h, Lq, hd)
         return self.proj_drop(self.proj(y.transpose(1, 2).reshape(B, Lq, self.heads * self.head_dim)))
 
-
     def attend_frames(self, q, k, v, frame_len: int, first: int = 0) -> torch.Tensor:
         """Frame-causal attention without a mask: the queries (B, h, Lq, hd) of frames ``first``, ``first + 1``, ...
         (``frame_len`` tokens each) attend to the keys / values (B, h, Lk, hd) of frames 0 .. their own -> the
