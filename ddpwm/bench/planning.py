@@ -19,7 +19,7 @@ Settings:
          (100 samples, 5 iterations) with its 10 episodes planned at once, plus a dense model of the same width.
 
 ``--model ddpwm=CKPT --model dense=CKPT`` times the trained models of one experiment instead (setting
-``<task>-trained``: the Push-T setting's planner, 300 x 30, one episode): DDP-WM's localizer is pinned to
+``<task>-trained``, or ``--name``: the Push-T setting's planner, 300 x 30, one episode): DDP-WM's localizer is pinned to
 ``--changed`` patches per sample, the mean it flagged while planning (the ``k`` of its planning record).
 ``dense=same-scale`` times a randomly initialised dense model of the DDP-WM checkpoint's token sizes with the
 CPU scale's dense layers (``bench.common.same_scale_dense``) where no dense model was trained; its rows say so
@@ -145,6 +145,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="patches DDP-WM's localizer flags per sample (rounded; required with --model)")
     parser.add_argument("--model", action="append", default=[], metavar="KIND=CKPT",
                         help="trained checkpoints instead of the settings' random models: ddpwm=CKPT and dense=CKPT")
+    parser.add_argument("--name", default=None,
+                        help="the setting's name with --model (default <task>-trained), e.g. to keep the records of "
+                             "two experiments of one task apart")
     parser.add_argument("--episodes", type=int, default=None, help="episodes planned at once (override)")
     parser.add_argument("--dtypes", nargs="+", default=["bf16", "fp32"], choices=["fp32", "bf16"],
                         help="bf16: the planner's fast path (ddpwm.models.precision.inference_copy)")
@@ -157,6 +160,8 @@ def main(argv: list[str] | None = None) -> dict:
                              "dtype to (ddpwm.utils.results, table decision_time)")
     args = parser.parse_args(argv)
     trained, untrained, settings = None, set(), dict(SETTINGS)
+    if args.name is not None and not args.model:
+        parser.error("--name names the setting of trained checkpoints: it needs --model")
     if args.model:
         if args.changed is None:
             parser.error("--model needs --changed: the patches the trained localizer flagged per sample while "
@@ -164,8 +169,9 @@ def main(argv: list[str] | None = None) -> dict:
         models_for, task = checkpoint_models(args.model, parser.error)
         trained = models_for(task)
         untrained = {kind for kind, _, path in (m.partition("=") for m in args.model) if path == SAME_SCALE}
-        settings[f"{task}-trained"] = dataclasses.replace(SETTINGS["pusht"], name=f"{task}-trained")
-        args.settings = [f"{task}-trained"]
+        name = args.name or f"{task}-trained"
+        settings[name] = dataclasses.replace(SETTINGS["pusht"], name=name)
+        args.settings = [name]
     if args.threads:
         torch.set_num_threads(args.threads)
     record = run_record("python -m ddpwm.bench.planning", argv)

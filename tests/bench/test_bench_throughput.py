@@ -118,3 +118,22 @@ def test_decision_time_of_trained_checkpoints_at_a_given_k(tiny_world, tmp_path)
     assert dense["trained"] is False and dense["checkpoint"] == "same-scale"
     [row] = json.loads(record.read_text())  # the same task, setting and dtype: the row replaced
     assert row["ddpwm_trained"] is True and row["dense_trained"] is False
+
+
+def test_decision_time_setting_name_keeps_two_experiments_apart(tiny_world, tmp_path):
+    import json
+
+    import pytest
+
+    from ddpwm.bench import planning
+
+    ck = tiny_world["ckpt"]
+    models = ["--model", f"dense={ck['dense']}", "--model", f"ddpwm={ck['lrm']}", "--changed", "2",
+              "--samples", "4", "--iterations", "1", "--reps", "1", "--dtypes", "fp32"]
+    record = tmp_path / "decision_time.json"
+    planning.main([*models, "--record", str(record)])
+    res = planning.main([*models, "--name", "wall-trained-h1", "--record", str(record)])
+    assert {r["setting"] for r in res["rows"]} == {"wall-trained-h1"}
+    assert sorted(r["setting"] for r in json.loads(record.read_text())) == ["wall-trained", "wall-trained-h1"]
+    with pytest.raises(SystemExit):  # a name is for trained checkpoints only
+        planning.main(["--name", "x", "--samples", "4", "--iterations", "1"])
