@@ -1,4 +1,5 @@
-"""Does the planner's search or its cost limit it? One CEM decision against a known solution, true dynamics.
+"""Does the planner's search or its cost limit it? One CEM decision against a known solution, true dynamics
+or a trained world model's.
 
 On data-goal tasks (Push-T's held-out segments, ``sample_instance``) the segment's own actions reach the goal by
 construction. For each evaluation instance this scores, with the true simulator (``oracle_plan``'s
@@ -15,8 +16,15 @@ then executes each in the env and applies the task's success test to the final s
 - the plan costs less than the reference yet fails: the **cost** does not rank success (the encoder, or alpha);
 - the reference itself fails: the env does not replay its own data (``set_state`` fidelity).
 
+``--ckpt`` scores both with a trained world model instead of the simulator (``load_world_model``: its encoder,
+the cost mask, the env's alpha), so the same rows say whether a trained model's planning fails in the search or in
+the model: a plan the model finds cheaper than the reference that fails in the env is the model's error, exploited
+by the search.
+
     python -m ddpwm.analysis.plan_search --env pusht --env-kwargs '{"image_size": 112}' --data DATA \\
         --goal-data HELD --cost state --episodes 10 --cem 100x5 300x10 --json OUT.json
+    python -m ddpwm.analysis.plan_search --env pusht --env-kwargs '{"image_size": 112}' --data TRAIN_DATA \
+        --goal-data HELD --ckpt LRM_CKPT --episodes 10 --cem 100x5 --json OUT.json
 
 Writes one JSON (atomically): the settings, a row per instance and planner, and a summary per planner.
 """
@@ -80,19 +88,22 @@ def execute(env: Any, inst: Instance, actions: torch.Tensor, norm: Normalizer, f
     return {k: (bool(v) if k == "success" else float(v)) for k, v in ev.items() if np.isscalar(v)}
 
 
-def _encode(model: SimulatorWorldModel, norm: Normalizer, visual: np.ndarray, proprio: np.ndarray,
+def _encode(model: Any, norm: Normalizer, visual: np.ndarray, proprio: np.ndarray,
             state: np.ndarray) -> dict[str, torch.Tensor]:
+    """One observation -> the model's z (T = 1); the simulator also keeps the true state it restores."""
     v = torch.as_tensor(np.ascontiguousarray(visual))[None, None].permute(0, 1, 4, 2, 3)  # (1, 1, 3, S, S)
     p = torch.as_tensor(norm.proprio(np.asarray(proprio)[None, None]))  # (1, 1, P)
+    if not isinstance(model, SimulatorWorldModel):  # a trained world model (history 1: one frame)
+        return model.encode(v, p)
     return model.encode(v, p, state=torch.as_tensor(np.asarray(state, dtype=np.float64))[None, None])
 
 
-def search_gap(model: SimulatorWorldModel, env: Any, instances: list[Instance], norm: Normalizer, frameskip: int,
+def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer, frameskip: int,
                budgets: list[tuple[int, int]], horizon: int = 5, alpha: float = 0.0,
                mask: Any = None, elite_frac: float = 0.1,
                on_rows: Callable[[list[dict[str, Any]]], None] | None = None) -> list[dict[str, Any]]:
     """One row per instance and planner (the reference first): its cost under the planner's objective and the
-    env's verdict on executing it. ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask;
+    env's verdict on executing it. ``model``: a ``SimulatorWorldModel`` or a trained world model of history 1. ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask;
     ``on_rows``: called with the rows so far after each instance (the command writes its file then)."""
     rows = []
     for inst in instances:
@@ -142,14 +153,30 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def trained_model(ckpt: str, error: Callable[[str], Any]) -> Any:
+    """A plannable checkpoint with its encoder attached and its action/proprio statistics, refused unless its
+    history is 1 (one decision from one observed frame, as the simulator's)."""
+    from ddpwm.checkpoints import load_world_model
+
+    model, meta = load_world_model(ckpt)
+    hist = int(meta["model"].get("num_hist", 1))
+    if hist != 1:
+        error(f"--ckpt {ckpt}: model history {hist}; plan_search plans from one observed frame (history 1)")
+    return model, meta["stats"]
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.plan_search", description=__doc__.split("\n")[0])
     p.add_argument("--env", default="pusht")
     p.add_argument("--env-kwargs", default="{}", help="JSON, e.g. '{\"image_size\": 112}'")
-    p.add_argument("--data", required=True, help="training dataset folder: the action/proprio scaling")
+    p.add_argument("--data", default=None,
+                   help="training dataset folder: the action/proprio scaling (with --ckpt: the checkpoint's own)")
     p.add_argument("--goal-data", required=True, help="held-out dataset whose segments give the goals")
     p.add_argument("--goal-horizon", type=int, default=5, help="model steps of a goal segment = the plan's horizon")
     p.add_argument("--cost", default="state", choices=["state", "encoder"])
+    p.add_argument("--ckpt", default=None,
+                   help="a trained world model's checkpoint (lrm, primary or dense; history 1) instead of the "
+                        "simulator, with its own encoder's cost and scaling (--cost and --data are not used)")
     p.add_argument("--encoder", default=None, help="JSON encoder config, required for --cost encoder")
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (--cost encoder; default the env's)")
     p.add_argument("--no-mask", action="store_true", help="--cost encoder without the Eq. 4 cost mask")
@@ -163,15 +190,25 @@ def main(argv: list[str] | None = None) -> dict:
         budgets = [parse_budget(b) for b in args.cem]
     except ValueError as e:
         p.error(str(e))
-    if args.cost == "encoder" and not args.encoder:
+    if args.cost == "encoder" and not args.encoder and not args.ckpt:
         p.error("--cost encoder needs --encoder JSON")
+    if args.ckpt and args.encoder:
+        p.error("--ckpt plans with the checkpoint's own encoder's cost: drop --encoder")
+    if not args.ckpt and not args.data:
+        p.error("--data (the training dataset: the action/proprio scaling) is required without --ckpt")
     torch.set_num_threads(args.threads)
     env_kwargs, frameskip, env_alpha = env_settings(args.env, args.env_kwargs)
+    if args.ckpt:
+        args.cost = "encoder"
     alpha = 0.0 if args.cost == "state" else (env_alpha if args.alpha is None else args.alpha)
-    stats = dataset_stats(args.data)
-    norm = Normalizer.from_stats(stats)
-    encoder = build_encoder(json.loads(args.encoder)).eval() if args.cost == "encoder" else None
-    model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=args.cost)
+    if args.ckpt:
+        model, stats = trained_model(args.ckpt, p.error)
+        norm = Normalizer.from_stats(stats)
+    else:
+        stats = dataset_stats(args.data)
+        norm = Normalizer.from_stats(stats)
+        encoder = build_encoder(json.loads(args.encoder)).eval() if args.cost == "encoder" else None
+        model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=args.cost)
 
     from ddpwm.data import TrajectoryDataset
 
@@ -184,7 +221,8 @@ def main(argv: list[str] | None = None) -> dict:
     head = {"command": "python -m ddpwm.analysis.plan_search " + " ".join(sys.argv[1:] if argv is None else argv),
             "settings": {"env": args.env, "env_kwargs": env_kwargs, "cost": args.cost, "alpha": alpha,
                          "mask": mask is not None, "goal_horizon": args.goal_horizon, "seed": args.seed,
-                         "episodes": args.episodes, "cem": args.cem, "data": args.data, "goal_data": args.goal_data}}
+                         "episodes": args.episodes, "cem": args.cem, "data": args.data, "goal_data": args.goal_data,
+                         "dynamics": args.ckpt or "simulator"}}
 
     def save(rows: list[dict[str, Any]]) -> dict:
         out = {**head, "summary": summarise(rows), "rows": rows, "wall_s": round(time.perf_counter() - t0, 1)}

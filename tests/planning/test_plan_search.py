@@ -75,3 +75,23 @@ def test_command_writes_the_rows_and_summary(pusht_data, tmp_path):
     assert len(d["rows"]) == 2 and d["settings"]["cost"] == "state"
     with pytest.raises(SystemExit):
         ps.main(["--data", str(pusht_data), "--goal-data", str(pusht_data), "--cem", "300", "--json", str(out)])
+
+
+def test_a_trained_model_scores_the_reference_with_its_own_cost(pusht_data, tmp_path):
+    """``--ckpt``: the zoo's Push-T DDP-WM (history 1) is the dynamics; the reference still reaches its goal in the
+    env, and its cost is the model's (not the simulator's zero)."""
+    from pathlib import Path
+
+    entry = Path(__file__).resolve().parents[2] / "zoo" / "pusht" / "ddpwm-112px"
+    out = tmp_path / "search.json"
+    ps.main(["--env", "pusht", "--env-kwargs", json.dumps(KW), "--goal-data", str(pusht_data), "--goal-horizon",
+             "2", "--ckpt", str(entry), "--episodes", "1", "--cem", "6x1", "--json", str(out)])
+    d = json.loads(out.read_text())
+    assert d["settings"]["dynamics"] == str(entry) and d["settings"]["cost"] == "encoder"
+    ref, cem = d["rows"]
+    assert ref["planner"] == ps.REFERENCE and ref["success"] and ref["cost"] > 1e-3
+    assert cem["cost_over_reference"] == pytest.approx(cem["cost"] - ref["cost"])
+    with pytest.raises(SystemExit):  # the checkpoint brings its own encoder and scaling
+        ps.main(["--goal-data", str(pusht_data), "--ckpt", str(entry), "--encoder", "{}", "--json", str(out)])
+    with pytest.raises(SystemExit):  # without a checkpoint the scaling comes from --data
+        ps.main(["--goal-data", str(pusht_data), "--json", str(out)])
