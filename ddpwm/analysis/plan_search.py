@@ -23,7 +23,7 @@ by the search.
 
     python -m ddpwm.analysis.plan_search --env pusht --env-kwargs '{"image_size": 112}' --data DATA \\
         --goal-data HELD --cost state --episodes 10 --cem 100x5 300x10 --json OUT.json
-    python -m ddpwm.analysis.plan_search --env pusht --env-kwargs '{"image_size": 112}' --data TRAIN_DATA \
+    python -m ddpwm.analysis.plan_search --env pusht --env-kwargs '{"image_size": 112}' \\
         --goal-data HELD --ckpt LRM_CKPT --episodes 10 --cem 100x5 --json OUT.json
 
 Writes one JSON (atomically): the settings, a row per instance and planner, and a summary per planner.
@@ -103,7 +103,8 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
                mask: Any = None, elite_frac: float = 0.1,
                on_rows: Callable[[list[dict[str, Any]]], None] | None = None) -> list[dict[str, Any]]:
     """One row per instance and planner (the reference first): its cost under the planner's objective and the
-    env's verdict on executing it. ``model``: a ``SimulatorWorldModel`` or a trained world model of history 1. ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask;
+    env's verdict on executing it. ``model``: a ``SimulatorWorldModel`` or a trained world model of history 1;
+    ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask;
     ``on_rows``: called with the rows so far after each instance (the command writes its file then)."""
     rows = []
     for inst in instances:
@@ -198,17 +199,16 @@ def main(argv: list[str] | None = None) -> dict:
         p.error("--data (the training dataset: the action/proprio scaling) is required without --ckpt")
     torch.set_num_threads(args.threads)
     env_kwargs, frameskip, env_alpha = env_settings(args.env, args.env_kwargs)
-    if args.ckpt:
+    if args.ckpt:  # a trained model plans with its own encoder's cost
         args.cost = "encoder"
     alpha = 0.0 if args.cost == "state" else (env_alpha if args.alpha is None else args.alpha)
     if args.ckpt:
         model, stats = trained_model(args.ckpt, p.error)
-        norm = Normalizer.from_stats(stats)
     else:
         stats = dataset_stats(args.data)
-        norm = Normalizer.from_stats(stats)
         encoder = build_encoder(json.loads(args.encoder)).eval() if args.cost == "encoder" else None
         model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=args.cost)
+    norm = Normalizer.from_stats(stats)
 
     from ddpwm.data import TrajectoryDataset
 
