@@ -141,7 +141,8 @@ class PushTEnv(TaskEnv):
 
     ## Success
     ``eval_state``: L2 of (agent xy, block xy) to the goal < 20 and angle difference < pi/9 (DINO-WM);
-    also ``coverage``, the fraction of the goal state's T covered by the block.
+    also ``coverage``, the fraction of the goal state's T covered by the block, and the two parts of the L2,
+    ``agent_dist`` and ``block_dist``.
 
     ## Starting state
     DINO-WM's sampler: agent xy integers in [50, 450), block xy integers in [100, 400), angle
@@ -316,6 +317,9 @@ class PushTEnv(TaskEnv):
             "angle_dist": angle_dist,
             "state_dist": float(np.linalg.norm(goal - cur)),
             "coverage": t_coverage(cur[2:5], goal[2:5]),
+            # the two parts of pos_dist: what the action moves directly, and what only contact moves
+            "agent_dist": float(np.linalg.norm(goal[:2] - cur[:2])),
+            "block_dist": float(np.linalg.norm(goal[2:4] - cur[2:4])),
         }
 
     def agent_block_distance(self, state: np.ndarray) -> float:

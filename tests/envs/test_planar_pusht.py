@@ -122,6 +122,9 @@ def test_success_criterion_and_coverage_on_hand_made_states():
     assert res["success"] and res["pos_dist"] == pytest.approx(math.sqrt(200.0))
     assert not env.eval_state(goal, goal + [0, 0, 0, 0, 0.36, 0, 0])["success"]  # angle 0.36 > pi/9
     assert not env.eval_state(goal, goal + [15.0, 0, 15.0, 0, 0, 0, 0])["success"]  # L2 21.2
+    parts = env.eval_state(goal, goal + [3.0, 4.0, 0, 12.0, 0, 0, 0])
+    assert parts["agent_dist"] == pytest.approx(5.0) and parts["block_dist"] == pytest.approx(12.0)
+    assert parts["pos_dist"] == pytest.approx(13.0)
     wrapped = goal.copy()
     wrapped[4] = 2 * math.pi - 0.05  # 0.1 away across 0
     res = env.eval_state(goal, wrapped)
