@@ -7,6 +7,7 @@ construction. For each evaluation instance this scores, with the true simulator 
 cost mask with ``--cost encoder``):
 
 - the reference: the segment's actions, as model-step actions;
+- the zero env action at every step (``zero_action``): what staying put costs, the scale of the two above;
 - one CEM plan per ``--cem SxI`` budget, from the start, a single open-loop decision of the goal horizon;
 
 then executes each in the env and applies the task's success test to the final state. Reading it:
@@ -53,6 +54,8 @@ from ddpwm.planning.rollout import rollout_cost
 from ddpwm.utils.io import write_text_atomic
 
 REFERENCE = "reference"
+ZERO_ACTION = "zero_action"  # the zero env action at every step: what the start costs if nothing is done
+DISTANCES = ("pos_dist", "agent_dist", "block_dist", "chamfer")  # summarised where the env reports them
 
 
 def parse_budget(text: str) -> tuple[int, int]:
@@ -118,7 +121,9 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
             m = cost_mask(obs["visual"][None], inst.goal_visual[None], grid, mask.threshold, mask.dilation)
         objective = rollout_cost(model, z0, z_goal, m, alpha, mask_norm=getattr(mask, "norm", "masked"))
         ref = reference_plan(inst, norm, frameskip, horizon)
-        plans = [(REFERENCE, ref, 0.0)]
+        zero = torch.from_numpy(np.stack([norm.model_action(np.zeros_like(inst.reference_actions[:frameskip]))
+                                          for _ in range(horizon)]))  # (H, Da): the zero env action throughout
+        plans = [(REFERENCE, ref, 0.0), (ZERO_ACTION, zero.to(ref.dtype), 0.0)]
         for samples, iterations in budgets:
             planner = CEMPlanner(horizon=horizon, num_samples=samples, num_elites=max(1, round(samples * elite_frac)),
                                  iterations=iterations)
@@ -150,6 +155,8 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "cheaper_but_failed": sum(r["cost_over_reference"] <= 0 and not r["success"]
                                       and ref[r["index"]]["success"] for r in rs),
             "seconds_mean": float(np.mean([r["seconds"] for r in rs])),
+            # the env's distances to the goal at the end (e.g. Push-T's agent_dist and block_dist), median
+            **{f"median_{k}": float(np.median([r[k] for r in rs])) for k in DISTANCES if all(k in r for r in rs)},
         })
     return out
 

@@ -50,8 +50,14 @@ def test_the_reference_replays_to_its_goal_and_costs_nothing(pusht_data):
     assert all(r["cost"] == pytest.approx(0.0, abs=1e-6) and r["pos_dist"] < 1e-6 for r in ref)
     cem = [r for r in rows if r["planner"] == "cem8x2"]
     assert len(cem) == 2 and all(r["cost"] >= -1e-6 for r in cem)  # nothing beats an exact solution
+    zero = [r for r in rows if r["planner"] == ps.ZERO_ACTION]
+    assert len(zero) == 2 and all(r["cost"] > 0 and not r["success"] for r in zero)  # the start is not the goal
+    # Push-T's distance is the agent's and the T's: summarised for every planner
+    assert all(r["pos_dist"] == pytest.approx(np.hypot(r["agent_dist"], r["block_dist"])) for r in rows)
     s = {x["planner"]: x for x in ps.summarise(rows)}
     assert s[ps.REFERENCE]["successes"] == 2 and s[ps.REFERENCE]["costlier_than_reference"] == 0
+    assert s[ps.ZERO_ACTION]["median_block_dist"] == pytest.approx(np.median([r["block_dist"] for r in zero]))
+    assert "median_chamfer" not in s[ps.ZERO_ACTION]
     assert s["cem8x2"]["costlier_than_reference"] == sum(r["cost"] > 0 for r in cem)
 
 
@@ -71,8 +77,8 @@ def test_command_writes_the_rows_and_summary(pusht_data, tmp_path):
     ps.main(["--env", "pusht", "--env-kwargs", json.dumps(KW), "--data", str(pusht_data), "--goal-data",
              str(pusht_data), "--goal-horizon", "2", "--episodes", "1", "--cem", "6x1", "--json", str(out)])
     d = json.loads(out.read_text())
-    assert [s["planner"] for s in d["summary"]] == [ps.REFERENCE, "cem6x1"]
-    assert len(d["rows"]) == 2 and d["settings"]["cost"] == "state"
+    assert [s["planner"] for s in d["summary"]] == [ps.REFERENCE, ps.ZERO_ACTION, "cem6x1"]
+    assert len(d["rows"]) == 3 and d["settings"]["cost"] == "state"
     with pytest.raises(SystemExit):
         ps.main(["--data", str(pusht_data), "--goal-data", str(pusht_data), "--cem", "300", "--json", str(out)])
 
@@ -88,7 +94,7 @@ def test_a_trained_model_scores_the_reference_with_its_own_cost(pusht_data, tmp_
              "2", "--ckpt", str(entry), "--episodes", "1", "--cem", "6x1", "--json", str(out)])
     d = json.loads(out.read_text())
     assert d["settings"]["dynamics"] == str(entry) and d["settings"]["cost"] == "encoder"
-    ref, cem = d["rows"]
+    ref, zero, cem = d["rows"]
     assert ref["planner"] == ps.REFERENCE and ref["success"] and ref["cost"] > 1e-3
     assert cem["cost_over_reference"] == pytest.approx(cem["cost"] - ref["cost"])
     with pytest.raises(SystemExit):  # the checkpoint brings its own encoder and scaling
