@@ -50,7 +50,7 @@ from ddpwm.planning.config import EvalConfig
 from ddpwm.planning.cost import cost_mask
 from ddpwm.planning.instances import Instance, make_env, sample_instance
 from ddpwm.planning.normalize import Normalizer
-from ddpwm.planning.rollout import rollout_cost
+from ddpwm.planning.rollout import PROPRIO_SPACES, rollout_cost
 from ddpwm.utils.io import write_text_atomic
 
 REFERENCE = "reference"
@@ -104,10 +104,11 @@ def _encode(model: Any, norm: Normalizer, visual: np.ndarray, proprio: np.ndarra
 def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer, frameskip: int,
                budgets: list[tuple[int, int]], horizon: int = 5, alpha: float = 0.0,
                mask: Any = None, elite_frac: float = 0.1,
-               on_rows: Callable[[list[dict[str, Any]]], None] | None = None) -> list[dict[str, Any]]:
+               on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
+               proprio_space: str = "embedding") -> list[dict[str, Any]]:
     """One row per instance and planner (the reference first): its cost under the planner's objective and the
     env's verdict on executing it. ``model``: a ``SimulatorWorldModel`` or a trained world model of history 1;
-    ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask;
+    ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask; ``proprio_space``: ``rollout_cost``'s;
     ``on_rows``: called with the rows so far after each instance (the command writes its file then)."""
     rows = []
     for inst in instances:
@@ -119,7 +120,8 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
         if mask is not None:
             grid = int(round(z0["visual"].shape[-2] ** 0.5))
             m = cost_mask(obs["visual"][None], inst.goal_visual[None], grid, mask.threshold, mask.dilation)
-        objective = rollout_cost(model, z0, z_goal, m, alpha, mask_norm=getattr(mask, "norm", "masked"))
+        objective = rollout_cost(model, z0, z_goal, m, alpha, mask_norm=getattr(mask, "norm", "masked"),
+                                 proprio_space=proprio_space)
         ref = reference_plan(inst, norm, frameskip, horizon)
         zero = torch.from_numpy(np.stack([norm.model_action(np.zeros_like(inst.reference_actions[:frameskip]))
                                           for _ in range(horizon)]))  # (H, Da): the zero env action throughout
@@ -188,6 +190,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--encoder", default=None, help="JSON encoder config, required for --cost encoder")
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (--cost encoder; default the env's)")
     p.add_argument("--no-mask", action="store_true", help="--cost encoder without the Eq. 4 cost mask")
+    p.add_argument("--proprio-space", default="embedding", choices=PROPRIO_SPACES,
+                   help="with --ckpt: the proprio term between the model's embeddings or the z-scored proprio "
+                        "(rollout_cost); the simulator's is z-scored either way")
     p.add_argument("--cem", nargs="+", default=["100x5", "300x10"], help="SAMPLESxITERATIONS budgets")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=EvalConfig.default().seed)
@@ -229,7 +234,7 @@ def main(argv: list[str] | None = None) -> dict:
             "settings": {"env": args.env, "env_kwargs": env_kwargs, "cost": args.cost, "alpha": alpha,
                          "mask": mask is not None, "goal_horizon": args.goal_horizon, "seed": args.seed,
                          "episodes": args.episodes, "cem": args.cem, "data": args.data, "goal_data": args.goal_data,
-                         "dynamics": args.ckpt or "simulator"}}
+                         "dynamics": args.ckpt or "simulator", "proprio_space": args.proprio_space}}
 
     def save(rows: list[dict[str, Any]]) -> dict:
         out = {**head, "summary": summarise(rows), "rows": rows, "wall_s": round(time.perf_counter() - t0, 1)}
@@ -237,7 +242,7 @@ def main(argv: list[str] | None = None) -> dict:
         return out
 
     out = save(search_gap(model, env, instances, norm, frameskip, budgets, args.goal_horizon, alpha, mask,
-                          on_rows=save))
+                          on_rows=save, proprio_space=args.proprio_space))
     for s in out["summary"]:
         print(json.dumps(s), flush=True)
     return out

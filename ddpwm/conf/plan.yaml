@@ -3,6 +3,7 @@
 #   python plan.py ckpt=PATH eval.episodes=50 planner=gradient
 #   python plan.py ckpt=PATH env=pusht dataset=DATA/pusht_val    # Push-T goals from held-out trajectories
 #   python plan.py ckpt=PATH eval.cost_mask.enabled=false        # the cost-mask ablation
+#   python plan.py ckpt=PATH eval.proprio_space=zscore           # the proprio term in z-scored units, not the embedding's
 defaults:
   - _self_
   - eval: default         # seeds, budgets, cost, videos (conf/eval/default.yaml, shared with callbacks=mpc_eval)

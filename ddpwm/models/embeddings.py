@@ -24,6 +24,15 @@ class StepEmbedding(nn.Module):
             raise ValueError(f"expected last dim {self.in_dim}, got shape {tuple(x.shape)}")
         return self.proj(x)
 
+    def invert(self, y: torch.Tensor) -> torch.Tensor:
+        """Least-squares inverse: embeddings (..., emb_dim) -> the vectors (..., in_dim) they embed, exact for an
+        embedded vector when the map has full column rank; a predicted embedding is projected onto the map's range.
+        The distance between two inverted embeddings is in the input's units whatever scale training gave the map."""
+        if y.shape[-1] != self.emb_dim:
+            raise ValueError(f"expected last dim {self.emb_dim}, got shape {tuple(y.shape)}")
+        w = self.proj.weight.float()  # (emb_dim, in_dim)
+        return (y.float() - self.proj.bias.float()) @ torch.linalg.pinv(w).T  # (..., in_dim)
+
 
 def tile_tokens(visual: torch.Tensor, *per_step: torch.Tensor) -> torch.Tensor:
     """Concatenate per-step vectors onto every patch token.

@@ -17,6 +17,7 @@ import numpy as np
 
 from ddpwm.conf import config_dir
 from ddpwm.models.precision import DTYPES
+from ddpwm.planning.rollout import PROPRIO_SPACES
 
 #: the node holding every default (read by ``EvalConfig.default``)
 DEFAULT_NODE = config_dir() / "eval" / "default.yaml"
@@ -69,6 +70,7 @@ class EvalConfig:
     redraw_solved: bool  # instances whose start meets the goal are drawn again (``sample_instance``)
     context_frames: int  # observed frames given to the model at each decision (DINO-WM: 1, the current frame)
     alpha: float | None  # proprio weight of the goal cost
+    proprio_space: str  # where that term is measured: embedding (DINO-WM) | zscore (``rollout_cost``)
     cost_mask: CostMask
     batch_episodes: int  # episodes planned at once (episodes x samples in one rollout)
     max_rollout_batch: int | None  # rows per rollout call; None: one call
@@ -86,6 +88,9 @@ class EvalConfig:
             )
         if not isinstance(self.cost_mask, CostMask):
             object.__setattr__(self, "cost_mask", CostMask(**dict(self.cost_mask)))
+        if self.proprio_space not in PROPRIO_SPACES:
+            raise ValueError(f"eval.proprio_space={self.proprio_space!r} is invalid: it must be one of "
+                             f"{', '.join(PROPRIO_SPACES)}")
         if self.dtype not in DTYPES:
             raise ValueError(f"eval.dtype={self.dtype!r} is invalid: it must be one of {', '.join(DTYPES)}")
 

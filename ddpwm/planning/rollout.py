@@ -9,6 +9,8 @@ import torch
 
 from ddpwm.planning.cost import goal_cost
 
+PROPRIO_SPACES = ("embedding", "zscore")  # where the goal cost measures the proprio term (rollout_cost)
+
 
 def chunked_rollout(
     model: Any, z0: dict[str, torch.Tensor], actions: torch.Tensor, hist: torch.Tensor | None = None,
@@ -58,6 +60,7 @@ def rollout_cost(
     hist: torch.Tensor | None = None,
     max_batch: int | None = None,
     mask_norm: str = "masked",
+    proprio_space: str = "embedding",
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """The planner's objective for B problems: actions (B, S, H, Da) -> cost (B, S).
 
@@ -66,14 +69,25 @@ def rollout_cost(
     (or chunks of ``max_batch`` rows) that computes what the S candidates of a problem share once (a grouped
     rollout, ``WorldModel.rollout(..., group=S)``); the cost is ``goal_cost`` in fp32 on the last predicted frame
     (``mask_norm``: its normalisation of the masked error), whatever dtype the model runs in.
+
+    ``proprio_space``: where the proprio term is measured. ``"embedding"`` (DINO-WM): between the model's learned
+    proprio embeddings, whose scale is whatever training gave the map (a map that shrank makes ``alpha`` moot);
+    ``"zscore"``: between the z-scored proprio vectors the embeddings encode (``StepEmbedding.invert``), the units
+    of the true-dynamics planner's cost (``oracle_plan``) and of ``analysis.landscape``. A model without a proprio
+    embedding (the simulator) already carries the z-scored proprio.
     """
+    if proprio_space not in PROPRIO_SPACES:
+        raise ValueError(f"proprio_space must be one of {PROPRIO_SPACES}, got {proprio_space!r}")
+    embedding = getattr(model, "proprio_encoder", None) if proprio_space == "zscore" else None
+    space = (lambda p: p) if embedding is None else embedding.invert
 
     def cost(actions: torch.Tensor) -> torch.Tensor:
         B, S, H, Da = actions.shape
         rep = lambda t: t.repeat_interleave(S, dim=0)  # (B, ...) -> (B * S, ...), problem-major
         z = chunked_rollout(model, z0, actions.reshape(B * S, H, Da), hist, max_batch, group=S)
-        last = {k: z[k][:, -1].float() for k in ("visual", "proprio")}  # (B * S, N, D), (B * S, Dp)
-        goal = {k: rep(z_goal[k][:, -1].float()) for k in ("visual", "proprio")}
+        # the last frame (B * S, N, D) and its proprio (B * S, Dp), or (B * S, P) z-scored
+        last = {"visual": z["visual"][:, -1].float(), "proprio": space(z["proprio"][:, -1].float())}
+        goal = {"visual": rep(z_goal["visual"][:, -1].float()), "proprio": rep(space(z_goal["proprio"][:, -1].float()))}
         return goal_cost(last, goal, None if mask is None else rep(mask), alpha, mask_norm).reshape(B, S)
 
     return cost

@@ -178,3 +178,20 @@ def test_bf16_autocast_rollout_and_training_step(kind):
         pred = wm(tokens) if kind == "dense" else wm.step(tokens)["next"]
     pred.float().square().mean().backward()
     assert all(torch.isfinite(p.grad).all() for p in wm.parameters() if p.grad is not None)
+
+
+def test_a_step_embedding_inverts_to_the_vector_it_embeds_whatever_its_scale():
+    from ddpwm.models.embeddings import StepEmbedding
+
+    torch.manual_seed(0)
+    emb = StepEmbedding(4, 10)
+    x, y = torch.randn(7, 4), torch.randn(7, 4)
+    torch.testing.assert_close(emb.invert(emb(x)), x, atol=1e-5, rtol=0)
+    gap = (emb.invert(emb(x)) - emb.invert(emb(y))).pow(2).mean()
+    before = (emb(x) - emb(y)).pow(2).mean()
+    with torch.no_grad():  # a map that shrank: the embeddings' distance shrinks with it, the inverted one does not
+        emb.proj.weight.mul_(0.1)
+    assert float((emb(x) - emb(y)).pow(2).mean()) == pytest.approx(float(before) * 0.01, rel=1e-4)
+    assert float((emb.invert(emb(x)) - emb.invert(emb(y))).pow(2).mean()) == pytest.approx(float(gap), rel=1e-3)
+    with pytest.raises(ValueError, match="expected last dim 10"):
+        emb.invert(torch.zeros(3, 4))

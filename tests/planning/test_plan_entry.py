@@ -254,6 +254,27 @@ def test_the_cost_mask_normalisation_reaches_the_planner(smoke_dense_ckpt, tmp_p
         run_plan(smoke_dense_ckpt, tmp_path / "bad", ["eval.cost_mask.norm=sum"])
 
 
+def test_the_proprio_space_reaches_the_planner(smoke_dense_ckpt, tmp_path, monkeypatch):
+    """``eval.proprio_space=zscore``: the goal cost sees the z-scored proprio (P dims, not the embedding's Dp), and
+    the setting is recorded; another value is refused naming the setting."""
+    from ddpwm.planning import rollout
+
+    dims = []
+    real = rollout.goal_cost
+    monkeypatch.setattr(rollout, "goal_cost", lambda *a: dims.append(a[0]["proprio"].shape[-1]) or real(*a))
+    run_plan(smoke_dense_ckpt, tmp_path, ["eval.proprio_space=zscore", "eval.episodes=1"])
+    saved = json.loads((tmp_path / "results.json").read_text())
+    from ddpwm.checkpoints import load_world_model
+
+    cfg = load_world_model(smoke_dense_ckpt, attach_encoder=False)[0].cfg
+    assert cfg.proprio_dim != cfg.proprio_emb_dim
+    assert saved["settings"]["proprio_space"] == "zscore" and dims and set(dims) == {cfg.proprio_dim}
+    from hydra.errors import InstantiationException
+
+    with pytest.raises((ValueError, InstantiationException), match="eval.proprio_space='raw' is invalid"):
+        run_plan(smoke_dense_ckpt, tmp_path / "bad", ["eval.proprio_space=raw"])
+
+
 def test_plan_adds_its_record(smoke_dense_ckpt, tmp_path):
     record = tmp_path / "results" / "planning.json"
     with pytest.raises(ValueError, match="needs record_setting=<name>"):

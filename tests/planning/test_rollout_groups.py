@@ -78,3 +78,26 @@ def test_dense_chunks_of_any_size_give_the_repeated_rollout(setup, max_batch):
     ref = wm.rollout({k: rep(v) for k, v in z0.items()}, flat, rep(hist))
     z = chunked_rollout(wm, z0, flat, hist, max_batch, group=S)
     assert torch.equal(z["visual"], ref["visual"]) and torch.equal(z["proprio"], ref["proprio"])
+
+
+@torch.no_grad()
+def test_the_zscore_proprio_term_measures_the_proprio_the_embeddings_encode(setup):
+    """``proprio_space="zscore"``: the cost's proprio term is alpha x MSE between the z-scored proprio vectors that the
+    predicted and goal embeddings encode, so a map that shrank in training no longer shrinks the term."""
+    wm, z0, hist, actions, z_goal = setup
+    B, S = actions.shape[:2]
+    raw = torch.randn(B, 1, wm.cfg.proprio_dim, generator=torch.Generator().manual_seed(1))
+    goal = {"visual": z_goal["visual"], "proprio": wm.proprio_encoder(raw)}
+    torch.manual_seed(3)
+    z = chunked_rollout(wm, z0, actions.reshape(B * S, *actions.shape[2:]), hist, group=S)
+    pred = wm.proprio_encoder.invert(z["proprio"][:, -1])  # (B * S, P)
+    torch.testing.assert_close(wm.proprio_encoder.invert(goal["proprio"]), raw, atol=1e-4, rtol=0)  # exact inverse
+    expected = (pred - raw.repeat_interleave(S, dim=0)[:, 0]).pow(2).mean(-1).reshape(B, S)
+    costs = {}
+    for space in ("embedding", "zscore"):
+        torch.manual_seed(3)
+        costs[space] = {a: rollout_cost(wm, z0, goal, None, a, hist, proprio_space=space)(actions) for a in (0.0, 2.0)}
+    torch.testing.assert_close(costs["zscore"][0.0], costs["embedding"][0.0])  # the visual term is the same
+    torch.testing.assert_close(costs["zscore"][2.0] - costs["zscore"][0.0], 2.0 * expected, atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="proprio_space must be one of"):
+        rollout_cost(wm, z0, goal, None, 1.0, hist, proprio_space="raw")

@@ -9,6 +9,7 @@ n_exec: 5                 # model steps executed per decision (DINO-WM executes 
 redraw_solved: true       # an instance whose start already meets its goal is drawn again (DINO-WM keeps it: false)
 context_frames: 1         # observed frames given to the model at each decision (DINO-WM: 1, the current frame)
 alpha: null               # proprio weight of the cost; null = env.planner.alpha
+proprio_space: embedding  # that term between the learned proprio embeddings (DINO-WM) | zscore: between the z-scored proprio they encode
 cost_mask:                # sparse MPC cost mask (Eq. 4)
   enabled: true
   threshold: 0.1          # sqrt(mean ||delta rgb||^2) per patch, RGB in [0, 1]
