@@ -259,11 +259,24 @@ class LocalizerModule(DDPWMStageModule):
 
 
 class PrimaryModule(DDPWMStageModule):
-    """Stage 2: the sparse primary predictor on the frozen localizer's foreground; MSE on foreground tokens."""
+    """Stage 2: the sparse primary predictor on the frozen localizer's foreground; MSE on foreground tokens.
+
+    ``proprio_weight`` (0 = the reference's loss): adds that weight times the MSE between the predicted proprio
+    (``DDPWM.foreground_proprio``) and the true one, both inverted to z-scored units (``StepEmbedding.invert``).
+    The proprio embedding is trained in stage 1 by the localizer's loss alone, so its scale is arbitrary: in the
+    token MSE its 10 of the tokens' dims weigh by that scale, and a map that shrank leaves the proprio unlearnt.
+    """
 
     stage = "primary"
     loaded_prefixes = stage_prefixes("localizer")
     loaded_model_keys = ("fusion", "localizer", "proprio_emb_dim", "action_emb_dim")
+
+    def __init__(self, *args: Any, proprio_weight: float = 0.0, **kwargs: Any):
+        if not float(proprio_weight) >= 0.0:
+            raise ValueError(f"module.proprio_weight must be >= 0, got {proprio_weight!r}")
+        extra = {"proprio_weight": float(proprio_weight)} if proprio_weight else {}
+        super().__init__(*args, **extra, **kwargs)
+        self.proprio_weight = float(proprio_weight)
 
     def trainable_modules(self) -> list[nn.Module]:
         return self.model.stage_modules("primary")
@@ -277,12 +290,19 @@ class PrimaryModule(DDPWMStageModule):
             mask, idx, is_fg = self.foreground(w["fused"])
         fg = self.model.primary(w["fused"], idx, is_fg)  # (M, k, D)
         d = w["target"].shape[-1]  # visual + proprio dims
-        loss = masked_mse(fg[..., :d], gather_tokens(w["target"], idx), is_fg)
+        fg_mse = masked_mse(fg[..., :d], gather_tokens(w["target"], idx), is_fg)
+        logs, loss = {"fg_mse": fg_mse}, fg_mse
+        if self.proprio_weight:
+            enc, dv, dp = self.model.proprio_encoder, self.model.visual_dim, self.model.cfg.proprio_emb_dim
+            pred = self.model.foreground_proprio(fg, is_fg, w["current"])  # (M, Dp)
+            true = w["target"][:, 0, dv : dv + dp]  # (M, Dp): every patch carries its frame's proprio embedding
+            logs["proprio_mse"] = F.mse_loss(enc.invert(pred), enc.invert(true))  # z-scored units
+            loss = loss + self.proprio_weight * logs["proprio_mse"]
         with torch.no_grad():  # the naive-sparse frame: background copied from the current frame
             nxt = assemble(w["current"], fg, idx, is_fg)[..., :d]
             bg = masked_mse(nxt, w["target"], ~mask)
             frame = F.mse_loss(nxt, w["target"])
-        out = {"loss": loss, "logs": {"loss": loss, "fg_mse": loss, "bg_mse": bg, "frame_mse": frame}, "mask": mask,
+        out = {"loss": loss, "logs": {"loss": loss, **logs, "bg_mse": bg, "frame_mse": frame}, "mask": mask,
                "fg": fg, "is_fg": is_fg}
         if self.rollout_steps > 1:  # the frame fed back, in the graph: the naive-sparse one
             out["next"] = assemble(w["current"], fg, idx, is_fg)

@@ -154,3 +154,34 @@ def test_warm_start_fine_tunes_the_stage_from_its_own_checkpoint(exp, compose_tr
     with pytest.raises(Exception, match="incompatible with this run: model.primary"):
         module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", f"warm_start={primary}",
                          "model.ddpwm.primary.depth=2")
+
+
+def test_the_proprio_weight_adds_the_z_scored_proprio_error_of_the_foreground(exp, compose_train, smoke_overrides,
+                                                                             smoke_data_root):
+    """``module.proprio_weight``: the primary's loss is the token MSE plus the weight times the MSE between the
+    predicted and the true proprio in z-scored units; the term's gradient reaches the primary."""
+    m, batch = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary",
+                                "module.proprio_weight=2.0")
+    assert m.hparams["proprio_weight"] == 2.0
+    torch.manual_seed(0)
+    loss = m.shared_step(batch, "train")
+    torch.manual_seed(0)
+    tokens_only = one_step_losses(m, batch)[0]
+    torch.testing.assert_close(m.logged["fg_mse"], tokens_only)
+    torch.testing.assert_close(loss, tokens_only + 2.0 * m.logged["proprio_mse"])
+    with torch.no_grad():  # the true proprio of the targets, z-scored, as the stage's windows hold it
+        _, proprio, _ = m.inputs(batch)
+        H = m.settings["num_hist"]
+        true = torch.cat([proprio[:, h] for h in m.history_lengths()])  # (M, P)
+    w = m.windows(batch)
+    torch.manual_seed(0)
+    out = m.predict_step(w)
+    pred = m.model.proprio_encoder.invert(m.model.foreground_proprio(out["fg"], out["is_fg"], w["current"]))
+    torch.testing.assert_close(out["logs"]["proprio_mse"], torch.nn.functional.mse_loss(pred, true.float()),
+                               atol=1e-4, rtol=1e-4)
+    grads = torch.autograd.grad(out["logs"]["proprio_mse"], list(m.model.primary.parameters()), allow_unused=True)
+    assert any(g is not None and g.abs().sum() > 0 for g in grads) and H >= 1
+    from hydra.errors import InstantiationException
+
+    with pytest.raises((ValueError, InstantiationException), match="proprio_weight must be >= 0"):
+        module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", "module.proprio_weight=-1")

@@ -12,5 +12,6 @@ module:
   labels: {mode: pixel, threshold: null}   # only for the mask metrics (when frames are in the batch)
   rollout_steps: ${rollout.steps}     # train.yaml's rollout: 1 = one step ahead (teacher forcing)
   rollout_detach: ${rollout.detach}
+  proprio_weight: 0.0                 # + this x MSE of the predicted proprio in z-scored units (0: the reference's loss)
 data:
   num_pred: ${rollout.steps}          # windows of num_hist + rollout.steps frames
