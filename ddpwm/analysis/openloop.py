@@ -13,7 +13,9 @@ the mean error-pixel count per window. Every model gets the same windows; a mode
 the last ``num_hist`` observed frames. ``decoder_floor`` is the same count for the decoded *true* features of
 that frame: what the decoder alone contributes. Beside it, ``latent_mse`` gives each model's mean squared error
 of the predicted visual tokens against the encoder's tokens of the true frames, per open-loop step (1..steps):
-where pixel counts are dominated by the decoder, it says at which step a model's predictions drift. Without
+where pixel counts are dominated by the decoder, it says at which step a model's predictions drift; and
+``proprio_mse``, the same for the predicted proprio in z-scored units (``StepEmbedding.invert`` of the predicted
+embedding against the true frame's z-scored proprio: what a planner's proprio term in z-scored units sees). Without
 ``--decoder`` only ``latent_mse`` is measured (no pixel counts). Writes ``openloop.json`` and ``openloop.md``
 into ``--out``.
 """
@@ -53,6 +55,7 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
     h = max(int(m["data"]["num_hist"]) for m in metas)
     counts = {name: [] for name in models}
     latent = {name: [] for name in models}  # per window batch: (B, steps) token MSE
+    proprio = {name: [] for name in models}  # per window batch: (B, steps) z-scored proprio MSE
     floor = []
     for win in validation_windows(data, ref, h + steps, samples, seed, batch_size):
         vis, pro, act = win["visual"], win["proprio"], win["action"]  # (B, h+steps, ...), act (B, h+steps-1, Da)
@@ -72,11 +75,14 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
                 if decoder is not None:
                     counts[name].append(error_pixels(decoder(pred["visual"][:, -1]), target, threshold))
                 latent[name].append((pred["visual"].float() - true_future.float()).pow(2).mean(dim=(2, 3)))
+                pro_pred = wm.proprio_encoder.invert(pred["proprio"])  # (B, steps, P), z-scored as the model's input
+                proprio[name].append((pro_pred - pro[:, h : h + steps].float()).pow(2).mean(dim=-1))
     def stat(c: list[torch.Tensor], fn: str) -> float | None:
         return float(getattr(torch.cat(c).float(), fn)()) if c else None
 
     res = {name: {"error_pixels_mean": stat(c, "mean"), "error_pixels_std": stat(c, "std"),
                   "latent_mse": [float(v) for v in torch.cat(latent[name]).mean(0)],
+                  "proprio_mse": [float(v) for v in torch.cat(proprio[name]).mean(0)],
                   "kind": models[name][1]["kind"], "checkpoint": models[name][1]["path"]} for name, c in counts.items()}
     return {
         "results": res,
@@ -112,10 +118,12 @@ def main(argv: list[str] | None = None) -> dict:
     na = "n/a (no --decoder)"
     rows = [[n, r["kind"], na if r["error_pixels_mean"] is None else r["error_pixels_mean"],
              "" if r["error_pixels_std"] is None else r["error_pixels_std"],
-             " / ".join(f"{v:.4f}" for v in r["latent_mse"])] for n, r in res["results"].items()]
-    rows.append(["decoder floor (true features)", "-", na if res["decoder_floor"] is None else res["decoder_floor"], "", ""])
+             " / ".join(f"{v:.4f}" for v in r["latent_mse"]), " / ".join(f"{v:.4f}" for v in r["proprio_mse"])]
+            for n, r in res["results"].items()]
+    rows.append(["decoder floor (true features)", "-", na if res["decoder_floor"] is None else res["decoder_floor"], "",
+                 "", ""])
     table = markdown_table(["model", "kind", f"error pixels (step {args.steps}), mean", "std",
-                            f"token MSE, steps 1..{args.steps}"], rows)
+                            f"token MSE, steps 1..{args.steps}", "proprio MSE (z-scored)"], rows)
     out = run_dir(args.out)
     write_json(out / "openloop.json", res)
     write_text_atomic(out / "openloop.md", f"# {args.steps}-step open-loop pixel error\n\n{table}\n\n"

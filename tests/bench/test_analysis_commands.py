@@ -54,6 +54,7 @@ def test_openloop(tiny_world, tmp_path):
     for r in res["results"].values():
         assert 0 <= r["error_pixels_mean"] <= 64 * 64
         assert len(r["latent_mse"]) == 3 and all(v > 0 for v in r["latent_mse"])
+        assert len(r["proprio_mse"]) == 3 and all(v > 0 for v in r["proprio_mse"])
     # naive sparse copies the background, DDP-WM corrects it: same foreground, so their token errors differ
     assert res["results"]["naive_sparse"]["latent_mse"] != res["results"]["ddpwm"]["latent_mse"]
     assert res["decoder_output_px"] == 64
@@ -64,6 +65,7 @@ def test_openloop(tiny_world, tmp_path):
     for name in ("naive_sparse", "ddpwm"):
         assert tok["results"][name]["error_pixels_mean"] is None
         assert tok["results"][name]["latent_mse"] == pytest.approx(res["results"][name]["latent_mse"], rel=1e-5)
+        assert tok["results"][name]["proprio_mse"] == pytest.approx(res["results"][name]["proprio_mse"], rel=1e-5)
     assert tok["decoder"] is None and tok["decoder_floor"] is None
     assert "token MSE only" in (tmp_path / "tokens" / "openloop.md").read_text()
 
