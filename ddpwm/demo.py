@@ -57,6 +57,9 @@ class DemoScale:
     # Lightning trainer precision of pretraining and training; auto: bf16 autocast where the CPU has bf16 units
     # (AMX / AVX512-BF16), fp32 elsewhere (ddpwm.models.precision.training_precision)
     precision: str = "auto"
+    # torch threads of pretraining and training; None: torch's default (every core). The CPU experiments' one
+    # thread (cpu.yaml) is for cores shared between jobs; the demo runs alone.
+    torch_threads: int | None = None
     goal_horizon: int = 5  # goals: the state 5 model steps (25 env steps) along a held-out trajectory
 
 
@@ -86,6 +89,7 @@ def _common(out: Path, data_dir: Path, scale: DemoScale, seed: int) -> list[str]
         "logger=csv", f"seed={seed}", "trainer.log_every_n_steps=10", "++trainer.enable_model_summary=false",
         "callbacks.progress_bar.refresh_rate=0", "data.progress=false",
         f"trainer.precision={training_precision(scale.precision)}",
+        f"torch_threads={'null' if scale.torch_threads is None else scale.torch_threads}",
     ]
 
 

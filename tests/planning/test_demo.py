@@ -26,3 +26,20 @@ def test_demo_quick_runs_the_whole_pipeline(tmp_path, capsys):
     assert rows["nothing"]["successes"] == 0  # starts that already meet their goal are drawn again
     out = capsys.readouterr().out
     assert "success rate" in out and "dense model of the same scale" in out
+
+
+def test_the_demo_trains_with_every_core_unless_told(tmp_path):
+    """The demo runs alone: its pretraining and training take torch's default threads instead of the CPU
+    experiments' one (``DemoScale.torch_threads``), and the composed training config carries it."""
+    from hydra import compose, initialize_config_dir
+
+    from ddpwm.conf import config_dir
+    from ddpwm.demo import DemoScale, _common
+
+    args = _common(tmp_path, tmp_path / "data", DemoScale(), 0)
+    assert "torch_threads=null" in args
+    assert "torch_threads=1" in _common(tmp_path, tmp_path / "data", DemoScale(torch_threads=1), 0)
+    with initialize_config_dir(config_dir=str(config_dir()), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=["stage=primary", *args])
+        assert cfg.torch_threads is None
+        assert compose(config_name="train", overrides=["stage=primary", "experiment=wall_cpu"]).torch_threads == 1
