@@ -83,6 +83,9 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
     res = {name: {"error_pixels_mean": stat(c, "mean"), "error_pixels_std": stat(c, "std"),
                   "latent_mse": [float(v) for v in torch.cat(latent[name]).mean(0)],
                   "proprio_mse": [float(v) for v in torch.cat(proprio[name]).mean(0)],
+                  # the scale the embedding-space cost sees the proprio at (a small one: the proprio hardly counts)
+                  "proprio_embedding_singular_values": [float(v) for v in torch.linalg.svdvals(
+                      models[name][0].proprio_encoder.proj.weight.detach().float())],
                   "kind": models[name][1]["kind"], "checkpoint": models[name][1]["path"]} for name, c in counts.items()}
     return {
         "results": res,

@@ -80,6 +80,8 @@ def rollout_cost(
         raise ValueError(f"proprio_space must be one of {PROPRIO_SPACES}, got {proprio_space!r}")
     embedding = getattr(model, "proprio_encoder", None) if proprio_space == "zscore" else None
     space = (lambda p: p) if embedding is None else embedding.invert
+    goal_visual = z_goal["visual"][:, -1].float()  # (B, N, D)
+    goal_proprio = space(z_goal["proprio"][:, -1].float())  # (B, Dp), or (B, P) z-scored: once per decision
 
     def cost(actions: torch.Tensor) -> torch.Tensor:
         B, S, H, Da = actions.shape
@@ -87,7 +89,7 @@ def rollout_cost(
         z = chunked_rollout(model, z0, actions.reshape(B * S, H, Da), hist, max_batch, group=S)
         # the last frame (B * S, N, D) and its proprio (B * S, Dp), or (B * S, P) z-scored
         last = {"visual": z["visual"][:, -1].float(), "proprio": space(z["proprio"][:, -1].float())}
-        goal = {"visual": rep(z_goal["visual"][:, -1].float()), "proprio": rep(space(z_goal["proprio"][:, -1].float()))}
+        goal = {"visual": rep(goal_visual), "proprio": rep(goal_proprio)}
         return goal_cost(last, goal, None if mask is None else rep(mask), alpha, mask_norm).reshape(B, S)
 
     return cost
