@@ -51,15 +51,6 @@ def test_change_energy_share():
     assert share == pytest.approx((1.0 + 0.25) / 2) and frac == pytest.approx(2 / 8)
 
 
-def test_pixel_baseline_tokens_are_patch_pixels():
-    enc = ls.PixelPatches(image_size=8, patch_size=4)
-    img = torch.zeros(1, 3, 8, 8)
-    img[0, :, 4:, :4] = 1.0  # bottom-left patch (index 2)
-    z = enc(img)
-    assert z.shape == (1, 4, 48) and enc.num_patches == 4 and enc.embed_dim == 48
-    assert z[0].sum(-1).tolist() == [0.0, 0.0, 48.0, 0.0]
-
-
 def test_same_state_rendered_twice_costs_zero():
     cfg = OmegaConf.load(config_dir() / "env" / "wall.yaml")
     probe = ls.TaskProbe(cfg, image_size=32, seed=0)

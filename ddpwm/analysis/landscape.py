@@ -45,40 +45,12 @@ from scipy.stats import spearmanr
 from torch import nn
 
 from ddpwm.conf import config_dir
-from ddpwm.models.encoders.base import patch_pixels
+from ddpwm.models.encoders import build_encoder
 from ddpwm.models.encoders.ssl import changed_patches
 from ddpwm.utils.io import write_text_atomic
 from ddpwm.utils.results import append_record
 
 DEFAULT_ENCODER = "ssl"  # the encoder group option of ddpwm/conf/landscape.yaml's defaults
-
-
-class PixelPatches(nn.Module):
-    """The pixel baseline in the encoder interface: each token is its patch's raw pixels in [0, 1]."""
-
-    def __init__(self, image_size: int = 64, patch_size: int = 8) -> None:
-        super().__init__()
-        if image_size % patch_size:
-            raise ValueError(f"pixels: image_size {image_size} must be a multiple of patch_size {patch_size}")
-        self.image_size, self.patch_size = image_size, patch_size
-        self.num_patches = (image_size // patch_size) ** 2
-        self.embed_dim = 3 * patch_size * patch_size
-        self.name = f"pixels-{image_size}px-p{patch_size}"
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return patch_pixels(images, self.image_size, self.patch_size) * 0.5 + 0.5  # (B, N, 3*p*p) in [0, 1]
-
-    def cache_key(self) -> str:
-        return self.name
-
-
-def build_landscape_encoder(cfg: Any) -> nn.Module:
-    """``kind: pixels`` here; every other kind through the model registry (``ddpwm.models.encoders``)."""
-    if cfg.get("kind") == "pixels":
-        return PixelPatches(int(cfg.get("image_size", 64)), int(cfg.get("patch_size", 8)))
-    from ddpwm.models.encoders import build_encoder
-
-    return build_encoder(cfg)
 
 
 # ---- the measurements (plain functions: the tests call them on hand-made cases) ------------------------------
@@ -273,7 +245,7 @@ def run(cfg: DictConfig, encoder_cfgs: dict[str, Any]) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     for label, enc_cfg in encoder_cfgs.items():
         try:
-            encoder = build_landscape_encoder(enc_cfg)
+            encoder = build_encoder(enc_cfg)
         except (FileNotFoundError, OSError) as err:
             if label == "dinov2":  # the real DINOv2 only "when its weights are present"
                 rows[label] = {"absent": str(err).splitlines()[0]}
