@@ -43,7 +43,7 @@ from ddpwm.models.labels import subpatch_change_labels
 from ddpwm.models.lrm import assemble
 from ddpwm.models.primary import gather_tokens, sparse_size
 from ddpwm.training.base import StageModule
-from ddpwm.training.metrics import mask_metrics, masked_mse
+from ddpwm.training.metrics import check_proprio_weight, mask_metrics, masked_mse, zscored_proprio_mse
 
 HISTORY_MODES = ("all", "last")
 
@@ -272,11 +272,10 @@ class PrimaryModule(DDPWMStageModule):
     loaded_model_keys = ("fusion", "localizer", "proprio_emb_dim", "action_emb_dim")
 
     def __init__(self, *args: Any, proprio_weight: float = 0.0, **kwargs: Any):
-        if not float(proprio_weight) >= 0.0:
-            raise ValueError(f"module.proprio_weight must be >= 0, got {proprio_weight!r}")
-        extra = {"proprio_weight": float(proprio_weight)} if proprio_weight else {}
+        proprio_weight = check_proprio_weight(proprio_weight)
+        extra = {"proprio_weight": proprio_weight} if proprio_weight else {}
         super().__init__(*args, **extra, **kwargs)
-        self.proprio_weight = float(proprio_weight)
+        self.proprio_weight = proprio_weight
 
     def trainable_modules(self) -> list[nn.Module]:
         return self.model.stage_modules("primary")
@@ -293,10 +292,10 @@ class PrimaryModule(DDPWMStageModule):
         fg_mse = masked_mse(fg[..., :d], gather_tokens(w["target"], idx), is_fg)
         logs, loss = {"fg_mse": fg_mse}, fg_mse
         if self.proprio_weight:
-            enc, dv, dp = self.model.proprio_encoder, self.model.visual_dim, self.model.cfg.proprio_emb_dim
+            dv, dp = self.model.visual_dim, self.model.cfg.proprio_emb_dim
             pred = self.model.foreground_proprio(fg, is_fg, w["current"])  # (M, Dp)
             true = w["target"][:, 0, dv : dv + dp]  # (M, Dp): every patch carries its frame's proprio embedding
-            logs["proprio_mse"] = F.mse_loss(enc.invert(pred), enc.invert(true))  # z-scored units
+            logs["proprio_mse"] = zscored_proprio_mse(self.model.proprio_encoder, pred, true)
             loss = loss + self.proprio_weight * logs["proprio_mse"]
         with torch.no_grad():  # the naive-sparse frame: background copied from the current frame
             nxt = assemble(w["current"], fg, idx, is_fg)[..., :d]

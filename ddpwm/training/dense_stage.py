@@ -2,6 +2,9 @@
 
 Frames 0..H-1 (each with its action) go through the frame-causal ViT in one pass; output t is compared with
 frame t+1 on all channels but the action's (visual + proprio embedding), MSE, targets detached as in DINO-WM.
+``proprio_weight`` adds the z-scored proprio term the DDP-WM primary stage has (the same readout the planner
+uses: the mean over patches), so the two models can be compared with it; ``warm_start`` fine-tunes a trained
+dense checkpoint instead of a fresh model.
 """
 
 from __future__ import annotations
@@ -10,11 +13,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ddpwm import checkpoints as ck
 from ddpwm.models.dense import DenseConfig, DenseWM
 from ddpwm.models.embeddings import tile_tokens
 from ddpwm.models.labels import subpatch_change_labels
 from ddpwm.training.base import StageModule
-from ddpwm.training.metrics import masked_mse
+from ddpwm.training.metrics import check_proprio_weight, masked_mse, zscored_proprio_mse
 
 
 class DenseModule(StageModule):
@@ -25,13 +29,28 @@ class DenseModule(StageModule):
 
     def __init__(self, model: dict, encoder: dict, settings: dict, optimizer: dict, scheduler: dict | None = None,
                  init_from: str | None = None, experiment_dir: str | None = None, label_threshold: float | None = None,
-                 lr: float | None = None):
+                 lr: float | None = None, proprio_weight: float = 0.0, warm_start: str | None = None):
+        proprio_weight = check_proprio_weight(proprio_weight)
+        extra = {"proprio_weight": proprio_weight} if proprio_weight else {}
+        if warm_start:
+            extra["warm_start"] = str(warm_start)
         super().__init__(model, encoder, settings, optimizer, scheduler, init_from, experiment_dir, lr=lr,
-                         label_threshold=label_threshold)
+                         label_threshold=label_threshold, **extra)
+        self.proprio_weight = proprio_weight
         cfg = self.model_config("dense", "the dense baseline")
         self.model = DenseWM(DenseConfig(**{**cfg, **self.model_sizes()}))
         self.hparams["model"] = {"kind": "dense", **self.model.cfg.to_dict()}
+        if warm_start:
+            self.load_warm_start(str(warm_start))
         self.freeze_all_but_trainable()
+
+    def load_warm_start(self, path: str) -> None:
+        """Start from the weights of ``path``, a dense checkpoint of the same encoder, data settings and
+        architecture (refused otherwise)."""
+        ckpt = ck.read_checkpoint(path, "warm_start=")
+        ck.check_compatible(path, ckpt["hyper_parameters"], stage="dense", data=self.settings,
+                            encoder_key=self.hparams.encoder["cache_key"], model=self.hparams.model)
+        ck.load_parts(self.model, ckpt, ("",), path)
 
     def trainable_modules(self) -> list[nn.Module]:
         return [self.model]
@@ -47,6 +66,11 @@ class DenseModule(StageModule):
         d = target.shape[-1]  # all channels but the action's
         loss = F.mse_loss(pred[..., :d], target)
         values = {"loss": loss, "frame_mse": loss}
+        if self.proprio_weight:
+            values["proprio_mse"] = zscored_proprio_mse(self.model.proprio_encoder, self.model.split(pred[..., :d])[
+                "proprio"], self.model.split(target)["proprio"])  # (B, H, Dp) each
+            loss = loss + self.proprio_weight * values["proprio_mse"]
+            values["loss"] = loss
         if "visual" in batch:
             with torch.no_grad():
                 img = batch["visual"]

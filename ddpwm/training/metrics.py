@@ -29,3 +29,17 @@ def masked_mse(pred: torch.Tensor, target: torch.Tensor, where: torch.Tensor) ->
     w = where.unsqueeze(-1).to(pred.dtype)  # (B, L, 1)
     sq = (pred - target).pow(2) * w
     return sq.sum() / (w.sum() * pred.shape[-1]).clamp_min(1.0)
+
+
+def check_proprio_weight(weight: float) -> float:
+    """``module.proprio_weight`` as a float if it is >= 0, else a clear error."""
+    if not float(weight) >= 0.0:
+        raise ValueError(f"module.proprio_weight must be >= 0, got {weight!r}")
+    return float(weight)
+
+
+def zscored_proprio_mse(proprio_encoder: torch.nn.Module, pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+    """MSE between predicted and true proprio embeddings (..., Dp), both mapped back to z-scored proprio by the
+    embedding's least-squares inverse (``StepEmbedding.invert``): 1 is the error of predicting the mean, whatever
+    scale training gave the embedding."""
+    return torch.nn.functional.mse_loss(proprio_encoder.invert(pred), proprio_encoder.invert(true))

@@ -9,5 +9,7 @@ module:
   model: ${model.dense}
   lr: ${lr.dense}          # null: optimizer.lr (DINO-WM: 5e-4, train.yaml)
   label_threshold: null   # pixel threshold of the fg/bg MSE split in the logs (0.1)
+  proprio_weight: 0.0     # + this x MSE of the predicted proprio in z-scored units (0: DINO-WM's loss)
+  warm_start: ${warm_start}   # train.yaml's: a dense checkpoint to fine-tune from
 data:
   num_pred: 1
