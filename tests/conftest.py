@@ -56,6 +56,26 @@ def _smoke_overrides(output_root, smoke_data_root, *extra):
     return ["debug=smoke", f"paths.output_root={output_root}", f"smoke_data.root={smoke_data_root}", *extra]
 
 
+def _stage_module_and_batch(output_root, smoke_data_root, stage, *extra):
+    """A smoke run's stage module (loading the previous stages under ``output_root``) and one training batch; its
+    logged values are collected in ``module.logged`` instead of going to a trainer."""
+    import hydra
+    from omegaconf import open_dict
+
+    from ddpwm.training.smoke_data import ensure_smoke_dataset
+
+    cfg = _compose_train(_smoke_overrides(output_root, smoke_data_root, f"stage={stage}", *extra))
+    with open_dict(cfg):
+        cfg.data.data_dir = str(ensure_smoke_dataset(cfg))
+    dm = hydra.utils.instantiate(cfg.data)
+    dm.setup("fit")
+    module = hydra.utils.instantiate(cfg.module)
+    module.logged = {}
+    module.log_metrics = lambda split, values, batch_size: module.logged.update(values)
+    module.log_mask = lambda *args: None
+    return module, next(iter(dm.train_dataloader()))
+
+
 # Test modules take these as fixtures: ``from conftest import ...`` is ambiguous with several conftest.py files.
 @pytest.fixture(scope="session")
 def compose_train():
@@ -73,6 +93,13 @@ def compose_pretrain():
 def smoke_overrides():
     """``smoke_overrides(output_root, smoke_data_root, *extra) -> list[str]`` of a ``debug=smoke`` run."""
     return _smoke_overrides
+
+
+@pytest.fixture(scope="session")
+def stage_module_and_batch():
+    """``stage_module_and_batch(output_root, smoke_data_root, stage, *extra) -> (module, batch)``: a smoke stage's
+    module with its logged values in ``module.logged``, and one training batch."""
+    return _stage_module_and_batch
 
 
 @pytest.fixture(scope="session")

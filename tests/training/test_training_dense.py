@@ -1,11 +1,9 @@
 """The dense stage's options: the z-scored proprio term (``module.proprio_weight``) and fine-tuning a trained
 dense checkpoint (``warm_start``)."""
 
-import hydra
 import pytest
 import torch
 from hydra.errors import InstantiationException
-from omegaconf import open_dict
 
 from ddpwm.checkpoints import CheckpointError
 from ddpwm.models.embeddings import tile_tokens
@@ -20,24 +18,9 @@ def dense_ckpt(tmp_path_factory, smoke_data_root, compose_train, smoke_overrides
     return root, root / "smoke" / "dense" / "checkpoints" / "last.ckpt"
 
 
-def dense_module_and_batch(compose_train, smoke_overrides, root, smoke_data_root, *extra):
-    from ddpwm.training.smoke_data import ensure_smoke_dataset
-
-    cfg = compose_train(smoke_overrides(root, smoke_data_root, "stage=dense", *extra))
-    with open_dict(cfg):
-        cfg.data.data_dir = str(ensure_smoke_dataset(cfg))
-    dm = hydra.utils.instantiate(cfg.data)
-    dm.setup("fit")
-    module = hydra.utils.instantiate(cfg.module)
-    module.logged = {}
-    module.log_metrics = lambda split, values, batch_size: module.logged.update(values)
-    return module, next(iter(dm.train_dataloader()))
-
-
-def test_the_proprio_weight_adds_the_z_scored_proprio_error(dense_ckpt, compose_train, smoke_overrides,
-                                                            smoke_data_root):
+def test_the_proprio_weight_adds_the_z_scored_proprio_error(dense_ckpt, stage_module_and_batch, smoke_data_root):
     root, _ = dense_ckpt
-    m, batch = dense_module_and_batch(compose_train, smoke_overrides, root, smoke_data_root,
+    m, batch = stage_module_and_batch(root, smoke_data_root, "dense",
                                       "module.proprio_weight=3.0")
     assert m.hparams["proprio_weight"] == 3.0
     loss = m.shared_step(batch, "train")
@@ -55,14 +38,14 @@ def test_the_proprio_weight_adds_the_z_scored_proprio_error(dense_ckpt, compose_
     torch.testing.assert_close(m.logged["proprio_mse"], term, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(loss, tokens + 3.0 * m.logged["proprio_mse"])
     with pytest.raises((ValueError, InstantiationException), match="proprio_weight must be >= 0"):
-        dense_module_and_batch(compose_train, smoke_overrides, root, smoke_data_root, "module.proprio_weight=-1")
+        stage_module_and_batch(root, smoke_data_root, "dense", "module.proprio_weight=-1")
 
 
-def test_warm_start_loads_the_trained_weights_and_refuses_another_architecture(dense_ckpt, compose_train,
-                                                                               smoke_overrides, smoke_data_root):
+def test_warm_start_loads_the_trained_weights_and_refuses_another_architecture(dense_ckpt, stage_module_and_batch,
+                                                                               smoke_data_root):
     root, ckpt = dense_ckpt
-    fresh, _ = dense_module_and_batch(compose_train, smoke_overrides, root, smoke_data_root)
-    warm, _ = dense_module_and_batch(compose_train, smoke_overrides, root, smoke_data_root, f"warm_start={ckpt}")
+    fresh, _ = stage_module_and_batch(root, smoke_data_root, "dense")
+    warm, _ = stage_module_and_batch(root, smoke_data_root, "dense", f"warm_start={ckpt}")
     trained = {k[len("model."):]: v for k, v in torch.load(ckpt, weights_only=True)["state_dict"].items()
                if k.startswith("model.")}
     state = warm.model.state_dict()
@@ -71,5 +54,5 @@ def test_warm_start_loads_the_trained_weights_and_refuses_another_architecture(d
     assert not all(torch.equal(fresh.model.state_dict()[k], trained[k]) for k in trained)
     assert warm.hparams["warm_start"] == str(ckpt)
     with pytest.raises((CheckpointError, InstantiationException), match="depth"):
-        dense_module_and_batch(compose_train, smoke_overrides, root, smoke_data_root, f"warm_start={ckpt}",
+        stage_module_and_batch(root, smoke_data_root, "dense", f"warm_start={ckpt}",
                                "model.dense.depth=2")

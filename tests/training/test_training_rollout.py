@@ -7,7 +7,6 @@ import csv
 import hydra
 import pytest
 import torch
-from omegaconf import open_dict
 
 from ddpwm import checkpoints as ck
 from ddpwm.models.embeddings import tile_tokens
@@ -24,23 +23,6 @@ def exp(tmp_path_factory, smoke_data_root, compose_train, smoke_overrides, train
         for stage in ("localizer", "primary"):
             train_script.train(compose_train(smoke_overrides(root, smoke_data_root, f"stage={stage}")))
     return root
-
-
-def module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, stage, *extra):
-    """The stage's module (loading the fixture's previous stage) and one training batch; its logged values are
-    collected in ``module.logged`` instead of going to a trainer."""
-    from ddpwm.training.smoke_data import ensure_smoke_dataset
-
-    cfg = compose_train(smoke_overrides(exp, smoke_data_root, f"stage={stage}", *extra))
-    with open_dict(cfg):
-        cfg.data.data_dir = str(ensure_smoke_dataset(cfg))
-    dm = hydra.utils.instantiate(cfg.data)
-    dm.setup("fit")
-    module = hydra.utils.instantiate(cfg.module)
-    module.logged = {}
-    module.log_metrics = lambda split, values, batch_size: module.logged.update(values)
-    module.log_mask = lambda *args: None
-    return module, next(iter(dm.train_dataloader()))
 
 
 def one_step_losses(m, batch):
@@ -64,8 +46,8 @@ def one_step_losses(m, batch):
 
 
 @pytest.mark.parametrize("stage", ["primary", "lrm"])
-def test_one_rollout_step_is_exactly_the_one_step_loss(stage, exp, compose_train, smoke_overrides, smoke_data_root):
-    m, batch = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, stage)
+def test_one_rollout_step_is_exactly_the_one_step_loss(stage_module_and_batch, stage, exp, smoke_data_root):
+    m, batch = stage_module_and_batch(exp, smoke_data_root, stage)
     assert m.rollout_steps == 1 and batch["action"].shape[1] == m.settings["num_hist"]  # windows of h + 1 frames
     torch.manual_seed(0)  # the static padding is drawn from the global RNG
     loss = m.shared_step(batch, "train")
@@ -76,9 +58,9 @@ def test_one_rollout_step_is_exactly_the_one_step_loss(stage, exp, compose_train
 
 
 @pytest.mark.parametrize("stage", ["primary", "lrm"])
-def test_two_rollout_steps_predict_two_frames_from_their_own_predictions(stage, exp, compose_train, smoke_overrides,
+def test_two_rollout_steps_predict_two_frames_from_their_own_predictions(stage_module_and_batch, stage, exp,
                                                                          smoke_data_root):
-    m, batch = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, stage, "rollout.steps=2")
+    m, batch = stage_module_and_batch(exp, smoke_data_root, stage, "rollout.steps=2")
     H = m.settings["num_hist"]
     assert batch["action"].shape[1] == H + 1 and m.hparams["rollout_steps"] == 2  # windows of h + 2 frames
     calls = []
@@ -103,11 +85,10 @@ def test_two_rollout_steps_predict_two_frames_from_their_own_predictions(stage, 
     torch.testing.assert_close(m.logged["loss_step2"].detach(), loss * 2 - m.logged["loss_step1"].detach())
 
 
-def test_the_localizer_refuses_rollout_steps_and_windows_must_hold_them(exp, compose_train, smoke_overrides,
-                                                                         smoke_data_root):
+def test_the_localizer_refuses_rollout_steps_and_windows_must_hold_them(stage_module_and_batch, exp, smoke_data_root):
     with pytest.raises(Exception, match="rollout_steps > 1 is for the primary and lrm"):
-        module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "localizer", "+module.rollout_steps=2")
-    m, batch = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", "rollout.steps=3",
+        stage_module_and_batch(exp, smoke_data_root, "localizer", "+module.rollout_steps=2")
+    m, batch = stage_module_and_batch(exp, smoke_data_root, "primary", "rollout.steps=3",
                                 "data.num_pred=1")
     with pytest.raises(ValueError, match="num_pred must be >= module.rollout_steps = 3"):
         m.shared_step(batch, "train")
@@ -133,34 +114,34 @@ def test_rollout_training_lowers_the_loss(stage, previous, exp, compose_train, s
     assert meta["rollout_steps"] == 2 and meta["rollout_detach"] is False
 
 
-def test_warm_start_fine_tunes_the_stage_from_its_own_checkpoint(exp, compose_train, smoke_overrides,
-                                                                  smoke_data_root, caplog):
+def test_warm_start_fine_tunes_the_stage_from_its_own_checkpoint(stage_module_and_batch, exp, smoke_data_root,
+                                                                 caplog):
     primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
     trained = ck.model_state(ck.read_checkpoint(primary))
-    m, _ = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", "rollout.steps=2",
+    m, _ = stage_module_and_batch(exp, smoke_data_root, "primary", "rollout.steps=2",
                             f"warm_start={primary}")
     state = m.model.state_dict()
     assert all(torch.equal(state[k], v) for k, v in trained.items() if k.startswith(("primary.", "localizer.")))
     assert m.hparams["warm_start"] == str(primary)
     assert [p.requires_grad for p in m.model.primary.parameters()] and all(
         p.requires_grad for p in m.model.primary.parameters())
-    fresh, _ = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary")
+    fresh, _ = stage_module_and_batch(exp, smoke_data_root, "primary")
     assert not any(torch.equal(fresh.model.state_dict()[k], v) for k, v in trained.items()
                    if k.startswith("primary.") and v.ndim == 2)  # without it the primary starts afresh
     # a checkpoint of another stage is refused, and so is one of another architecture
     localizer = ck.best_checkpoint(exp / "smoke" / "localizer" / "checkpoints")
     with pytest.raises(Exception, match="checkpoint of stage 'localizer', but stage 'primary'"):
-        module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", f"warm_start={localizer}")
+        stage_module_and_batch(exp, smoke_data_root, "primary", f"warm_start={localizer}")
     with pytest.raises(Exception, match="incompatible with this run: model.primary"):
-        module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", f"warm_start={primary}",
+        stage_module_and_batch(exp, smoke_data_root, "primary", f"warm_start={primary}",
                          "model.ddpwm.primary.depth=2")
 
 
-def test_the_proprio_weight_adds_the_z_scored_proprio_error_of_the_foreground(exp, compose_train, smoke_overrides,
-                                                                             smoke_data_root):
+def test_the_proprio_weight_adds_the_z_scored_proprio_error_of_the_foreground(stage_module_and_batch, exp,
+                                                                              smoke_data_root):
     """``module.proprio_weight``: the primary's loss is the token MSE plus the weight times the MSE between the
     predicted and the true proprio in z-scored units; the term's gradient reaches the primary."""
-    m, batch = module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary",
+    m, batch = stage_module_and_batch(exp, smoke_data_root, "primary",
                                 "module.proprio_weight=2.0")
     assert m.hparams["proprio_weight"] == 2.0
     torch.manual_seed(0)
@@ -184,4 +165,4 @@ def test_the_proprio_weight_adds_the_z_scored_proprio_error_of_the_foreground(ex
     from hydra.errors import InstantiationException
 
     with pytest.raises((ValueError, InstantiationException), match="proprio_weight must be >= 0"):
-        module_and_batch(compose_train, smoke_overrides, exp, smoke_data_root, "primary", "module.proprio_weight=-1")
+        stage_module_and_batch(exp, smoke_data_root, "primary", "module.proprio_weight=-1")
