@@ -4,7 +4,6 @@ the loss of the mean falls on a tiny dataset."""
 
 import csv
 
-import hydra
 import pytest
 import torch
 
