@@ -1,0 +1,95 @@
+"""Paired comparison of planning runs on the same instances: is one model's final distance below another's?
+
+    python -m ddpwm.analysis.paired --run nothing=OUT/nothing/results.json --run ddpwm=PLAN/results.json \
+        --run dense=PLAN2/results.json --metric chamfer --json docs/results/paired/rope.json
+
+Each run is a ``results.json`` of ``plan.py`` (its ``episodes_detail``) or of ``ddpwm.analysis.oracle_plan``
+(``episodes``). Runs of one evaluation seed plan the same instances (episode n has seed ``seed * n + 1``), so two
+runs are compared episode by episode on the episodes they share (matched by seed; a run may have fewer): the mean
+paired difference of the final ``--metric`` and its standard error, and how many episodes each side wins. The
+first run is the reference every other is compared with, and every pair of the others is compared too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from ddpwm.analysis.common import markdown_table, write_json
+
+
+def episode_metrics(results: dict[str, Any], metric: str, path: str = "results.json") -> dict[int, float]:
+    """``{episode seed: final metric}`` of a plan.py or oracle_plan results file."""
+    episodes = results.get("episodes_detail", results.get("episodes"))
+    if not isinstance(episodes, list):
+        raise ValueError(f"{path}: no per-episode list (expected 'episodes_detail' or 'episodes')")
+    out = {}
+    for e in episodes:
+        if metric not in e.get("final", {}):
+            raise ValueError(f"{path}: episode {e.get('index')} has no final {metric!r}; it has "
+                             f"{sorted(e.get('final', {}))}")
+        out[int(e["seed"])] = float(e["final"][metric])
+    return out
+
+
+def mean_se(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (NaN s.e. below two values)."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, float("nan")
+    var = sum((v - mean) ** 2 for v in values) / (n - 1)
+    return mean, math.sqrt(var / n)
+
+
+def compare(a: dict[int, float], b: dict[int, float]) -> dict[str, Any]:
+    """Paired difference b - a on the shared episodes: mean, s.e., z = mean / s.e., and the episodes each wins."""
+    shared = sorted(set(a) & set(b))
+    if not shared:
+        raise ValueError("the two runs share no episode (different evaluation seeds?)")
+    diff = [b[s] - a[s] for s in shared]
+    mean, se = mean_se(diff)
+    return {"episodes": len(shared), "mean_a": mean_se([a[s] for s in shared])[0],
+            "mean_b": mean_se([b[s] for s in shared])[0], "diff": mean, "diff_se": se,
+            "z": mean / se if se and se == se else float("nan"),
+            "b_lower": sum(d < 0 for d in diff), "b_higher": sum(d > 0 for d in diff)}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.paired", description=__doc__.split("\n")[0])
+    p.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
+                   help="a results.json; the first is the reference (repeat, at least two)")
+    p.add_argument("--metric", default="chamfer", help="the episodes' final metric (chamfer, pos_dist, ...)")
+    p.add_argument("--json", default=None, help="write the comparison here (atomically)")
+    args = p.parse_args(argv)
+    runs: dict[str, dict[int, float]] = {}
+    for spec in args.run:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            p.error(f"--run {spec!r}: expected NAME=PATH")
+        if name in runs:
+            p.error(f"--run {name!r} given twice")
+        runs[name] = episode_metrics(json.loads(Path(path).read_text()), args.metric, path)
+    if len(runs) < 2:
+        p.error("give at least two --run")
+    per_run = {n: dict(zip(("mean", "se"), mean_se(list(v.values())), strict=True), episodes=len(v))
+               for n, v in runs.items()}
+    pairs = [{"a": a, "b": b, **compare(runs[a], runs[b])} for a, b in itertools.combinations(runs, 2)]
+    out = {"metric": args.metric, "runs": per_run, "pairs": pairs}
+    print(markdown_table(["run", "episodes", f"mean {args.metric}", "s.e."],
+                         [[n, r["episodes"], r["mean"], r["se"]] for n, r in per_run.items()]))
+    print()
+    print(markdown_table(["b vs a", "shared episodes", "mean b - a", "s.e.", "z", "b lower / higher"],
+                         [[f"{q['b']} vs {q['a']}", q["episodes"], q["diff"], q["diff_se"], q["z"],
+                           f"{q['b_lower']} / {q['b_higher']}"] for q in pairs]))
+    if args.json:
+        write_json(args.json, out)
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,47 @@
+"""``ddpwm.analysis.paired``: episode-by-episode comparison of planning runs, matched by episode seed."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ddpwm.analysis import paired
+
+
+def write(path, key, finals, seeds):
+    path.write_text(json.dumps({key: [{"index": i, "seed": s, "final": {"chamfer": f}}
+                                      for i, (s, f) in enumerate(zip(seeds, finals, strict=True))]}))
+    return path
+
+
+def test_pairs_are_matched_by_seed_and_the_difference_is_its_mean_and_standard_error(tmp_path):
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(0, 2, 8), rng.uniform(0, 2, 8)
+    seeds = [99 * n + 1 for n in range(8)]
+    # the oracle_plan layout for the reference, plan.py's for the other, which has only the first 6 episodes
+    # and lists them in another order
+    ra = write(tmp_path / "a.json", "episodes", a.tolist(), seeds)
+    rb = write(tmp_path / "b.json", "episodes_detail", b[:6][::-1].tolist(), seeds[:6][::-1])
+    out = paired.main(["--run", f"nothing={ra}", "--run", f"model={rb}", "--json", str(tmp_path / "out.json")])
+    (pair,) = out["pairs"]
+    d = b[:6] - a[:6]
+    assert pair["episodes"] == 6 and pair["a"] == "nothing" and pair["b"] == "model"
+    assert pair["diff"] == pytest.approx(d.mean())
+    assert pair["diff_se"] == pytest.approx(d.std(ddof=1) / np.sqrt(6))
+    assert pair["b_lower"] == int((d < 0).sum()) and pair["b_higher"] == int((d > 0).sum())
+    assert out["runs"]["nothing"]["episodes"] == 8 and out["runs"]["nothing"]["mean"] == pytest.approx(a.mean())
+    assert json.loads((tmp_path / "out.json").read_text())["pairs"][0]["diff"] == pytest.approx(d.mean())
+
+
+def test_runs_that_cannot_be_compared_are_refused_with_the_reason(tmp_path):
+    ra = write(tmp_path / "a.json", "episodes", [1.0, 2.0], [1, 100])
+    other_seed = write(tmp_path / "b.json", "episodes", [1.0, 2.0], [2, 3])
+    with pytest.raises(ValueError, match="share no episode"):
+        paired.main(["--run", f"a={ra}", "--run", f"b={other_seed}"])
+    with pytest.raises(ValueError, match="no final 'pos_dist'.*chamfer"):
+        paired.main(["--run", f"a={ra}", "--run", f"b={ra}", "--metric", "pos_dist"])
+    (tmp_path / "c.json").write_text(json.dumps({"metrics": {}}))
+    with pytest.raises(ValueError, match="c.json: no per-episode list"):
+        paired.main(["--run", f"a={ra}", "--run", f"c={tmp_path / 'c.json'}"])
+    with pytest.raises(SystemExit):
+        paired.main(["--run", f"a={ra}"])
