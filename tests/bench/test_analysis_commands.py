@@ -162,13 +162,13 @@ def test_bg_pca_of_encoders_without_a_world_model(tiny_world, tmp_path):
 
 
 def test_encoder_updates_keep_only_the_patches_whose_pixels_did_not_change():
-    from ddpwm.analysis.landscape import PixelPatches
+    from ddpwm.models.encoders import PixelPatchEncoder
     from ddpwm.models.encoders.ssl import changed_patches
 
     before = torch.zeros(2, 3, 32, 32, dtype=torch.uint8)
     after = before.clone()
     after[0, :, :8, :8] = 255  # one patch of 16 changes in the first pair, none in the second
-    enc = PixelPatches(32, 8)
+    enc = PixelPatchEncoder(32, 8)
     upd = bg_pca.encoder_updates(enc, before, after)
     assert upd.shape == (15 + 16, 192)
     assert int((~changed_patches(before, after, 32, 8, 0.02)).sum()) == 31
