@@ -13,9 +13,8 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 
-from ddpwm.models.encoders.base import ObservationEncoder, register_encoder
+from ddpwm.models.encoders.base import ObservationEncoder, register_encoder, unfold_patches
 
 
 class PixelPatchEncoder(ObservationEncoder):
@@ -26,7 +25,7 @@ class PixelPatchEncoder(ObservationEncoder):
         self.name = f"pixels-{image_size}px-p{patch_size}"
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        return F.unfold(x, kernel_size=self.patch_size, stride=self.patch_size).transpose(1, 2)  # (B, N, 3*p*p)
+        return unfold_patches(x, self.patch_size)  # (B, N, 3*p*p)
 
 
 @register_encoder("pixels")
