@@ -1,13 +1,15 @@
 """Paired comparison of planning runs on the same instances: is one model's final distance below another's?
 
     python -m ddpwm.analysis.paired --run nothing=OUT/nothing/results.json --run ddpwm=PLAN/results.json \
-        --run dense=PLAN2/results.json --metric chamfer --json docs/results/paired/rope.json
+        --run dense=PLAN2/results.json --metric chamfer --json OUT/rope_paired.json \
+        --record docs/results/paired.json --record-task rope --record-setting cpu112 --record-seed 0
 
 Each run is a ``results.json`` of ``plan.py`` (its ``episodes_detail``) or of ``ddpwm.analysis.oracle_plan``
 (``episodes``). Runs of one evaluation seed plan the same instances (episode n has seed ``seed * n + 1``), so two
 runs are compared episode by episode on the episodes they share (matched by seed; a run may have fewer): the mean
 paired difference of the final ``--metric`` and its standard error, and how many episodes each side wins. The
 first run is the reference every other is compared with, and every pair of the others is compared too.
+``--record`` appends every pair to the results table ``paired`` (``ddpwm.utils.results``), which the docs render.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ddpwm.analysis.common import markdown_table, write_json
+from ddpwm.utils.results import append_record
 
 
 def episode_metrics(results: dict[str, Any], metric: str, path: str = "results.json") -> dict[int, float]:
@@ -65,7 +68,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                    help="a results.json; the first is the reference (repeat, at least two)")
     p.add_argument("--metric", default="chamfer", help="the episodes' final metric (chamfer, pos_dist, ...)")
     p.add_argument("--json", default=None, help="write the comparison here (atomically)")
+    p.add_argument("--record", default=None, help="append every pair to this results file (table 'paired')")
+    p.add_argument("--record-task", default=None, help="the runs' task (with --record)")
+    p.add_argument("--record-setting", default=None, help="the runs' evaluation setting, as in planning.json")
+    p.add_argument("--record-variant", default=None, help="the models' variant, as in planning.json")
+    p.add_argument("--record-seed", type=int, default=None, help="the models' training seed")
     args = p.parse_args(argv)
+    if args.record and not (args.record_task and args.record_setting):
+        p.error("--record needs --record-task and --record-setting (the rows' names in docs/results/paired.json)")
     runs: dict[str, dict[int, float]] = {}
     for spec in args.run:
         name, sep, path = spec.partition("=")
@@ -88,6 +98,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                            f"{q['b_lower']} / {q['b_higher']}"] for q in pairs]))
     if args.json:
         write_json(args.json, out)
+    if args.record:
+        for q in pairs:
+            append_record(args.record, "paired", {
+                "task": args.record_task, "setting": args.record_setting, "variant": args.record_variant,
+                "seed": args.record_seed, "metric": args.metric, **q})
     return out
 
 

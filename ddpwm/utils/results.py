@@ -58,6 +58,16 @@ TABLES: dict[str, dict[str, Any]] = {
                    "c90": (int,), "c95": (int,), "c99": (int,), "dim": (int,)},
         "key": ("task", "encoder", "seed"),
     },
+    # two planning runs compared episode by episode (python -m ddpwm.analysis.paired --record): b - a of the
+    # final ``metric`` on the ``episodes`` both planned (matched by episode seed), its standard error, z, and the
+    # episodes where b ended lower / higher; task, setting and variant name the runs as in "planning"
+    "paired": {
+        "fields": {"task": (str,), "setting": (str,), "variant": (str, type(None)), "seed": (int, type(None)),
+                   "metric": (str,), "a": (str,), "b": (str,), "episodes": (int,),
+                   "mean_a": (float,), "mean_b": (float,), "diff": (float,), "diff_se": (float,), "z": (float,),
+                   "b_lower": (int,), "b_higher": (int,)},
+        "key": ("task", "setting", "variant", "seed", "metric", "a", "b"),
+    },
 }
 _BLOCK = re.compile(r"(<!-- results:(?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- /results:(?P=name) -->)", re.S)
 

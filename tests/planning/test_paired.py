@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ddpwm.analysis import paired
+from ddpwm.utils.results import read_records, render_doc
 
 
 def write(path, key, finals, seeds):
@@ -45,3 +46,25 @@ def test_runs_that_cannot_be_compared_are_refused_with_the_reason(tmp_path):
         paired.main(["--run", f"a={ra}", "--run", f"c={tmp_path / 'c.json'}"])
     with pytest.raises(SystemExit):
         paired.main(["--run", f"a={ra}"])
+
+
+def test_recorded_pairs_are_rows_of_the_paired_table_and_a_rerun_replaces_them(tmp_path):
+    seeds = [99 * n + 1 for n in range(4)]
+    ra = write(tmp_path / "a.json", "episodes", [1.0, 2.0, 3.0, 4.0], seeds)
+    rb = write(tmp_path / "b.json", "episodes_detail", [0.5, 2.5, 2.0, 3.0], seeds)
+    rc = write(tmp_path / "c.json", "episodes_detail", [1.5, 1.0, 3.5, 4.0], seeds)
+    rec = tmp_path / "results" / "paired.json"
+    args = ["--run", f"nothing={ra}", "--run", f"ddpwm={rb}", "--run", f"dense={rc}", "--record", str(rec),
+            "--record-task", "rope", "--record-setting", "cpu112", "--record-seed", "0"]
+    paired.main(args)
+    paired.main(args)  # the same rows again: replaced, not duplicated
+    rows = read_records(rec)
+    assert sorted((r["a"], r["b"]) for r in rows) == [("ddpwm", "dense"), ("nothing", "ddpwm"), ("nothing", "dense")]
+    row = next(r for r in rows if (r["a"], r["b"]) == ("nothing", "ddpwm"))
+    assert row["diff"] == pytest.approx(-0.5) and (row["b_lower"], row["b_higher"]) == (3, 1)
+    assert row["task"] == "rope" and row["variant"] is None and row["metric"] == "chamfer"
+    doc = tmp_path / "doc.md"
+    doc.write_text("<!-- results:paired -->\n<!-- /results:paired -->\n")
+    assert render_doc(doc) == ["paired"] and "| rope | cpu112 |" in doc.read_text()
+    with pytest.raises(SystemExit):  # a row needs its task and setting
+        paired.main(["--run", f"a={ra}", "--run", f"b={rb}", "--record", str(rec)])
