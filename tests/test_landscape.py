@@ -108,6 +108,13 @@ def test_baselines_alone_and_the_objective_named_in_the_records(tmp_path):
              "record_encoder=ssl-jepa-32px"])
     names = sorted(r["encoder"] for r in json.loads(rec.read_text()))
     assert names == ["pixels", "ssl-jepa-32px"]
+    # a pixels variant selected beside the pixels baseline: both measured, the baseline's row left as it was
+    pixels_row = next(r for r in json.loads(rec.read_text()) if r["encoder"] == "pixels")
+    result = ls.main([*small, "encoder=pixels", "encoder.image_size=32", "encoder.blur_sigma=4", "baselines=[pixels]"])
+    assert set(result["encoders"]) == {"pixels", "pixels*"}
+    assert result["encoders"]["pixels*"]["encoder"] == "pixels-32px-p8-blur4w1"
+    rows = {r["encoder"]: r for r in json.loads(rec.read_text())}
+    assert rows["pixels"] == pixels_row and rows["pixels-32px-p8-blur4w1"]["seed"] is None
 
 
 def test_landscape_on_rope_scores_against_the_chamfer_distance(tmp_path):

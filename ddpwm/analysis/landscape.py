@@ -309,7 +309,10 @@ def compose(overrides: list[str]) -> tuple[DictConfig, dict[str, Any]]:
                 encoders[name] = hydra_compose(config_name="landscape", overrides=base + [f"encoder={name}"]).encoder
         if cfg.get("encoder") is not None:  # labelled by its group option, as the baselines
             chosen = [o.split("=", 1)[1] for o in overrides if o.lstrip("+").startswith("encoder=")]
-            encoders[chosen[-1] if chosen else DEFAULT_ENCODER] = cfg.encoder
+            label = chosen[-1] if chosen else DEFAULT_ENCODER
+            if label in encoders:  # e.g. encoder=pixels with its own settings beside the pixels baseline
+                label = f"{label}*"  # not a baseline: recorded under the encoder's own name
+            encoders[label] = cfg.encoder
     return cfg, encoders
 
 

@@ -54,3 +54,24 @@ def test_a_stage_trained_on_pixels_rebuilds_them_from_its_checkpoint(cfg_train, 
     z = wm.encode(imgs, torch.zeros(2, 2, 2))
     assert z["visual"].shape == (2, 2, 49, 192)
     assert torch.equal(z["visual"][:, 0], PixelPatchEncoder(56, 8)(imgs[:, 0]))
+
+
+def test_the_blurred_copy_adds_each_patchs_blurred_mean_colour_weighted_per_pixel():
+    from ddpwm.models.encoders.pixels import gaussian_blur
+
+    plain = build_encoder({"kind": "pixels", "image_size": 16, "patch_size": 8})
+    enc = build_encoder({"kind": "pixels", "image_size": 16, "patch_size": 8, "blur_sigma": 2, "blur_weight": 3})
+    img = torch.zeros(1, 3, 16, 16)
+    img[0, 0, 2:5, 2:5] = 1.0  # a red square in patch 0
+    z = enc(img)  # (1, 4, 195)
+    assert enc.embed_dim == 195 and z.shape == (1, 4, 195) and enc.name == "pixels-16px-p8-blur2w3"
+    assert torch.equal(z[..., :192], plain(img)) and enc.cache_key() != plain.cache_key()
+    x = img * 2 - 1  # the encoder's input normalisation (DINO-WM's, [-1, 1])
+    blurred = gaussian_blur(x, 2.0)
+    expected = blurred[0, :, :8, 8:].mean((1, 2)) * 3 * 8  # patch 1 (top right): the blur leaks into it
+    assert torch.allclose(z[0, 1, 192:], expected, atol=1e-5) and z[0, 1, 192].item() > -24.0
+    assert torch.equal(plain(img)[0, 1], torch.full((192,), -1.0))  # ... where the raw pixels saw nothing
+    flat = enc(torch.full((1, 3, 16, 16), 0.5))  # a constant frame stays constant: the kernel sums to 1
+    assert torch.allclose(flat[..., 192:], torch.zeros(1, 4, 3), atol=1e-5)
+    with pytest.raises(ValueError, match="blur_sigma=-1"):
+        build_encoder({"kind": "pixels", "image_size": 16, "patch_size": 8, "blur_sigma": -1})
