@@ -26,9 +26,10 @@ warm_start: null
 # encoder checkpoint for encoder=ssl (pretrain.py writes outputs/<experiment_name>/encoder/encoder.pt)
 ckpt: null
 
-# multi-step (rollout) training of the primary and lrm stages (ddpwm/training/ddpwm_stages.py): steps 1 = one step
-# ahead with teacher forcing (the reference); n > 1 unrolls each window n steps on the model's own predictions and
-# trains on the mean of the n losses (windows of num_hist + n frames); detach: cut the gradient at each fed-back frame
+# multi-step (rollout) training of the primary, lrm and dense stages (ddpwm/training/ddpwm_stages.py and
+# dense_stage.py): steps 1 = one step ahead with teacher forcing (the reference); n > 1 unrolls each window n steps
+# on the model's own predictions and trains on the mean of the n losses (windows of num_hist + n frames); detach:
+# cut the gradient at each fed-back frame
 rollout:
   steps: 1
   detach: false

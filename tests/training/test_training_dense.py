@@ -56,3 +56,30 @@ def test_warm_start_loads_the_trained_weights_and_refuses_another_architecture(d
     with pytest.raises((CheckpointError, InstantiationException), match="depth"):
         stage_module_and_batch(root, smoke_data_root, "dense", f"warm_start={ckpt}",
                                "model.dense.depth=2")
+
+
+def test_rollout_steps_continue_on_the_models_own_predictions(dense_ckpt, stage_module_and_batch, smoke_data_root):
+    root, ckpt = dense_ckpt
+    m, batch = stage_module_and_batch(root, smoke_data_root, "dense", "rollout.steps=2", f"warm_start={ckpt}")
+    assert m.rollout_steps == 2 and m.hparams["rollout_steps"] == 2
+    loss = m.shared_step(batch, "train")
+    with torch.no_grad():  # written out: step 2 feeds the predicted frame back as WorldModel.rollout does
+        visual, proprio, action = m.inputs(batch)
+        H = m.settings["num_hist"]
+        assert visual.shape[1] == H + 2  # windows of num_hist + rollout steps frames
+        win = m.model.embed(visual[:, :H], proprio[:, :H], action[:, :H])  # (B, H, N, D)
+        first = m.model(win)[:, -1]
+        nxt = m.model.split(first[..., : m.model.visual_dim + m.model.cfg.proprio_emb_dim])
+        fed = tile_tokens(nxt["visual"][:, None], nxt["proprio"][:, None], m.model.action_encoder(action[:, H : H + 1]))
+        second = m.model(torch.cat([win, fed], 1)[:, -H:])[:, -1]
+        target = tile_tokens(visual[:, H + 1 : H + 2], m.model.proprio_encoder(proprio[:, H + 1 : H + 2]))[:, 0]
+        step2 = torch.nn.functional.mse_loss(second[..., : target.shape[-1]], target)
+        # the same rollout from the model's own interface (its planning path)
+        zs = {"visual": visual[:, :H], "proprio": m.model.proprio_encoder(proprio[:, :H])}
+        hist = action[:, : H - 1] if H > 1 else None
+        planned = m.model.rollout(zs, action[:, H - 1 : H + 1], hist)
+    torch.testing.assert_close(m.logged["loss_step2"], step2, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(planned["visual"][:, 1], second[..., : m.model.visual_dim], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(loss, (m.logged["loss_step1"] + step2) / 2, atol=1e-5, rtol=1e-4)
+    with pytest.raises((ValueError, InstantiationException), match="rollout_steps must be an integer >= 1"):
+        stage_module_and_batch(root, smoke_data_root, "dense", "module.rollout_steps=0")

@@ -11,5 +11,7 @@ module:
   label_threshold: null   # pixel threshold of the fg/bg MSE split in the logs (0.1)
   proprio_weight: 0.0     # + this x MSE of the predicted proprio in z-scored units (0: DINO-WM's loss)
   warm_start: ${warm_start}   # train.yaml's: a dense checkpoint to fine-tune from
+  rollout_steps: ${rollout.steps}   # train.yaml's rollout: 1 = teacher forcing (DINO-WM)
+  rollout_detach: ${rollout.detach}
 data:
-  num_pred: 1
+  num_pred: ${rollout.steps}        # windows of num_hist + rollout.steps frames
