@@ -43,7 +43,8 @@ from ddpwm.models.labels import subpatch_change_labels
 from ddpwm.models.lrm import assemble
 from ddpwm.models.primary import gather_tokens, sparse_size
 from ddpwm.training.base import StageModule
-from ddpwm.training.metrics import check_proprio_weight, mask_metrics, masked_mse, zscored_proprio_mse
+from ddpwm.training.metrics import (check_proprio_weight, check_rollout_steps, mask_metrics, masked_mse,
+                                    zscored_proprio_mse)
 
 HISTORY_MODES = ("all", "last")
 
@@ -72,8 +73,7 @@ class DDPWMStageModule(StageModule):
                  warm_start: str | None = None, **stage_args: Any):
         if history not in HISTORY_MODES:
             raise ValueError(f"module.history must be one of {HISTORY_MODES}, got {history!r}")
-        if isinstance(rollout_steps, bool) or not isinstance(rollout_steps, int) or rollout_steps < 1:
-            raise ValueError(f"module.rollout_steps must be an integer >= 1, got {rollout_steps!r}")
+        rollout_steps = check_rollout_steps(rollout_steps)
         if rollout_steps > 1 and self.stage == "localizer":
             raise ValueError("module.rollout_steps > 1 is for the primary and lrm stages: the localizer is trained on "
                              "real frames (its labels need them)")

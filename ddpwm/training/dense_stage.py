@@ -24,7 +24,7 @@ from ddpwm.models.dense import DenseConfig, DenseWM
 from ddpwm.models.embeddings import tile_tokens
 from ddpwm.models.labels import subpatch_change_labels
 from ddpwm.training.base import StageModule
-from ddpwm.training.metrics import check_proprio_weight, masked_mse, zscored_proprio_mse
+from ddpwm.training.metrics import check_proprio_weight, check_rollout_steps, masked_mse, zscored_proprio_mse
 
 
 class DenseModule(StageModule):
@@ -38,8 +38,7 @@ class DenseModule(StageModule):
                  lr: float | None = None, proprio_weight: float = 0.0, warm_start: str | None = None,
                  rollout_steps: int = 1, rollout_detach: bool = False):
         proprio_weight = check_proprio_weight(proprio_weight)
-        if isinstance(rollout_steps, bool) or not isinstance(rollout_steps, int) or rollout_steps < 1:
-            raise ValueError(f"module.rollout_steps must be an integer >= 1, got {rollout_steps!r}")
+        rollout_steps = check_rollout_steps(rollout_steps)
         extra = {"proprio_weight": proprio_weight} if proprio_weight else {}
         if warm_start:
             extra["warm_start"] = str(warm_start)

@@ -38,6 +38,13 @@ def check_proprio_weight(weight: float) -> float:
     return float(weight)
 
 
+def check_rollout_steps(steps: int) -> int:
+    """``module.rollout_steps`` if it is an integer >= 1, else a clear error."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"module.rollout_steps must be an integer >= 1, got {steps!r}")
+    return steps
+
+
 def zscored_proprio_mse(proprio_encoder: torch.nn.Module, pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
     """MSE between predicted and true proprio embeddings (..., Dp), both mapped back to z-scored proprio by the
     embedding's least-squares inverse (``StepEmbedding.invert``): 1 is the error of predicting the mean, whatever

@@ -17,9 +17,8 @@ and around the patches whose pixels changed.
 
 from __future__ import annotations
 
-from typing import Any
-
 import math
+from typing import Any
 
 import torch
 import torch.nn.functional as F
