@@ -86,6 +86,8 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
                   # the scale the embedding-space cost sees the proprio at (a small one: the proprio hardly counts)
                   "proprio_embedding_singular_values": [float(v) for v in torch.linalg.svdvals(
                       models[name][0].proprio_encoder.proj.weight.detach().float())],
+                  "action_embedding_singular_values": [float(v) for v in torch.linalg.svdvals(
+                      models[name][0].action_encoder.proj.weight.detach().float())],
                   "kind": models[name][1]["kind"], "checkpoint": models[name][1]["path"]} for name, c in counts.items()}
     return {
         "results": res,

@@ -24,6 +24,14 @@ class StepEmbedding(nn.Module):
             raise ValueError(f"expected last dim {self.in_dim}, got shape {tuple(x.shape)}")
         return self.proj(x)
 
+    @torch.no_grad()
+    def make_orthogonal_(self, generator: torch.Generator | None = None) -> None:
+        """Set the map to a random one with orthonormal columns (every singular value 1) and zero bias: a
+        well-conditioned embedding, so ``invert`` of a predicted embedding does not amplify its error. With
+        ``emb_dim < in_dim`` the rows are orthonormal instead (a projection: some directions are dropped)."""
+        nn.init.orthogonal_(self.proj.weight, generator=generator)  # (emb_dim, in_dim), W^T W = I when emb >= in
+        self.proj.bias.zero_()
+
     def invert(self, y: torch.Tensor) -> torch.Tensor:
         """Least-squares inverse: embeddings (..., emb_dim) -> the vectors (..., in_dim) they embed, exact for an
         embedded vector when the map has full column rank; a predicted embedding is projected onto the map's range.

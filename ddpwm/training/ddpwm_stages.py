@@ -47,6 +47,7 @@ from ddpwm.training.metrics import (check_proprio_weight, check_rollout_steps, m
                                     zscored_proprio_mse)
 
 HISTORY_MODES = ("all", "last")
+STEP_EMBEDDINGS = ("learned", "fixed")
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +59,10 @@ class DDPWMStageModule(StageModule):
         history: "all" (every history length 1..num_hist, as the reference) or "last" (num_hist only).
         labels: ``{"mode": "pixel" | "feature", "threshold": float | None, "granularity": "subpatch" | "patch"}``
             for ``subpatch_change_labels`` ("patch": the patch-level localizer of Table 7).
-        warm_start: a checkpoint of this same stage whose trained modules (``stage_prefixes(stage)``) start this
-            run instead of a fresh initialisation, e.g. to fine-tune a one-step primary with ``rollout.steps=3``;
-            the frozen earlier stages still come from ``init_from`` (or the experiment's previous stage).
+        warm_start: a checkpoint of this stage or a later one (which holds this stage's modules, e.g. a zoo
+            entry) whose trained modules (``stage_prefixes(stage)``) start this run instead of a fresh
+            initialisation, e.g. to fine-tune a one-step primary with ``rollout.steps=3``; the frozen earlier
+            stages still come from ``init_from`` (or the experiment's previous stage).
     """
 
     #: model parameters (prefixes) and model-config keys loaded from the previous stage
@@ -95,12 +97,14 @@ class DDPWMStageModule(StageModule):
         self.val_mask_metrics = mask_metrics("val/")
 
     def load_warm_start(self, path: str) -> None:
-        """Start this stage's modules from ``path``, a checkpoint of the same stage, encoder, data settings and
-        model architecture (refused otherwise). Warns when its frozen earlier stages differ from the ones loaded
+        """Start this stage's modules from ``path``, a checkpoint of this stage or a later one with the same
+        encoder, data settings and model architecture (refused otherwise). Warns when its frozen earlier stages differ from the ones loaded
         here: its modules were then trained on another localizer's masks or another primary's foreground."""
         ckpt = ck.read_checkpoint(path, "warm_start=")
         meta = ckpt["hyper_parameters"]
-        ck.check_compatible(path, meta, stage=self.stage, data=self.settings,
+        later = list(STAGE_MODULES)[list(STAGE_MODULES).index(self.stage):]  # which hold this stage's modules too
+        ck.check_compatible(path, meta, stage=meta["stage"] if meta.get("stage") in later else self.stage,
+                            data=self.settings,
                             encoder_key=self.hparams.encoder["cache_key"], model=self.hparams.model)
         ck.load_parts(self.model, ckpt, stage_prefixes(self.stage), path)
         state = ck.model_state(ckpt)
@@ -235,18 +239,38 @@ class DDPWMStageModule(StageModule):
 
 
 class LocalizerModule(DDPWMStageModule):
-    """Stage 1: fusion + localizer + action/proprio embeddings, BCE-with-logits with ``pos_weight``."""
+    """Stage 1: fusion + localizer + action/proprio embeddings, BCE-with-logits with ``pos_weight``.
+
+    ``embeddings``: "learned" (the reference) trains the action and proprio embeddings with the localizer's loss
+    alone, which keeps what decides *where* the frame changes and may shrink the other directions towards zero;
+    every later stage reads the action and predicts the next proprio through these frozen maps (and the planner's
+    z-scored proprio cost inverts the proprio one). "fixed" sets both to random maps with orthonormal columns
+    (seeded by ``seed``) and does not train them: well conditioned, they pass every direction of the action and
+    the proprio on to the stages after.
+    """
 
     stage = "localizer"
 
-    def __init__(self, *args, pos_weight: float = 10.0, **kwargs):
-        super().__init__(*args, pos_weight=pos_weight, **kwargs)
+    def __init__(self, *args, pos_weight: float = 10.0, embeddings: str = "learned", seed: int = 0, **kwargs):
+        if embeddings not in STEP_EMBEDDINGS:
+            raise ValueError(f"module.embeddings must be one of {STEP_EMBEDDINGS}, got {embeddings!r}")
+        fixed = {"embeddings": "fixed", "seed": int(seed)} if embeddings == "fixed" else {}
+        super().__init__(*args, pos_weight=pos_weight, **fixed, **kwargs)
         self.register_buffer("pos_weight", torch.tensor(float(pos_weight)), persistent=False)
+        if fixed:  # after any warm start, which loads the embeddings these replace
+            gen = torch.Generator().manual_seed(int(seed))
+            for emb in self.step_embeddings():
+                emb.make_orthogonal_(gen)
+
+    def step_embeddings(self) -> tuple[nn.Module, ...]:
+        return self.model.proprio_encoder, self.model.action_encoder
 
     def trainable_modules(self) -> list[nn.Module]:
         mods = self.model.stage_modules("localizer")
+        fixed = self.step_embeddings() if self.hparams.get("embeddings") == "fixed" else ()
         # with num_hist = 1 there is no history to fuse (z'_t = z_t): the fusion layer gets no gradient
-        return [m for m in mods if not (m is self.model.fusion and self.settings["num_hist"] == 1)]
+        return [m for m in mods if not (m is self.model.fusion and self.settings["num_hist"] == 1)
+                and not any(m is e for e in fixed)]
 
     def shared_step(self, batch, split):
         w = self.windows(batch)

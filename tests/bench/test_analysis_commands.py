@@ -57,6 +57,8 @@ def test_openloop(tiny_world, tmp_path):
         assert len(r["proprio_mse"]) == 3 and all(v > 0 for v in r["proprio_mse"])
         sv = r["proprio_embedding_singular_values"]
         assert len(sv) == 2 and sv == sorted(sv, reverse=True) and sv[-1] > 0  # the tiny world's 2-d proprio
+        sa = r["action_embedding_singular_values"]
+        assert len(sa) == 2 and sa == sorted(sa, reverse=True) and sa[-1] > 0  # the tiny world's 2-d action
     # naive sparse copies the background, DDP-WM corrects it: same foreground, so their token errors differ
     assert res["results"]["naive_sparse"]["latent_mse"] != res["results"]["ddpwm"]["latent_mse"]
     assert res["decoder_output_px"] == 64

@@ -136,6 +136,58 @@ def test_warm_start_fine_tunes_the_stage_from_its_own_checkpoint(stage_module_an
                          "model.ddpwm.primary.depth=2")
 
 
+def test_warm_start_takes_this_stages_modules_from_a_later_stages_checkpoint(stage_module_and_batch, exp,
+                                                                               smoke_data_root):
+    """A later stage's checkpoint (e.g. a zoo entry) holds the earlier stages' modules: the localizer stage can
+    start from a primary checkpoint, and takes only its own modules from it."""
+    primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
+    trained = ck.model_state(ck.read_checkpoint(primary))
+    m, _ = stage_module_and_batch(exp, smoke_data_root, "localizer", f"warm_start={primary}")
+    state = m.model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in trained.items()
+               if k.startswith(("localizer.", "proprio_encoder.", "action_encoder.")))
+    assert not any(torch.equal(state[k], v) for k, v in trained.items() if k.startswith("primary.") and v.ndim == 2)
+
+
+def test_fixed_step_embeddings_are_orthonormal_and_are_not_trained(stage_module_and_batch, exp, smoke_data_root,
+                                                                  compose_train, smoke_overrides, train_script):
+    """``module.embeddings=fixed``: the localizer stage replaces the action and proprio embeddings (also
+    warm-started ones) by seeded maps with unit singular values, keeps them out of training, and the later stages
+    load them."""
+    names = ("proprio_encoder", "action_encoder")
+    primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
+    learned = ck.model_state(ck.read_checkpoint(primary))
+    m, _ = stage_module_and_batch(exp, smoke_data_root, "localizer", "module.embeddings=fixed",
+                                  f"warm_start={primary}", "seed=3")
+    for name in names:
+        w, old = getattr(m.model, name).proj.weight.detach(), learned[f"{name}.proj.weight"]
+        assert not torch.allclose(w, old)
+        torch.testing.assert_close(torch.linalg.svdvals(w), torch.ones(min(w.shape)))
+        assert not torch.linalg.svdvals(old).min() > 0.99  # the learned one was not orthonormal already
+        assert not any(p.requires_grad for p in getattr(m.model, name).parameters())
+    assert all(p.requires_grad for p in m.model.localizer.parameters())
+    assert m.hparams["embeddings"] == "fixed" and m.hparams["seed"] == 3
+    again, _ = stage_module_and_batch(exp, smoke_data_root, "localizer", "module.embeddings=fixed", "seed=3")
+    for name in names:  # seeded, whatever the warm start held
+        assert torch.equal(getattr(again.model, name).proj.weight, getattr(m.model, name).proj.weight)
+    default, _ = stage_module_and_batch(exp, smoke_data_root, "localizer")
+    assert all(p.requires_grad for name in names for p in getattr(default.model, name).parameters())
+    assert "embeddings" not in default.hparams
+    with pytest.raises(Exception, match="module.embeddings must be one of"):
+        stage_module_and_batch(exp, smoke_data_root, "localizer", "module.embeddings=frozen")
+    # trained: the stage's checkpoint keeps the maps, and the primary stage trained on it loads them unchanged
+    for stage, extra in (("localizer", ["module.embeddings=fixed"]), ("primary", [])):
+        train_script.train(compose_train(smoke_overrides(exp, smoke_data_root, f"stage={stage}",
+                                                         "experiment_name=fixed_embeddings", *extra)))
+    states = [ck.model_state(ck.read_checkpoint(ck.best_checkpoint(exp / "fixed_embeddings" / s / "checkpoints")))
+              for s in ("localizer", "primary")]
+    for name in names:
+        w = states[0][f"{name}.proj.weight"]
+        torch.testing.assert_close(torch.linalg.svdvals(w), torch.ones(min(w.shape)))
+        assert torch.count_nonzero(states[0][f"{name}.proj.bias"]) == 0
+        assert torch.equal(states[1][f"{name}.proj.weight"], w)
+
+
 def test_the_proprio_weight_adds_the_z_scored_proprio_error_of_the_foreground(stage_module_and_batch, exp,
                                                                               smoke_data_root):
     """``module.proprio_weight``: the primary's loss is the token MSE plus the weight times the MSE between the

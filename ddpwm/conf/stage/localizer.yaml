@@ -12,6 +12,10 @@ module:
   labels: {mode: pixel, threshold: null, granularity: subpatch}   # pixel (0.1) from the frames, or feature (45) from the tokens;
   # granularity=patch trains the patch-level localizer of Table 7 (the baseline of python -m ddpwm.analysis.mask_quality)
   pos_weight: 10.0
+  # learned (reference): the localizer's loss trains the action and proprio embeddings; fixed: seeded random maps
+  # with orthonormal columns, not trained, so the later stages read every direction of the action and proprio
+  embeddings: learned
+  seed: ${seed}
 data:
   num_pred: 1
   return_visual: true     # pixel labels need the frames, also with the feature cache
