@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from ddpwm.analysis import ablation, bg_pca, cost_landscape, mask_quality, openloop
+from ddpwm.analysis import ablation, bg_pca, cost_landscape, embedding_probe, mask_quality, openloop
 from ddpwm.checkpoints import CheckpointError, load_ddpwm_checkpoint
 from ddpwm.data.split import split_episodes
 from ddpwm.data.windows import validation_windows
@@ -42,6 +42,25 @@ def test_mask_quality(tiny_world, tmp_path):
     assert 0 < hp["mean_changed"] < 16  # the fixture's localizer flags some patches, not all
     assert "IoU" in (tmp_path / "mask_quality.md").read_text()
     assert json.loads((tmp_path / "mask_quality.json").read_text())["samples"] == 8
+
+
+def test_embedding_probe(tiny_world, tmp_path):
+    c = tiny_world["ckpt"]
+    out = tmp_path / "probe.json"
+    res = embedding_probe.main(["--ckpt", f"ddpwm={c['lrm']}", "--ckpt", f"dense={c['dense']}",
+                                "--data", tiny_world["data"], "--samples", "200", "--json", str(out)])
+    base = res["baselines"]
+    for m in res["models"].values():
+        assert len(m["mse_by_rank"]) == len(m["action_embedding_singular_values"]) == 2  # the Wall dot's 2-d action
+        # all of the embedding's directions are the whole action, rotated: the same least-squares fit
+        assert m["mse_by_rank"][-1] == pytest.approx(base["proprio_and_action"], rel=1e-6, abs=1e-12)
+        assert all(len(v) == 2 for v in m["mse_by_rank"])
+    # the dot moves by its action: the action explains what the current position alone cannot
+    assert sum(base["proprio_and_action"]) < 0.5 * sum(base["proprio_only"])
+    assert json.loads(out.read_text())["samples"] == res["samples"] == 200
+    assert "leading 1 of the action embedding" in (tmp_path / "probe.md").read_text()
+    with pytest.raises(ValueError, match="too few"):
+        embedding_probe.probe({"dense": c["dense"]}, tiny_world["data"], samples=8)
 
 
 def test_openloop(tiny_world, tmp_path):
