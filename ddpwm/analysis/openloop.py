@@ -15,7 +15,8 @@ that frame: what the decoder alone contributes. Beside it, ``latent_mse`` gives 
 of the predicted visual tokens against the encoder's tokens of the true frames, per open-loop step (1..steps):
 where pixel counts are dominated by the decoder, it says at which step a model's predictions drift; and
 ``proprio_mse``, the same for the predicted proprio in z-scored units (``StepEmbedding.invert`` of the predicted
-embedding against the true frame's z-scored proprio: what a planner's proprio term in z-scored units sees). Without
+embedding against the true frame's z-scored proprio: what a planner's proprio term in z-scored units sees), and
+``proprio_mse_by_dim`` per step and proprio dim. Without
 ``--decoder`` only ``latent_mse`` is measured (no pixel counts). Writes ``openloop.json`` and ``openloop.md``
 into ``--out``.
 """
@@ -55,7 +56,7 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
     h = max(int(m["data"]["num_hist"]) for m in metas)
     counts = {name: [] for name in models}
     latent = {name: [] for name in models}  # per window batch: (B, steps) token MSE
-    proprio = {name: [] for name in models}  # per window batch: (B, steps) z-scored proprio MSE
+    proprio = {name: [] for name in models}  # per window batch: (B, steps, P) z-scored proprio squared error
     floor = []
     for win in validation_windows(data, ref, h + steps, samples, seed, batch_size):
         vis, pro, act = win["visual"], win["proprio"], win["action"]  # (B, h+steps, ...), act (B, h+steps-1, Da)
@@ -76,13 +77,14 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
                     counts[name].append(error_pixels(decoder(pred["visual"][:, -1]), target, threshold))
                 latent[name].append((pred["visual"].float() - true_future.float()).pow(2).mean(dim=(2, 3)))
                 pro_pred = wm.proprio_encoder.invert(pred["proprio"])  # (B, steps, P), z-scored as the model's input
-                proprio[name].append((pro_pred - pro[:, h : h + steps].float()).pow(2).mean(dim=-1))
+                proprio[name].append((pro_pred - pro[:, h : h + steps].float()).pow(2))
     def stat(c: list[torch.Tensor], fn: str) -> float | None:
         return float(getattr(torch.cat(c).float(), fn)()) if c else None
 
     res = {name: {"error_pixels_mean": stat(c, "mean"), "error_pixels_std": stat(c, "std"),
                   "latent_mse": [float(v) for v in torch.cat(latent[name]).mean(0)],
-                  "proprio_mse": [float(v) for v in torch.cat(proprio[name]).mean(0)],
+                  "proprio_mse": [float(v) for v in torch.cat(proprio[name]).mean(dim=(0, 2))],
+                  "proprio_mse_by_dim": [[float(v) for v in step] for step in torch.cat(proprio[name]).mean(0)],
                   # the scale the embedding-space cost sees the proprio at (a small one: the proprio hardly counts)
                   "proprio_embedding_singular_values": [float(v) for v in torch.linalg.svdvals(
                       models[name][0].proprio_encoder.proj.weight.detach().float())],

@@ -74,6 +74,9 @@ def test_openloop(tiny_world, tmp_path):
         assert 0 <= r["error_pixels_mean"] <= 64 * 64
         assert len(r["latent_mse"]) == 3 and all(v > 0 for v in r["latent_mse"])
         assert len(r["proprio_mse"]) == 3 and all(v > 0 for v in r["proprio_mse"])
+        by_dim = r["proprio_mse_by_dim"]  # (steps, P): its mean over the dims is proprio_mse
+        assert len(by_dim) == 3 and all(len(d) == 2 for d in by_dim)
+        assert [sum(d) / 2 for d in by_dim] == pytest.approx(r["proprio_mse"], rel=1e-5)
         sv = r["proprio_embedding_singular_values"]
         assert len(sv) == 2 and sv == sorted(sv, reverse=True) and sv[-1] > 0  # the tiny world's 2-d proprio
         sa = r["action_embedding_singular_values"]
