@@ -7,12 +7,24 @@ the DataModule chooses them, ``val_fraction`` / ``split_seed`` of ``ddpwm/conf/d
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 from typing import Any
 
 from ddpwm.utils.io import atomic_path, write_text_atomic
 from ddpwm.utils.results import markdown_table as _markdown_table
+
+
+def named_paths(ap: argparse.ArgumentParser, items: list[str], flag: str = "--ckpt") -> dict[str, str]:
+    """``["NAME=PATH", ...]`` of a repeated command-line option -> ``{NAME: PATH}`` (``ap.error`` otherwise)."""
+    out = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            ap.error(f"{flag} expects NAME=PATH, got {item!r}")
+        out[name] = path
+    return out
 
 
 def run_dir(path: str | Path) -> Path:

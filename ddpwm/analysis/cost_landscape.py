@@ -26,7 +26,7 @@ import math
 import numpy as np
 import torch
 
-from ddpwm.analysis.common import markdown_table, run_dir, save_figure, write_json
+from ddpwm.analysis.common import markdown_table, named_paths, run_dir, save_figure, write_json
 from ddpwm.checkpoints import load_world_model
 from ddpwm.data.windows import validation_windows
 from ddpwm.planning.config import EvalConfig
@@ -175,9 +175,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch-size", type=int, default=128)
     args = ap.parse_args(argv)
-    ckpts = dict(item.split("=", 1) for item in args.ckpt if "=" in item)
-    if len(ckpts) != len(args.ckpt):
-        ap.error("--ckpt expects NAME=PATH")
+    ckpts = named_paths(ap, args.ckpt)
     res = scan(ckpts, args.data, args.windows, args.grid, args.radius, args.horizon, args.alpha, args.cost_mask,
                args.seed, args.batch_size)
     out = run_dir(args.out)

@@ -20,7 +20,7 @@ import argparse
 
 import torch
 
-from ddpwm.analysis.common import markdown_table, write_json
+from ddpwm.analysis.common import markdown_table, named_paths, write_json
 from ddpwm.checkpoints import checkpoint_file, read_checkpoint
 from ddpwm.data.windows import validation_windows
 from ddpwm.utils.io import write_text_atomic
@@ -75,12 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", required=True, help="where to write the result")
     args = ap.parse_args(argv)
-    ckpts = {}
-    for item in args.ckpt:
-        if "=" not in item:
-            ap.error(f"--ckpt expects NAME=PATH, got {item!r}")
-        name, path = item.split("=", 1)
-        ckpts[name] = path
+    ckpts = named_paths(ap, args.ckpt)
     res = probe(ckpts, args.data, args.samples, args.seed)
     write_json(args.json, res)
     ranks = len(next(iter(res["models"].values()))["mse_by_rank"])

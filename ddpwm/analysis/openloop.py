@@ -27,7 +27,7 @@ import argparse
 
 import torch
 
-from ddpwm.analysis.common import markdown_table, run_dir, write_json
+from ddpwm.analysis.common import markdown_table, named_paths, run_dir, write_json
 from ddpwm.checkpoints import load_decoder, load_world_model
 from ddpwm.data.windows import validation_windows
 from ddpwm.models import images_to_target
@@ -114,12 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch-size", type=int, default=16)
     args = ap.parse_args(argv)
-    ckpts = {}
-    for item in args.ckpt:
-        if "=" not in item:
-            ap.error(f"--ckpt expects NAME=PATH, got {item!r}")
-        name, path = item.split("=", 1)
-        ckpts[name] = path
+    ckpts = named_paths(ap, args.ckpt)
     res = evaluate(ckpts, args.decoder, args.data, args.samples, args.steps, args.threshold, args.seed,
                    args.batch_size)
     na = "n/a (no --decoder)"

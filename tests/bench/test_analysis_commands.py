@@ -197,3 +197,16 @@ def test_encoder_updates_keep_only_the_patches_whose_pixels_did_not_change():
     assert upd.shape == (15 + 16, 192)
     assert int((~changed_patches(before, after, 32, 8, 0.02)).sum()) == 31
     assert torch.all(upd == 0)  # pixel tokens of unchanged patches do not move
+
+
+def test_named_paths_refuses_an_option_without_name_and_path(capsys):
+    import argparse
+
+    from ddpwm.analysis.common import named_paths
+
+    ap = argparse.ArgumentParser()
+    assert named_paths(ap, ["a=x/y.ckpt", "b=p=q"]) == {"a": "x/y.ckpt", "b": "p=q"}
+    for bad in ("x.ckpt", "=x.ckpt", "a="):
+        with pytest.raises(SystemExit):
+            named_paths(ap, [bad], "--run")
+        assert f"--run expects NAME=PATH, got {bad!r}" in capsys.readouterr().err
