@@ -36,7 +36,8 @@ def probe_mse(x: torch.Tensor, y: torch.Tensor) -> list[float]:
 
 
 def probe(ckpts: dict[str, str], data: str, samples: int = 3000, seed: int = 0) -> dict:
-    metas = {name: read_checkpoint(checkpoint_file(path))["hyper_parameters"] for name, path in ckpts.items()}
+    loaded = {name: read_checkpoint(checkpoint_file(path)) for name, path in ckpts.items()}
+    metas = {name: ckpt["hyper_parameters"] for name, ckpt in loaded.items()}
     ref = next(iter(metas.values()))
     proprio, action, nxt = [], [], []
     for win in validation_windows(data, ref, 2, samples, seed, batch_size=500):
@@ -56,7 +57,7 @@ def probe(ckpts: dict[str, str], data: str, samples: int = 3000, seed: int = 0) 
             raise ValueError(f"checkpoint {name} ({path}) is of {meta['data']['env_id']} / frameskip "
                              f"{meta['data']['frameskip']}, the first of {ref['data']['env_id']} / "
                              f"{ref['data']['frameskip']}")
-        weight = read_checkpoint(checkpoint_file(path))["state_dict"]["model.action_encoder.proj.weight"].float()  # (emb, Da)
+        weight = loaded[name]["state_dict"]["model.action_encoder.proj.weight"].float()  # (emb, Da)
         _, sv, vh = torch.linalg.svd(weight, full_matrices=False)  # vh (min(emb, Da), Da)
         out["models"][name] = {
             "checkpoint": str(path), "kind": meta["stage"],
