@@ -27,6 +27,18 @@ def named_paths(ap: argparse.ArgumentParser, items: list[str], flag: str = "--ck
     return out
 
 
+def same_task(metas: dict[str, dict[str, Any]], paths: dict[str, str]) -> dict[str, Any]:
+    """The first of the named checkpoints' hyperparameters, after checking that every other one is of the same
+    env and frameskip (their windows are drawn once, for all): ``ValueError`` naming the odd one otherwise."""
+    ref = next(iter(metas.values()))
+    for name, meta in metas.items():
+        if meta["data"]["env_id"] != ref["data"]["env_id"] or meta["data"]["frameskip"] != ref["data"]["frameskip"]:
+            raise ValueError(f"checkpoint {name} ({paths[name]}) is of {meta['data']['env_id']} / frameskip "
+                             f"{meta['data']['frameskip']}, the first of {ref['data']['env_id']} / "
+                             f"{ref['data']['frameskip']}")
+    return ref
+
+
 def run_dir(path: str | Path) -> Path:
     """The analysis' output folder, created."""
     p = Path(path)

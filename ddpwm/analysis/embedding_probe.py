@@ -20,7 +20,7 @@ import argparse
 
 import torch
 
-from ddpwm.analysis.common import markdown_table, named_paths, write_json
+from ddpwm.analysis.common import markdown_table, named_paths, same_task, write_json
 from ddpwm.checkpoints import checkpoint_file, read_checkpoint
 from ddpwm.data.windows import validation_windows
 from ddpwm.utils.io import write_text_atomic
@@ -38,7 +38,7 @@ def probe_mse(x: torch.Tensor, y: torch.Tensor) -> list[float]:
 def probe(ckpts: dict[str, str], data: str, samples: int = 3000, seed: int = 0) -> dict:
     loaded = {name: read_checkpoint(checkpoint_file(path)) for name, path in ckpts.items()}
     metas = {name: ckpt["hyper_parameters"] for name, ckpt in loaded.items()}
-    ref = next(iter(metas.values()))
+    ref = same_task(metas, ckpts)  # before the windows are read
     proprio, action, nxt = [], [], []
     for win in validation_windows(data, ref, 2, samples, seed, batch_size=500):
         proprio.append(win["proprio"][:, 0].float())  # (B, P), z-scored with the checkpoint's stats
@@ -53,10 +53,6 @@ def probe(ckpts: dict[str, str], data: str, samples: int = 3000, seed: int = 0) 
            "models": {}}
     for name, path in ckpts.items():
         meta = metas[name]
-        if meta["data"]["env_id"] != ref["data"]["env_id"] or meta["data"]["frameskip"] != ref["data"]["frameskip"]:
-            raise ValueError(f"checkpoint {name} ({path}) is of {meta['data']['env_id']} / frameskip "
-                             f"{meta['data']['frameskip']}, the first of {ref['data']['env_id']} / "
-                             f"{ref['data']['frameskip']}")
         weight = loaded[name]["state_dict"]["model.action_encoder.proj.weight"].float()  # (emb, Da)
         _, sv, vh = torch.linalg.svd(weight, full_matrices=False)  # vh (min(emb, Da), Da)
         out["models"][name] = {

@@ -27,7 +27,7 @@ import argparse
 
 import torch
 
-from ddpwm.analysis.common import markdown_table, named_paths, run_dir, write_json
+from ddpwm.analysis.common import markdown_table, named_paths, run_dir, same_task, write_json
 from ddpwm.checkpoints import load_decoder, load_world_model
 from ddpwm.data.windows import validation_windows
 from ddpwm.models import images_to_target
@@ -48,11 +48,7 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
     models = {name: load_world_model(path) for name, path in ckpts.items()}
     decoder = load_decoder(decoder_path)[0] if decoder_path is not None else None
     metas = [m for _, m in models.values()]
-    ref = metas[0]
-    for name, (_, m) in models.items():
-        if m["data"]["env_id"] != ref["data"]["env_id"] or m["data"]["frameskip"] != ref["data"]["frameskip"]:
-            raise ValueError(f"checkpoint {name} ({m['path']}) is of {m['data']['env_id']} / frameskip "
-                             f"{m['data']['frameskip']}, the first of {ref['data']['env_id']} / {ref['data']['frameskip']}")
+    ref = same_task({name: m for name, (_, m) in models.items()}, ckpts)
     h = max(int(m["data"]["num_hist"]) for m in metas)
     counts = {name: [] for name in models}
     latent = {name: [] for name in models}  # per window batch: (B, steps) token MSE

@@ -210,3 +210,13 @@ def test_named_paths_refuses_an_option_without_name_and_path(capsys):
         with pytest.raises(SystemExit):
             named_paths(ap, [bad], "--run")
         assert f"--run expects NAME=PATH, got {bad!r}" in capsys.readouterr().err
+
+
+def test_analyses_refuse_checkpoints_of_another_task():
+    from ddpwm.analysis.common import same_task
+
+    wall = {"data": {"env_id": "ddpwm/Wall-v0", "frameskip": 5}}
+    assert same_task({"a": wall, "b": dict(wall)}, {"a": "a.ckpt", "b": "b.ckpt"}) is wall
+    other = {"data": {"env_id": "ddpwm/Wall-v0", "frameskip": 1}}
+    with pytest.raises(ValueError, match=r"checkpoint b \(b.ckpt\) is of ddpwm/Wall-v0 / frameskip 1, the first of"):
+        same_task({"a": wall, "b": other}, {"a": "a.ckpt", "b": "b.ckpt"})
