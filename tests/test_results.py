@@ -1,5 +1,7 @@
 """Results as data: records checked and appended atomically, docs' tables rendered from the files."""
 
+from concurrent.futures import ProcessPoolExecutor
+
 import pytest
 
 from ddpwm.utils.results import ResultsError, append_record, read_records, render_doc
@@ -30,6 +32,21 @@ def test_records_are_checked_and_a_rerun_replaces_its_row(tmp_path):
     path.write_text("{oops")
     with pytest.raises(ResultsError, match="planning.json: not valid JSON"):
         read_records(path)
+
+
+def _append_seeds(path, seeds):
+    for seed in seeds:
+        append_record(path, "planning", {**ROW, "seed": seed})
+
+
+def test_concurrent_writers_lose_no_record(tmp_path):
+    # plan.py runs that finish together each read, extend and rewrite the file: without the folder lock one
+    # rewrite drops the other's record
+    path = tmp_path / "results" / "planning.json"
+    with ProcessPoolExecutor(4) as pool:
+        list(pool.map(_append_seeds, [path] * 4, [range(i, 60, 4) for i in range(4)]))
+    assert sorted(r["seed"] for r in read_records(path)) == list(range(60))
+    assert not [p for p in path.parent.iterdir() if p.name != "planning.json"]  # no lock or temp file left
 
 
 def test_a_doc_renders_its_tables_from_the_data(tmp_path):

@@ -124,6 +124,27 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", fsync: bool = True, *
         _fsync_dir(Path(path).parent)
 
 
+@contextlib.contextmanager
+def folder_lock(path: str | os.PathLike) -> Iterator[None]:
+    """``with folder_lock(path): ...`` holds an exclusive advisory lock (``flock``) on ``path``'s folder, so that
+    processes doing a read-modify-write of files there (``ddpwm.utils.results.append_record``) take turns and no
+    update is lost. Locking the folder leaves no lock file behind. Where ``fcntl`` is missing (Windows) it does
+    nothing."""
+    try:
+        import fcntl
+    except ImportError:  # no flock: single-writer use only
+        yield
+        return
+    folder = Path(path).parent
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` to ``path`` atomically; returns ``path``."""
     with atomic_write(path) as f:

@@ -16,7 +16,7 @@ import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from ddpwm.utils.io import write_json_atomic, write_text_atomic
+from ddpwm.utils.io import folder_lock, write_json_atomic, write_text_atomic
 
 #: the tables: field -> allowed types, the fields that identify a row, and the columns shown
 TABLES: dict[str, dict[str, Any]] = {
@@ -111,13 +111,15 @@ def read_records(path: str | Path) -> list[dict[str, Any]]:
 
 def append_record(path: str | Path, name: str, record: Mapping[str, Any]) -> list[dict[str, Any]]:
     """Add ``record`` (checked against table ``name``) to the results file ``path``, atomically; a record with the
-    same key fields is replaced. Returns the file's records."""
+    same key fields is replaced. Concurrent writers (plan.py runs finishing together) take turns under a lock on the
+    file's folder, so none loses another's record. Returns the file's records."""
     record = check_record(name, record)
     key = TABLES[name]["key"]
-    records = [r for r in read_records(path) if tuple(r.get(k) for k in key) != tuple(record[k] for k in key)]
-    records.append(record)
-    records.sort(key=lambda r: tuple(str(r.get(k)) for k in key))
-    write_json_atomic(path, records)
+    with folder_lock(path):
+        records = [r for r in read_records(path) if tuple(r.get(k) for k in key) != tuple(record[k] for k in key)]
+        records.append(record)
+        records.sort(key=lambda r: tuple(str(r.get(k)) for k in key))
+        write_json_atomic(path, records)
     return records
 
 
