@@ -4,6 +4,7 @@
     python -m ddpwm.bench.throughput --tasks pusht --batches 128 --reps 5 --json tp.json
     python -m ddpwm.bench.throughput --localizer-ckpt outputs/wall/lrm/checkpoints/last.ckpt --data data/wall
     python -m ddpwm.bench.throughput --profile --tasks pusht --batches 128
+    python -m ddpwm.bench.throughput --profile --model ddpwm=CKPT --model dense=same-scale --changed 17   # a trained one
     python -m ddpwm.bench.throughput --model dense=E/dense/checkpoints/last.ckpt --model ddpwm=E/lrm/checkpoints/last.ckpt \
         --localizer-ckpt E/lrm/checkpoints/last.ckpt --data DATA      # trained models of one experiment instead
 
@@ -274,7 +275,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--localizer-ckpt", default=None, help="trained DDP-WM checkpoint (stage localizer or later)")
     ap.add_argument("--data", default=None, help="dataset folder whose validation split the localizer is run on")
     ap.add_argument("--k-samples", type=int, default=512, help="validation windows for the k distribution")
-    ap.add_argument("--profile", action="store_true", help="profile DDP-WM at k_min instead of timing")
+    ap.add_argument("--profile", action="store_true",
+                    help="profile DDP-WM (the paper-scale one, or --model ddpwm=CKPT's) instead of timing")
+    ap.add_argument("--changed", type=int, default=None, help="changed patches of the profiled step (default: k_min)")
     ap.add_argument("--json", default=None, help="write the raw figures here (atomically, after every run)")
     ap.add_argument("--model", action="append", default=[], metavar="KIND=CKPT",
                     help="time trained checkpoints instead of paper-scale models: dense=... and ddpwm=... (stage lrm)")
@@ -288,10 +291,10 @@ def main(argv: list[str] | None = None) -> dict:
         args.tasks = [task]
     if args.profile:
         for task in args.tasks:
-            wm = paper_models(task, kinds=("ddpwm",))["ddpwm"]
+            wm = (models_for if args.model else lambda t: paper_models(t, kinds=("ddpwm",)))(task)["ddpwm"]
             for b in args.batches:
                 for dt in args.dtypes:
-                    print(profile_ddpwm(wm, b, dt, wm.cfg.primary.k_min))
+                    print(profile_ddpwm(wm, b, dt, args.changed or wm.cfg.primary.k_min))
         return {}
     k_counts = None
     if args.localizer_ckpt:

@@ -30,7 +30,7 @@ primary and lrm stage configs pass to the module and to ``data.num_pred``).
 from __future__ import annotations
 
 import logging
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Mapping
 
 import torch
 import torch.nn as nn
@@ -98,19 +98,22 @@ class DDPWMStageModule(StageModule):
 
     def load_warm_start(self, path: str) -> None:
         """Start this stage's modules from ``path``, a checkpoint of this stage or a later one with the same
-        encoder, data settings and model architecture (refused otherwise). Warns when its frozen earlier stages
+        encoder, data settings and model architecture but for the frozen earlier stages' (refused otherwise). Warns when its frozen earlier stages
         differ from the ones loaded here: its modules were then trained on another localizer's masks or another
         primary's foreground."""
         ckpt = ck.read_checkpoint(path, "warm_start=")
         meta = ckpt["hyper_parameters"]
         later = list(STAGE_MODULES)[list(STAGE_MODULES).index(self.stage):]  # which hold this stage's modules too
+        # the frozen earlier stages come from init_from: their sub-configs (e.g. a narrower localizer) may differ
+        frozen = {k for k in self.loaded_model_keys if isinstance(self.hparams.model.get(k), Mapping)}
         ck.check_compatible(path, meta, stage=meta["stage"] if meta.get("stage") in later else self.stage,
-                            data=self.settings,
-                            encoder_key=self.hparams.encoder["cache_key"], model=self.hparams.model)
+                            data=self.settings, encoder_key=self.hparams.encoder["cache_key"],
+                            model={k: v for k, v in self.hparams.model.items() if k not in frozen})
         ck.load_parts(self.model, ckpt, stage_prefixes(self.stage), path)
         state = ck.model_state(ckpt)
         differ = sorted({k.split(".")[0] for k, v in self.model.state_dict().items()
-                         if k.startswith(self.loaded_prefixes) and not torch.equal(state[k], v)})
+                         if k.startswith(self.loaded_prefixes)
+                         and (k not in state or state[k].shape != v.shape or not torch.equal(state[k], v))})
         if differ:
             log.warning("warm_start %s was trained with other %s than the ones loaded from %s", path,
                         ", ".join(differ), self.previous_path)

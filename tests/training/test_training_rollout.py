@@ -3,6 +3,7 @@ one-step loss of teacher forcing; n steps predict n frames, each from the model'
 the loss of the mean falls on a tiny dataset."""
 
 import csv
+import re
 
 import pytest
 import torch
@@ -217,3 +218,28 @@ def test_the_proprio_weight_adds_the_z_scored_proprio_error_of_the_foreground(st
 
     with pytest.raises((ValueError, InstantiationException), match="proprio_weight must be >= 0"):
         stage_module_and_batch(exp, smoke_data_root, "primary", "module.proprio_weight=-1")
+
+
+def test_warm_start_of_the_primary_keeps_it_under_a_localizer_of_another_size(
+        stage_module_and_batch, exp, smoke_data_root, compose_train, smoke_overrides, train_script, caplog):
+    """The primary (and lrm) warm start agrees with its checkpoint on what it loads; the frozen earlier stages come
+    from init_from and may differ in size (e.g. a narrower localizer under a trained primary): the trained primary
+    is loaded under the new localizer, with a warning that it was trained on another localizer's masks."""
+    primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
+    trained = ck.model_state(ck.read_checkpoint(primary))
+    root = exp / "narrow"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DDPWM_CACHE_DIR", str(exp / "cache"))
+        train_script.train(compose_train(smoke_overrides(root, smoke_data_root, "stage=localizer", "trainer.max_epochs=1",
+                                                         "model.ddpwm.localizer.proj_dim=8")))
+    narrow = ck.best_checkpoint(root / "smoke" / "localizer" / "checkpoints")
+    with caplog.at_level("WARNING"):
+        m, _ = stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={narrow}", f"warm_start={primary}",
+                                      "model.ddpwm.localizer.proj_dim=8")
+    assert m.model.localizer.proj.weight.shape[0] == 8 and m.hparams["model"]["localizer"]["proj_dim"] == 8
+    state = m.model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in trained.items() if k.startswith("primary."))
+    assert re.search(r"trained with other [a-z_, ]*localizer", caplog.text)
+    with pytest.raises(Exception, match="incompatible with this run: model.primary"):  # its own part must agree
+        stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={narrow}", f"warm_start={primary}",
+                               "model.ddpwm.localizer.proj_dim=8", "model.ddpwm.primary.depth=2")
