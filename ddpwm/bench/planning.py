@@ -21,6 +21,8 @@ Settings:
 ``--model ddpwm=CKPT --model dense=CKPT`` times the trained models of one experiment instead (setting
 ``<task>-trained``, or ``--name``: the Push-T setting's planner, 300 x 30, one episode): DDP-WM's localizer is pinned to
 ``--changed`` patches per sample, the mean it flagged while planning (the ``k`` of its planning record).
+``--history N`` rebuilds both models at N frames of history, randomly initialised (rows untrained): the cost of the
+checkpoints' scale at the paper's history where only shorter-history models were trained.
 ``dense=same-scale`` times a randomly initialised dense model of the DDP-WM checkpoint's token sizes with the
 CPU scale's dense layers (``bench.common.same_scale_dense``) where no dense model was trained; its rows say so
 (``trained`` false).
@@ -92,6 +94,15 @@ def demo_models(seed: int = 0) -> dict[str, torch.nn.Module]:
     }
 
 
+def at_history(models: dict[str, torch.nn.Module], num_hist: int, seed: int = 0) -> dict[str, torch.nn.Module]:
+    """The models rebuilt with ``num_hist`` frames of history and otherwise their sizes, randomly initialised: what
+    a model of a checkpoint's scale costs at another history (its weights do not change its decision time; DDP-WM's
+    localizer is pinned by ``--changed``)."""
+    torch.manual_seed(seed)
+    return {kind: build_world_model(kind, dataclasses.replace(wm.cfg, num_hist=num_hist)).eval().requires_grad_(False)
+            for kind, wm in models.items()}
+
+
 def random_problem(wm, episodes: int, gen: torch.Generator):
     """Encoded history z0 (B, h, ...), goal (B, 1, ...) and a cost mask (B, N) of about a quarter of the patches."""
     cfg = wm.cfg
@@ -148,6 +159,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--name", default=None,
                         help="the setting's name with --model (default <task>-trained), e.g. to keep the records of "
                              "two experiments of one task apart")
+    parser.add_argument("--history", type=int, default=None,
+                        help="with --model: time both models rebuilt at this history length, randomly initialised "
+                             "(the checkpoints' sizes at another history; the rows say untrained)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes planned at once (override)")
     parser.add_argument("--dtypes", nargs="+", default=["bf16", "fp32"], choices=["fp32", "bf16"],
                         help="bf16: the planner's fast path (ddpwm.models.precision.inference_copy)")
@@ -162,6 +176,8 @@ def main(argv: list[str] | None = None) -> dict:
     trained, untrained, settings = None, set(), dict(SETTINGS)
     if args.name is not None and not args.model:
         parser.error("--name names the setting of trained checkpoints: it needs --model")
+    if args.history is not None and not args.model:
+        parser.error("--history rebuilds the --model checkpoints' models at another history: it needs --model")
     if args.model:
         if args.changed is None:
             parser.error("--model needs --changed: the patches the trained localizer flagged per sample while "
@@ -169,6 +185,8 @@ def main(argv: list[str] | None = None) -> dict:
         models_for, task = checkpoint_models(args.model, parser.error)
         trained = models_for(task)
         untrained = {kind for kind, _, path in (m.partition("=") for m in args.model) if path == SAME_SCALE}
+        if args.history is not None:
+            trained, untrained = at_history(trained, args.history), set(trained)
         name = args.name or f"{task}-trained"
         settings[name] = dataclasses.replace(SETTINGS["pusht"], name=name)
         args.settings = [name]
@@ -212,7 +230,7 @@ def main(argv: list[str] | None = None) -> dict:
             if args.record:
                 append_record(args.record, "decision_time", {
                     "task": task if trained is not None else "pusht" if name == "pusht" else "wall", "setting": name,
-                    "dtype": dtype, "ddpwm_trained": trained is not None,
+                    "dtype": dtype, "ddpwm_trained": trained is not None and "ddpwm" not in untrained,
                     "dense_trained": trained is not None and "dense" not in untrained,
                     "episodes": s.episodes, "samples": s.samples,
                     "iterations": s.iterations, "timed_samples": samples, "timed_iterations": iterations,

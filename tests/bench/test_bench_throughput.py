@@ -137,3 +137,28 @@ def test_decision_time_setting_name_keeps_two_experiments_apart(tiny_world, tmp_
     assert sorted(r["setting"] for r in json.loads(record.read_text())) == ["wall-trained", "wall-trained-h1"]
     with pytest.raises(SystemExit):  # a name is for trained checkpoints only
         planning.main(["--name", "x", "--samples", "4", "--iterations", "1"])
+
+
+def test_decision_time_at_another_history_rebuilds_both_models_untrained(tiny_world, tmp_path):
+    import json
+
+    import pytest
+
+    from ddpwm.bench import planning
+
+    ck = tiny_world["ckpt"]
+    models = ["--model", f"dense={ck['dense']}", "--model", f"ddpwm={ck['lrm']}", "--changed", "2",
+              "--samples", "4", "--iterations", "1", "--reps", "1", "--dtypes", "fp32"]
+    trained = planning.checkpoint_models(models[1::2][:2], pytest.fail)[0](None)
+    assert {m.cfg.num_hist for m in trained.values()} == {2}
+    rebuilt = planning.at_history(trained, 3)
+    for kind, wm in rebuilt.items():  # the checkpoint's sizes at history 3, fresh weights
+        assert wm.cfg.num_hist == 3 and wm.cfg.num_patches == trained[kind].cfg.num_patches
+        assert not torch.equal(next(iter(wm.state_dict().values())), next(iter(trained[kind].state_dict().values())))
+    record = tmp_path / "decision_time.json"
+    res = planning.main([*models, "--history", "3", "--name", "wall-h3", "--record", str(record)])
+    assert all(not r["trained"] for r in res["rows"] if "kind" in r)
+    [row] = json.loads(record.read_text())
+    assert row["setting"] == "wall-h3" and not row["ddpwm_trained"] and not row["dense_trained"]
+    with pytest.raises(SystemExit):  # only with checkpoints
+        planning.main(["--history", "3", "--samples", "4", "--iterations", "1"])
