@@ -25,7 +25,7 @@ import argparse
 import numpy as np
 import torch
 
-from ddpwm.analysis.common import markdown_table, run_dir, save_figure, write_json
+from ddpwm.analysis.common import markdown_table, named_paths, run_dir, save_figure, write_json
 from ddpwm.checkpoints import load_ddpwm_checkpoint
 from ddpwm.data.reader import TrajectoryDataset
 from ddpwm.data.split import split_episodes
@@ -103,13 +103,11 @@ def encoder_updates(encoder: torch.nn.Module, before: torch.Tensor, after: torch
     return torch.cat(out)
 
 
-def encoder_main(args: argparse.Namespace) -> dict:
+def encoder_main(args: argparse.Namespace, paths: dict[str, str]) -> dict:
+    """Appendix A for encoders alone: ``paths`` label -> encoder.pt (or "random")."""
     encoders: dict[str, torch.nn.Module] = {}
     first = None
-    for spec in args.encoder:
-        label, _, path = spec.partition("=")
-        if not path:
-            raise ValueError(f"--encoder {spec!r}: expected label=path/to/encoder.pt (or label=random)")
+    for label, path in paths.items():
         if path == "random":
             encoders[label] = path  # built once the first checkpoint's shape is known
             continue
@@ -123,7 +121,7 @@ def encoder_main(args: argparse.Namespace) -> dict:
     vecs = {k: encoder_updates(e, before, after) for k, e in encoders.items()}
     curves = {k: explained_variance(v) for k, v in vecs.items()}
     res = {"mode": "encoder", "samples": args.samples, "seed": args.seed, "frameskip": args.frameskip,
-           "data": args.data, "encoders": dict(spec.partition("=")[::2] for spec in args.encoder),
+           "data": args.data, "encoders": dict(paths),
            "curves": {k: v[: args.components].tolist() for k, v in curves.items()},
            "components_for": {k: {str(l): components_for(v, l) for l in LEVELS} for k, v in curves.items()},
            "vectors": {k: int(len(v)) for k, v in vecs.items()}, "dim": {k: int(v.shape[1]) for k, v in vecs.items()}}
@@ -165,7 +163,7 @@ def main(argv: list[str] | None = None) -> dict:
     if bool(args.ckpt) == bool(args.encoder):
         ap.error("give either --ckpt (a DDP-WM checkpoint) or --encoder label=path (one or more)")
     if args.encoder:
-        res = encoder_main(args)
+        res = encoder_main(args, named_paths(ap, args.encoder, "--encoder"))
         write_tables(run_dir(args.out), res, "encoder", "PCA of background updates of encoders (Appendix A)",
                      f"{args.samples} frame pairs {args.frameskip} env steps apart from {args.data}")
         return res

@@ -17,12 +17,15 @@ from ddpwm.utils.results import markdown_table as _markdown_table
 
 
 def named_paths(ap: argparse.ArgumentParser, items: list[str], flag: str = "--ckpt") -> dict[str, str]:
-    """``["NAME=PATH", ...]`` of a repeated command-line option -> ``{NAME: PATH}`` (``ap.error`` otherwise)."""
+    """``["NAME=PATH", ...]`` of a repeated command-line option -> ``{NAME: PATH}`` in the given order
+    (``ap.error`` for an item without both parts or a name given twice)."""
     out = {}
     for item in items:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             ap.error(f"{flag} expects NAME=PATH, got {item!r}")
+        if name in out:
+            ap.error(f"{flag} {name!r} given twice")
         out[name] = path
     return out
 

@@ -21,7 +21,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ddpwm.analysis.common import markdown_table, write_json
+from ddpwm.analysis.common import markdown_table, named_paths, write_json
 from ddpwm.utils.results import append_record
 
 
@@ -76,14 +76,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = p.parse_args(argv)
     if args.record and not (args.record_task and args.record_setting):
         p.error("--record needs --record-task and --record-setting (the rows' names in docs/results/paired.json)")
-    runs: dict[str, dict[int, float]] = {}
-    for spec in args.run:
-        name, sep, path = spec.partition("=")
-        if not sep or not name or not path:
-            p.error(f"--run {spec!r}: expected NAME=PATH")
-        if name in runs:
-            p.error(f"--run {name!r} given twice")
-        runs[name] = episode_metrics(json.loads(Path(path).read_text()), args.metric, path)
+    runs = {name: episode_metrics(json.loads(Path(path).read_text()), args.metric, path)
+            for name, path in named_paths(p, args.run, "--run").items()}  # name -> {episode seed: metric}
     if len(runs) < 2:
         p.error("give at least two --run")
     per_run = {n: dict(zip(("mean", "se"), mean_se(list(v.values())), strict=True), episodes=len(v))

@@ -199,7 +199,7 @@ def test_encoder_updates_keep_only_the_patches_whose_pixels_did_not_change():
     assert torch.all(upd == 0)  # pixel tokens of unchanged patches do not move
 
 
-def test_named_paths_refuses_an_option_without_name_and_path(capsys):
+def test_named_paths_refuses_an_option_without_name_and_path_or_a_name_twice(capsys):
     import argparse
 
     from ddpwm.analysis.common import named_paths
@@ -210,6 +210,9 @@ def test_named_paths_refuses_an_option_without_name_and_path(capsys):
         with pytest.raises(SystemExit):
             named_paths(ap, [bad], "--run")
         assert f"--run expects NAME=PATH, got {bad!r}" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one name for two paths: the first would be lost
+        named_paths(ap, ["a=x.ckpt", "a=y.ckpt"], "--encoder")
+    assert "--encoder 'a' given twice" in capsys.readouterr().err
 
 
 def test_analyses_refuse_checkpoints_of_another_task():
