@@ -143,9 +143,40 @@ def render_table(name: str, records: Sequence[Mapping[str, Any]]) -> str:
     return markdown_table(fields, [[r.get(f) for f in fields] for r in records]) + "\n"
 
 
+def seed_summary(records: Sequence[Mapping[str, Any]]) -> str:
+    """The "planning" records run with two or more seeds, one row per task, setting, model and
+    variant: the per-seed successes (or, for Chamfer tasks, final distances), their mean over seeds ± its standard
+    error (the spread between seeds, not the binomial one of an episode count), and the worst seed."""
+    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    for r in records:
+        if r.get("seed") is not None:
+            groups.setdefault(tuple(r.get(k) for k in ("task", "setting", "model", "variant")), []).append(r)
+    rows = []
+    for (task, setting, model, variant), rs in sorted(groups.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        if len(rs) < 2:
+            continue
+        rs = sorted(rs, key=lambda r: r["seed"])
+        chamfer = any(r.get("successes") is None for r in rs)
+        vals = [r["final_distance"] if chamfer else r["successes"] / r["episodes"] for r in rs]
+        n = len(vals)
+        mean = sum(vals) / n
+        se = (sum((v - mean) ** 2 for v in vals) / (n - 1) / n) ** 0.5
+        per_seed = ", ".join(f"{r['seed']}: " + (f"{r['final_distance']:.3f}" if chamfer else
+                                                 f"{r['successes']}/{r['episodes']}") for r in rs)
+        worst = max(vals) if chamfer else min(vals)
+        rows.append([task, setting, model, variant, n, per_seed, "chamfer" if chamfer else "success rate",
+                     f"{mean:.3f} ± {se:.3f}", f"{worst:.3f}"])
+    return markdown_table(["task", "setting", "model", "variant", "seeds", "per seed", "metric",
+                           "mean ± s.e. over seeds", "worst seed"], rows) + "\n"
+
+
+#: tables derived from another table's file: name -> (the file's table, the renderer of its records)
+VIEWS: dict[str, tuple[str, Any]] = {"planning_seeds": ("planning", seed_summary)}
+
+
 def render_doc(doc: str | Path) -> list[str]:
     """Rewrite every ``<!-- results:<name> -->`` block of ``doc`` from ``<doc folder>/results/<name>.json``
-    (atomically); returns the names rendered."""
+    (atomically; a view of ``VIEWS`` from its source table's file); returns the names rendered."""
     doc = Path(doc)
     text = doc.read_text()
     names: list[str] = []
@@ -153,8 +184,9 @@ def render_doc(doc: str | Path) -> list[str]:
     def replace(m: re.Match) -> str:
         name = m.group("name")
         names.append(name)
-        records = [check_record(name, r) for r in read_records(doc.parent / "results" / f"{name}.json")]
-        return m.group(1) + render_table(name, records) + m.group(4)
+        source, render = VIEWS.get(name, (name, lambda rs: render_table(name, rs)))
+        records = [check_record(source, r) for r in read_records(doc.parent / "results" / f"{source}.json")]
+        return m.group(1) + render(records) + m.group(4)
 
     new = _BLOCK.sub(replace, text)
     if new != text:
