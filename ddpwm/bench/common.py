@@ -146,6 +146,17 @@ def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[C
     return (lambda _task: models), task
 
 
+def at_history(models: dict[str, torch.nn.Module], num_hist: int, seed: int = 0) -> dict[str, torch.nn.Module]:
+    """The models rebuilt with ``num_hist`` frames of history and otherwise their sizes, randomly initialised: what
+    a model of a checkpoint's scale costs at another history (its weights do not change its decision time; DDP-WM's
+    localizer is pinned by ``--changed``)."""
+    import dataclasses
+
+    torch.manual_seed(seed)
+    return {kind: build_world_model(kind, dataclasses.replace(wm.cfg, num_hist=num_hist)).eval().requires_grad_(False)
+            for kind, wm in models.items()}
+
+
 #: ``--model dense=same-scale``: time a dense model of the DDP-WM checkpoint's scale (randomly initialised)
 SAME_SCALE = "same-scale"
 

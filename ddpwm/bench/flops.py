@@ -2,6 +2,7 @@
 
     python -m ddpwm.bench.flops                      # Push-T (3 x 196 tokens) and Wall (1 x 196), k = k_min
     python -m ddpwm.bench.flops --tasks pusht --changed 32 64 --json flops.json
+    python -m ddpwm.bench.flops --model ddpwm=CKPT --model dense=CKPT --changed 17 [--history 3]   # trained models
 
 Counted with ``torch.utils.flop_counter.FlopCounterMode`` (2 FLOPs per multiply-add) on one sample, inside the
 MATH scaled-dot-product-attention backend: on CPU the fused attention kernels have no FLOP formula and would
@@ -23,14 +24,15 @@ from __future__ import annotations
 import argparse
 import json
 from contextlib import ExitStack
-from typing import Iterable
+from typing import Callable, Iterable
 
 import torch
 import torch.nn as nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from ddpwm.bench.common import changed_patches, finish_record, paper_models, run_record, step_inputs
+from ddpwm.bench.common import (at_history, changed_patches, checkpoint_models, finish_record, paper_models,
+                                run_record, step_inputs)
 from ddpwm.models import DDPWM, WorldModel
 from ddpwm.utils.io import write_text_atomic
 
@@ -129,14 +131,17 @@ def count_step(wm: WorldModel, changed: int | None = None, seed: int = 0) -> dic
     return out
 
 
-def run(tasks: Iterable[str] = ("pusht", "wall"), changed: Iterable[int | None] = (None,)) -> dict:
-    """FLOPs of DDP-WM and dense on each task; ``changed`` patch counts for DDP-WM (None = k_min)."""
+def run(tasks: Iterable[str] = ("pusht", "wall"), changed: Iterable[int | None] = (None,),
+        models_for: Callable[[str], dict[str, WorldModel]] = paper_models) -> dict:
+    """FLOPs of DDP-WM and dense on each task (``models_for(task)``: the paper-scale models by default);
+    ``changed`` patch counts for DDP-WM (None = k_min)."""
     results = {}
     for task in tasks:
-        models = paper_models(task)
+        models = models_for(task)
         ddpwm, dense = models["ddpwm"], models["dense"]
         k_min = ddpwm.cfg.primary.k_min
         entry = {"num_hist": ddpwm.cfg.num_hist, "num_patches": ddpwm.cfg.num_patches, "k_min": k_min,
+                 "paper_scale": models_for is paper_models,
                  "dense": count_step(dense), "ddpwm": {}}
         for n in changed:
             n_eff = k_min if n is None else n
@@ -151,6 +156,8 @@ def run(tasks: Iterable[str] = ("pusht", "wall"), changed: Iterable[int | None] 
 def format_table(results: dict) -> str:
     """A Markdown table of the figures in G, ours beside the paper's."""
     g = lambda x: f"{x / 1e9:.2f}"
+    # the paper's figure where the models are the paper-scale ones
+    paper = lambda task, kind: f"{PAPER[task][kind]} G" if results[task].get("paper_scale") and task in PAPER else "-"
     lines = [
         "| task | model | changed (k) | embed | fusion | localizer | primary | LRM | total all ops | total linear only | paper | reduction all / linear |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -159,13 +166,13 @@ def format_table(results: dict) -> str:
         d = e["dense"]
         lines.append(f"| {task} ({e['num_hist']}x{e['num_patches']}) | dense | - | {g(d['parts']['embed'])} | | | "
                      f"{g(d['parts']['predictor'])} (ViT) | | {g(d['total'])} | {g(d['linear_total'])} | "
-                     f"{PAPER[task]['dense']} G | 1 |")
+                     f"{paper(task, 'dense')} | 1 |")
         for n, r in e["ddpwm"].items():
             p = r["parts"]
             lines.append(
                 f"| {task} | DDP-WM | {n} ({r.get('k')}) | {g(p['embed'])} | {g(p['fusion'])} | {g(p['localizer'])} | "
                 f"{g(p['primary'])} | {g(p['lrm'])} | {g(r['total'])} | {g(r['linear_total'])} | "
-                f"{PAPER[task]['ddpwm']} G | {r['reduction_all']:.2f}x / {r['reduction_linear']:.2f}x |"
+                f"{paper(task, 'ddpwm')} | {r['reduction_all']:.2f}x / {r['reduction_linear']:.2f}x |"
             )
     return "\n".join(lines)
 
@@ -176,9 +183,20 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--changed", nargs="+", type=int, default=None,
                     help="changed patches per sample for DDP-WM (default: k_min, so k = k_min)")
     ap.add_argument("--json", default=None, help="also write the raw figures here (atomically)")
+    ap.add_argument("--model", action="append", default=[], metavar="KIND=CKPT",
+                    help="count trained checkpoints instead (dense=CKPT or dense=same-scale, and ddpwm=CKPT)")
+    ap.add_argument("--history", type=int, default=None, help="with --model: the models' sizes at this history")
     args = ap.parse_args(argv)
+    if args.history is not None and not args.model:
+        ap.error("--history rebuilds the --model checkpoints' models at another history: it needs --model")
     record = run_record("python -m ddpwm.bench.flops", argv)
-    results = run(args.tasks, args.changed or (None,))
+    models_for = paper_models
+    if args.model:
+        trained_for, task = checkpoint_models(args.model, ap.error)
+        models = trained_for(task)
+        models = models if args.history is None else at_history(models, args.history)
+        models_for, args.tasks = (lambda _task: models), [task]
+    results = run(args.tasks, args.changed or (None,), models_for)
     print(format_table(results))
     print()
     print(PAPER_NOTE)

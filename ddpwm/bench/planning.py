@@ -45,8 +45,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ddpwm.bench.common import (SAME_SCALE, changed_patches, checkpoint_models, finish_record, paper_models,
-                                run_record)
+from ddpwm.bench.common import (SAME_SCALE, at_history, changed_patches, checkpoint_models, finish_record,
+                                paper_models, run_record)
 from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
@@ -92,15 +92,6 @@ def demo_models(seed: int = 0) -> dict[str, torch.nn.Module]:
         "ddpwm": build_world_model("ddpwm", ddp).eval().requires_grad_(False),
         "dense": build_world_model("dense", dense).eval().requires_grad_(False),
     }
-
-
-def at_history(models: dict[str, torch.nn.Module], num_hist: int, seed: int = 0) -> dict[str, torch.nn.Module]:
-    """The models rebuilt with ``num_hist`` frames of history and otherwise their sizes, randomly initialised: what
-    a model of a checkpoint's scale costs at another history (its weights do not change its decision time; DDP-WM's
-    localizer is pinned by ``--changed``)."""
-    torch.manual_seed(seed)
-    return {kind: build_world_model(kind, dataclasses.replace(wm.cfg, num_hist=num_hist)).eval().requires_grad_(False)
-            for kind, wm in models.items()}
 
 
 def random_problem(wm, episodes: int, gen: torch.Generator):

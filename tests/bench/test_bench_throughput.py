@@ -162,3 +162,19 @@ def test_decision_time_at_another_history_rebuilds_both_models_untrained(tiny_wo
     assert row["setting"] == "wall-h3" and not row["ddpwm_trained"] and not row["dense_trained"]
     with pytest.raises(SystemExit):  # only with checkpoints
         planning.main(["--history", "3", "--samples", "4", "--iterations", "1"])
+
+
+def test_flops_of_trained_checkpoints_and_at_another_history(tiny_world):
+    from ddpwm.bench import flops
+
+    ck = tiny_world["ckpt"]
+    models = ["--model", f"dense={ck['dense']}", "--model", f"ddpwm={ck['lrm']}", "--changed", "3"]
+    res = flops.main(models)
+    [(task, entry)] = res.items()
+    assert task == "wall" and entry["num_hist"] == 2 and not entry["paper_scale"]
+    longer = flops.main([*models, "--history", "4"])["wall"]
+    assert longer["num_hist"] == 4
+    # the dense model attends over every frame of its window: more history costs it more than DDP-WM
+    assert longer["dense"]["total"] > entry["dense"]["total"]
+    assert longer["ddpwm"]["3"]["reduction_all"] > entry["ddpwm"]["3"]["reduction_all"]
+    assert longer["ddpwm"]["3"]["parts"]["primary"] == entry["ddpwm"]["3"]["parts"]["primary"]  # k tokens either way
