@@ -178,3 +178,15 @@ def test_flops_of_trained_checkpoints_and_at_another_history(tiny_world):
     assert longer["dense"]["total"] > entry["dense"]["total"]
     assert longer["ddpwm"]["3"]["reduction_all"] > entry["ddpwm"]["3"]["reduction_all"]
     assert longer["ddpwm"]["3"]["parts"]["primary"] == entry["ddpwm"]["3"]["parts"]["primary"]  # k tokens either way
+
+
+def test_profile_of_a_trained_checkpoint_at_another_history(tiny_world, capsys):
+    import pytest
+
+    ck = tiny_world["ckpt"]
+    models = ["--model", f"dense={ck['dense']}", "--model", f"ddpwm={ck['lrm']}"]
+    tp.main(["--profile", *models, "--changed", "3", "--history", "3", "--batches", "2", "--dtypes", "fp32"])
+    out = capsys.readouterr().out
+    assert "DDP-WM step, batch 2, fp32, 3 changed patches" in out and "fusion" in out and "localizer" in out
+    with pytest.raises(SystemExit):  # --history needs checkpoints
+        tp.main(["--profile", "--history", "3", "--batches", "2"])
