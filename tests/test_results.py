@@ -69,12 +69,14 @@ def test_a_seed_summary_renders_mean_and_worst_seed_from_the_planning_rows(tmp_p
         append_record(path, "planning", {**ROW, "seed": seed, "successes": successes})
     append_record(path, "planning", {**ROW, "model": "dense", "seed": 0})  # one seed only: no summary row
     for seed, dist in ((0, 1.0), (1, 1.5)):  # Chamfer tasks: the mean final distance, worst = the largest
-        append_record(path, "planning", {**ROW, "task": "rope", "seed": seed, "successes": None, "final_distance": dist})
+        append_record(path, "planning", {**ROW, "task": "rope", "seed": seed, "successes": None,
+                                         "final_distance": dist})
     doc = tmp_path / "reproduction.md"
     doc.write_text("<!-- results:planning_seeds -->\n<!-- /results:planning_seeds -->\n")
     assert render_doc(doc) == ["planning_seeds"]
     lines = doc.read_text().splitlines()
     assert len(lines) == 2 + 2 + 2  # the markers, the header, one row per task with two or more seeds
     # rates 0.8 / 0.9 / 0.4: mean 0.7, sample s.d. 0.265, s.e. 0.153; worst 0.4
-    assert "| wall | demo | ddpwm | — | 3 | 0: 40/50, 1: 45/50, 2: 20/50 | success rate | 0.700 ± 0.153 | 0.400 |" in lines
+    row = "| wall | demo | ddpwm | — | 3 | 0: 40/50, 1: 45/50, 2: 20/50 | success rate | 0.700 ± 0.153 | 0.400 |"
+    assert row in lines
     assert "| rope | demo | ddpwm | — | 2 | 0: 1.000, 1: 1.500 | chamfer | 1.250 ± 0.250 | 1.500 |" in lines

@@ -146,6 +146,10 @@ def checkpoint_models(specs: list[str], error: Callable[[str], None]) -> tuple[C
     return (lambda _task: models), task
 
 
+#: the refusal of ``--history`` without ``--model`` (benchmarks rebuilding checkpoints' models with ``at_history``)
+HISTORY_NEEDS_MODEL = "--history rebuilds the --model checkpoints' models at another history: it needs --model"
+
+
 def at_history(models: dict[str, torch.nn.Module], num_hist: int, seed: int = 0) -> dict[str, torch.nn.Module]:
     """The models rebuilt with ``num_hist`` frames of history and otherwise their sizes, randomly initialised: what
     a model of a checkpoint's scale costs at another history (its weights do not change its decision time; DDP-WM's

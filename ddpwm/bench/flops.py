@@ -31,8 +31,8 @@ import torch.nn as nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from ddpwm.bench.common import (at_history, changed_patches, checkpoint_models, finish_record, paper_models,
-                                run_record, step_inputs)
+from ddpwm.bench.common import (HISTORY_NEEDS_MODEL, at_history, changed_patches, checkpoint_models, finish_record,
+                                paper_models, run_record, step_inputs)
 from ddpwm.models import DDPWM, WorldModel
 from ddpwm.utils.io import write_text_atomic
 
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--history", type=int, default=None, help="with --model: the models' sizes at this history")
     args = ap.parse_args(argv)
     if args.history is not None and not args.model:
-        ap.error("--history rebuilds the --model checkpoints' models at another history: it needs --model")
+        ap.error(HISTORY_NEEDS_MODEL)
     record = run_record("python -m ddpwm.bench.flops", argv)
     models_for = paper_models
     if args.model:

@@ -45,8 +45,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ddpwm.bench.common import (SAME_SCALE, at_history, changed_patches, checkpoint_models, finish_record,
-                                paper_models, run_record)
+from ddpwm.bench.common import (HISTORY_NEEDS_MODEL, SAME_SCALE, at_history, changed_patches, checkpoint_models,
+                                finish_record, paper_models, run_record)
 from ddpwm.models import build_world_model
 from ddpwm.models.ddpwm import DDPWMConfig
 from ddpwm.models.dense import DenseConfig
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.name is not None and not args.model:
         parser.error("--name names the setting of trained checkpoints: it needs --model")
     if args.history is not None and not args.model:
-        parser.error("--history rebuilds the --model checkpoints' models at another history: it needs --model")
+        parser.error(HISTORY_NEEDS_MODEL)
     if args.model:
         if args.changed is None:
             parser.error("--model needs --changed: the patches the trained localizer flagged per sample while "

@@ -40,8 +40,8 @@ from typing import Callable, Iterable
 import numpy as np
 import torch
 
-from ddpwm.bench.common import (at_history, changed_patches, checkpoint_models, finish_record, machine, paper_models, run_record,
-                                step_inputs)
+from ddpwm.bench.common import (HISTORY_NEEDS_MODEL, at_history, changed_patches, checkpoint_models, finish_record,
+                                machine, paper_models, run_record, step_inputs)
 from ddpwm.models import DDPWM, WorldModel
 from ddpwm.models.precision import inference_copy
 from ddpwm.models.primary import sparse_size
@@ -279,7 +279,7 @@ def main(argv: list[str] | None = None) -> dict:
                     help="profile DDP-WM (the paper-scale one, or --model ddpwm=CKPT's) instead of timing")
     ap.add_argument("--changed", type=int, default=None, help="changed patches of the profiled step (default: k_min)")
     ap.add_argument("--history", type=int, default=None,
-                    help="with --model: both models rebuilt at this history, randomly initialised (bench.common.at_history)")
+                    help="with --model: both models rebuilt at this history, randomly initialised (common.at_history)")
     ap.add_argument("--json", default=None, help="write the raw figures here (atomically, after every run)")
     ap.add_argument("--model", action="append", default=[], metavar="KIND=CKPT",
                     help="time trained checkpoints instead of paper-scale models: dense=... and ddpwm=... (stage lrm)")
@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None) -> dict:
             models = at_history(models_for(task), args.history)
             models_for = lambda _task: models
     elif args.history is not None:
-        ap.error("--history rebuilds the --model checkpoints' models at another history: it needs --model")
+        ap.error(HISTORY_NEEDS_MODEL)
     if args.profile:
         for task in args.tasks:
             wm = (models_for if args.model else lambda t: paper_models(t, kinds=("ddpwm",)))(task)["ddpwm"]

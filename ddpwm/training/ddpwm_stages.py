@@ -98,9 +98,9 @@ class DDPWMStageModule(StageModule):
 
     def load_warm_start(self, path: str) -> None:
         """Start this stage's modules from ``path``, a checkpoint of this stage or a later one with the same
-        encoder, data settings and model architecture but for the frozen earlier stages' (refused otherwise). Warns when its frozen earlier stages
-        differ from the ones loaded here: its modules were then trained on another localizer's masks or another
-        primary's foreground."""
+        encoder, data settings and model architecture but for the frozen earlier stages' (refused otherwise).
+        Warns when its frozen earlier stages differ from the ones loaded here: its modules were then trained on
+        another localizer's masks or another primary's foreground."""
         ckpt = ck.read_checkpoint(path, "warm_start=")
         meta = ckpt["hyper_parameters"]
         later = list(STAGE_MODULES)[list(STAGE_MODULES).index(self.stage):]  # which hold this stage's modules too

@@ -230,8 +230,8 @@ def test_warm_start_of_the_primary_keeps_it_under_a_localizer_of_another_size(
     root = exp / "narrow"
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("DDPWM_CACHE_DIR", str(exp / "cache"))
-        train_script.train(compose_train(smoke_overrides(root, smoke_data_root, "stage=localizer", "trainer.max_epochs=1",
-                                                         "model.ddpwm.localizer.proj_dim=8")))
+        train_script.train(compose_train(smoke_overrides(root, smoke_data_root, "stage=localizer",
+                                                         "trainer.max_epochs=1", "model.ddpwm.localizer.proj_dim=8")))
     narrow = ck.best_checkpoint(root / "smoke" / "localizer" / "checkpoints")
     with caplog.at_level("WARNING"):
         m, _ = stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={narrow}", f"warm_start={primary}",
