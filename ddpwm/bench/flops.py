@@ -156,8 +156,10 @@ def run(tasks: Iterable[str] = ("pusht", "wall"), changed: Iterable[int | None] 
 def format_table(results: dict) -> str:
     """A Markdown table of the figures in G, ours beside the paper's."""
     g = lambda x: f"{x / 1e9:.2f}"
-    # the paper's figure where the models are the paper-scale ones
-    paper = lambda task, kind: f"{PAPER[task][kind]} G" if results[task].get("paper_scale") and task in PAPER else "-"
+    def paper(task: str, kind: str) -> str:  # the paper's figure, for the paper-scale models (records without the
+        paper_scale = results[task].get("paper_scale", True)  # field were all of those)
+        return f"{PAPER[task][kind]} G" if paper_scale and task in PAPER else "-"
+
     lines = [
         "| task | model | changed (k) | embed | fusion | localizer | primary | LRM | total all ops | total linear only | paper | reduction all / linear |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
