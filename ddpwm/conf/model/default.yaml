@@ -9,12 +9,12 @@ ddpwm:
   use_lrm: true
   proprio_emb_dim: 10
   action_emb_dim: 10
-  fusion: {heads: 4, dropout: 0.1, include_current: false}         # one cross-attention layer, dim 404
+  fusion: {heads: 4, head_dim: null, dropout: 0.1, include_current: false}   # one cross-attention layer, dim 404
   localizer: {proj_dim: 192, depth: 6, heads: 3, head_dim: 64, mlp_ratio: 4.0, dropout: 0.1, tau: 0.5, prior: 0.01}
   primary: {depth: 6, heads: 16, head_dim: 64, mlp_dim: 2048, dropout: 0.1, k_min: 32}   # dim 404
-  # one cross-attention layer, dim 404; residual: current | fused (Eq. 3's z'_t), norm: pre | post, key_pos: keys
-  # = fg + e_pos (the official release); ddpwm/models/lrm.py
-  lrm: {heads: 4, dropout: 0.0, residual: current, norm: pre, key_pos: false}
+  # one cross-attention layer, dim 404 (head_dim null: dim / heads); residual: current | fused (Eq. 3's z'_t),
+  # norm: pre | post, key_pos: keys = fg + e_pos (the official release); ddpwm/models/lrm.py
+  lrm: {heads: 4, head_dim: null, dropout: 0.0, residual: current, norm: pre, key_pos: false}
 
 # DINO-WM dense baseline (stage dense): ViT over num_hist x N tokens of 404, frame-causal mask, teacher forcing.
 dense:
