@@ -9,9 +9,14 @@ ddpwm:
   use_lrm: true
   proprio_emb_dim: 10
   action_emb_dim: 10
-  fusion: {heads: 4, head_dim: null, dropout: 0.1, include_current: false}   # one cross-attention layer, dim 404
-  localizer: {proj_dim: 192, depth: 6, heads: 3, head_dim: 64, mlp_ratio: 4.0, dropout: 0.1, tau: 0.5, prior: 0.01}
-  primary: {depth: 6, heads: 16, head_dim: 64, mlp_dim: 2048, dropout: 0.1, k_min: 32}   # dim 404
+  # one cross-attention layer, dim 404 (head_dim null: dim / heads); norm: pre | post, temporal_index: end | start
+  # (post / start: the official release's layout); ddpwm/models/history_fusion.py
+  fusion: {heads: 4, head_dim: null, dropout: 0.1, include_current: false, norm: pre, temporal_index: end}
+  # head_hidden null: proj_dim; head_act: gelu | relu (the official release's head); ddpwm/models/localizer.py
+  localizer: {proj_dim: 192, depth: 6, heads: 3, head_dim: 64, mlp_ratio: 4.0, dropout: 0.1, tau: 0.5, prior: 0.01,
+              head_hidden: null, head_act: gelu}
+  # dim 404; pad_as_foreground: the official release's padding (ddpwm/models/primary.py)
+  primary: {depth: 6, heads: 16, head_dim: 64, mlp_dim: 2048, dropout: 0.1, k_min: 32, pad_as_foreground: false}
   # one cross-attention layer, dim 404 (head_dim null: dim / heads); residual: current | fused (Eq. 3's z'_t),
   # norm: pre | post, key_pos: keys = fg + e_pos (the official release); ddpwm/models/lrm.py
   lrm: {heads: 4, head_dim: null, dropout: 0.0, residual: current, norm: pre, key_pos: false}
