@@ -98,7 +98,8 @@ class DDPWMStageModule(StageModule):
 
     def load_warm_start(self, path: str) -> None:
         """Start this stage's modules from ``path``, a checkpoint of this stage or a later one with the same
-        encoder, data settings and model architecture but for the frozen earlier stages' (refused otherwise).
+        encoder, data settings and model architecture but for the frozen earlier stages' and, for the primary and
+        lrm stages, the history length (refused otherwise).
         Warns when its frozen earlier stages differ from the ones loaded here: its modules were then trained on
         another localizer's masks or another primary's foreground."""
         ckpt = ck.read_checkpoint(path, "warm_start=")
@@ -106,9 +107,16 @@ class DDPWMStageModule(StageModule):
         later = list(STAGE_MODULES)[list(STAGE_MODULES).index(self.stage):]  # which hold this stage's modules too
         # the frozen earlier stages come from init_from: their sub-configs (e.g. a narrower localizer) may differ
         frozen = {k for k in self.loaded_model_keys if isinstance(self.hparams.model.get(k), Mapping)}
+        # the primary's and the LRM's weights do not depend on the history length (the fusion, which does, is the
+        # localizer stage's): they may start from a model trained at another num_hist
+        across = {"num_hist"} if self.stage in ("primary", "lrm") else set()
+        data = {k: meta["data"].get(k) if k in across else v for k, v in self.settings.items()}
         ck.check_compatible(path, meta, stage=meta["stage"] if meta.get("stage") in later else self.stage,
-                            data=self.settings, encoder_key=self.hparams.encoder["cache_key"],
-                            model={k: v for k, v in self.hparams.model.items() if k not in frozen})
+                            data=data, encoder_key=self.hparams.encoder["cache_key"],
+                            model={k: v for k, v in self.hparams.model.items() if k not in frozen | across})
+        if meta["data"].get("num_hist") != self.settings["num_hist"]:
+            log.info("warm_start %s was trained at num_hist %s, this run has %s", path, meta["data"].get("num_hist"),
+                     self.settings["num_hist"])
         ck.load_parts(self.model, ckpt, stage_prefixes(self.stage), path)
         state = ck.model_state(ckpt)
         differ = sorted({k.split(".")[0] for k, v in self.model.state_dict().items()

@@ -243,3 +243,29 @@ def test_warm_start_of_the_primary_keeps_it_under_a_localizer_of_another_size(
     with pytest.raises(Exception, match="incompatible with this run: model.primary"):  # its own part must agree
         stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={narrow}", f"warm_start={primary}",
                                "model.ddpwm.localizer.proj_dim=8", "model.ddpwm.primary.depth=2")
+
+
+def test_warm_start_of_the_primary_and_lrm_crosses_history_lengths(
+        stage_module_and_batch, exp, smoke_data_root, compose_train, smoke_overrides, train_script):
+    """The primary's and the LRM's weights do not depend on num_hist: a primary trained with two frames of history
+    starts one trained with three (under a localizer and fusion trained with three); the localizer stage, whose
+    fusion has a temporal embedding per history frame, still refuses a checkpoint of another history."""
+    primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
+    trained = ck.model_state(ck.read_checkpoint(primary))
+    assert ck.read_checkpoint(primary)["hyper_parameters"]["data"]["num_hist"] == 2
+    root = exp / "hist3"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DDPWM_CACHE_DIR", str(exp / "cache"))
+        train_script.train(compose_train(smoke_overrides(root, smoke_data_root, "stage=localizer",
+                                                         "trainer.max_epochs=1", "data.num_hist=3")))
+    hist3 = ck.best_checkpoint(root / "smoke" / "localizer" / "checkpoints")
+    m, _ = stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={hist3}", f"warm_start={primary}",
+                                  "data.num_hist=3")
+    assert m.settings["num_hist"] == 3 and m.model.fusion.temporal_pos.shape[0] == 3
+    state = m.model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in trained.items() if k.startswith("primary."))
+    with pytest.raises(Exception, match="incompatible with this run: num_hist: checkpoint 2, this run 3"):
+        stage_module_and_batch(exp, smoke_data_root, "localizer", f"warm_start={primary}", "data.num_hist=3")
+    with pytest.raises(Exception, match="incompatible with this run: model.primary"):  # the rest must still agree
+        stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={hist3}", f"warm_start={primary}",
+                               "data.num_hist=3", "model.ddpwm.primary.depth=2")
