@@ -220,6 +220,16 @@ def test_the_proprio_weight_adds_the_z_scored_proprio_error_of_the_foreground(st
         stage_module_and_batch(exp, smoke_data_root, "primary", "module.proprio_weight=-1")
 
 
+def trained_localizer(exp, name, smoke_data_root, compose_train, smoke_overrides, train_script, *overrides):
+    """The best checkpoint of a one-epoch smoke localizer with ``overrides``, trained under ``exp / name``."""
+    root = exp / name
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DDPWM_CACHE_DIR", str(exp / "cache"))
+        train_script.train(compose_train(smoke_overrides(root, smoke_data_root, "stage=localizer",
+                                                         "trainer.max_epochs=1", *overrides)))
+    return ck.best_checkpoint(root / "smoke" / "localizer" / "checkpoints")
+
+
 def test_warm_start_of_the_primary_keeps_it_under_a_localizer_of_another_size(
         stage_module_and_batch, exp, smoke_data_root, compose_train, smoke_overrides, train_script, caplog):
     """The primary (and lrm) warm start agrees with its checkpoint on what it loads; the frozen earlier stages come
@@ -227,12 +237,8 @@ def test_warm_start_of_the_primary_keeps_it_under_a_localizer_of_another_size(
     is loaded under the new localizer, with a warning that it was trained on another localizer's masks."""
     primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
     trained = ck.model_state(ck.read_checkpoint(primary))
-    root = exp / "narrow"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DDPWM_CACHE_DIR", str(exp / "cache"))
-        train_script.train(compose_train(smoke_overrides(root, smoke_data_root, "stage=localizer",
-                                                         "trainer.max_epochs=1", "model.ddpwm.localizer.proj_dim=8")))
-    narrow = ck.best_checkpoint(root / "smoke" / "localizer" / "checkpoints")
+    narrow = trained_localizer(exp, "narrow", smoke_data_root, compose_train, smoke_overrides, train_script,
+                               "model.ddpwm.localizer.proj_dim=8")
     with caplog.at_level("WARNING"):
         m, _ = stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={narrow}", f"warm_start={primary}",
                                       "model.ddpwm.localizer.proj_dim=8")
@@ -253,12 +259,8 @@ def test_warm_start_of_the_primary_and_lrm_crosses_history_lengths(
     primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
     trained = ck.model_state(ck.read_checkpoint(primary))
     assert ck.read_checkpoint(primary)["hyper_parameters"]["data"]["num_hist"] == 2
-    root = exp / "hist3"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("DDPWM_CACHE_DIR", str(exp / "cache"))
-        train_script.train(compose_train(smoke_overrides(root, smoke_data_root, "stage=localizer",
-                                                         "trainer.max_epochs=1", "data.num_hist=3")))
-    hist3 = ck.best_checkpoint(root / "smoke" / "localizer" / "checkpoints")
+    hist3 = trained_localizer(exp, "hist3", smoke_data_root, compose_train, smoke_overrides, train_script,
+                              "data.num_hist=3")
     m, _ = stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={hist3}", f"warm_start={primary}",
                                   "data.num_hist=3")
     assert m.settings["num_hist"] == 3 and m.model.fusion.temporal_pos.shape[0] == 3
