@@ -156,8 +156,9 @@ def run(tasks: Iterable[str] = ("pusht", "wall"), changed: Iterable[int | None] 
 def format_table(results: dict) -> str:
     """A Markdown table of the figures in G, ours beside the paper's."""
     g = lambda x: f"{x / 1e9:.2f}"
-    def paper(task: str, kind: str) -> str:  # the paper's figure, for the paper-scale models (records without the
-        paper_scale = results[task].get("paper_scale", True)  # field were all of those)
+    def paper(task: str, kind: str) -> str:
+        # the paper's figure, for the paper-scale models (records without the field were all of those)
+        paper_scale = results[task].get("paper_scale", True)
         return f"{PAPER[task][kind]} G" if paper_scale and task in PAPER else "-"
 
     lines = [

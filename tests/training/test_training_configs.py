@@ -1,10 +1,13 @@
 """Every experiment config composes with every stage and with pretraining (compose and resolve only, no training)."""
 
+import dataclasses
+
 import hydra
 import pytest
 from omegaconf import OmegaConf
 
 from ddpwm.conf import config_dir
+from ddpwm.models.ddpwm import DDPWMConfig
 
 CONF_DIR = config_dir()
 
@@ -118,18 +121,14 @@ def test_paper_model_dims(compose_train):
     assert (dense.depth, dense.heads, dense.head_dim, dense.mlp_dim) == (6, 16, 64, 2048)
 
 
-
 def test_every_ddpwm_part_setting_is_in_the_config(compose_train):
     # each field of a part's dataclass can be overridden from the command line without Hydra's "+"
-    import dataclasses
-
-    from ddpwm.models.ddpwm import DDPWMConfig
-
     model = compose_train(["experiment=pusht_cpu", "stage=localizer", "model.ddpwm.fusion.head_dim=32"]).module.model
     for part in ("fusion", "localizer", "primary", "lrm"):
         fields = {f.name for f in dataclasses.fields(type(getattr(DDPWMConfig(), part)))}
         assert fields <= set(model[part]), (part, fields - set(model[part]))
     assert model.fusion.head_dim == 32 and model.lrm.head_dim is None
+
 
 @pytest.mark.parametrize("stage", ["localizer", "dense", "decoder"])
 def test_smoke_shrinks_every_model_kind(stage, compose_train):
