@@ -5,7 +5,7 @@
         --record docs/results/paired.json --record-task rope --record-setting cpu112 --record-seed 0
 
 Each run is a ``results.json`` of ``plan.py`` (its ``episodes_detail``) or of ``ddpwm.analysis.oracle_plan``
-(``episodes``). Runs of one evaluation seed plan the same instances (episode n has seed ``seed * n + 1``), so two
+(``episodes``), or the run folder that holds it. Runs of one evaluation seed plan the same instances (episode n has seed ``seed * n + 1``), so two
 runs are compared episode by episode on the episodes they share (matched by seed; a run may have fewer): the mean
 paired difference of the final ``--metric`` and its standard error, and how many episodes each side wins. The
 first run is the reference every other is compared with, and every pair of the others is compared too.
@@ -39,6 +39,16 @@ def episode_metrics(results: dict[str, Any], metric: str, path: str = "results.j
     return out
 
 
+def read_run(path: str | Path) -> dict[str, Any]:
+    """The results of a run: ``path`` is its ``results.json`` or the folder holding one."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "results.json"
+    if not p.is_file():
+        raise FileNotFoundError(f"{path}: no such results file (expected a results.json or a run folder with one)")
+    return json.loads(p.read_text())
+
+
 def mean_se(values: list[float]) -> tuple[float, float]:
     """Mean and standard error of the mean (NaN s.e. below two values)."""
     n = len(values)
@@ -65,7 +75,7 @@ def compare(a: dict[int, float], b: dict[int, float]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.paired", description=__doc__.split("\n")[0])
     p.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
-                   help="a results.json; the first is the reference (repeat, at least two)")
+                   help="a results.json or its run folder; the first is the reference (repeat, at least two)")
     p.add_argument("--metric", default="chamfer", help="the episodes' final metric (chamfer, pos_dist, ...)")
     p.add_argument("--json", default=None, help="write the comparison here (atomically)")
     p.add_argument("--record", default=None, help="append every pair to this results file (table 'paired')")
@@ -76,7 +86,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = p.parse_args(argv)
     if args.record and not (args.record_task and args.record_setting):
         p.error("--record needs --record-task and --record-setting (the rows' names in docs/results/paired.json)")
-    runs = {name: episode_metrics(json.loads(Path(path).read_text()), args.metric, path)
+    runs = {name: episode_metrics(read_run(path), args.metric, path)
             for name, path in named_paths(p, args.run, "--run").items()}  # name -> {episode seed: metric}
     if len(runs) < 2:
         p.error("give at least two --run")

@@ -196,7 +196,10 @@ class EarlyStoppingToBest(EarlyStopping):
         state = safe_torch_load(best, what="best checkpoint")["state_dict"]
         pl_module.load_state_dict(state)
         self.best_path = best
-        log.info("Early stopping: stopped at epoch %d; restored the best weights from %s", self.stopped_epoch, best)
+        # Lightning leaves stopped_epoch at 0 unless the patience ran out
+        why = (f"stopped early at epoch {self.stopped_epoch}" if self.stopped_epoch
+               else f"ran to its limit ({trainer.current_epoch} epochs)")
+        log.info("Early stopping: %s; restored the best weights from %s", why, best)
 
 
 def _main_thread() -> bool:

@@ -22,8 +22,10 @@ def test_pairs_are_matched_by_seed_and_the_difference_is_its_mean_and_standard_e
     # the oracle_plan layout for the reference, plan.py's for the other, which has only the first 6 episodes
     # and lists them in another order
     ra = write(tmp_path / "a.json", "episodes", a.tolist(), seeds)
-    rb = write(tmp_path / "b.json", "episodes_detail", b[:6][::-1].tolist(), seeds[:6][::-1])
-    out = paired.main(["--run", f"nothing={ra}", "--run", f"model={rb}", "--json", str(tmp_path / "out.json")])
+    (tmp_path / "plan").mkdir()  # plan.py's run folder, given as the folder
+    write(tmp_path / "plan" / "results.json", "episodes_detail", b[:6][::-1].tolist(), seeds[:6][::-1])
+    out = paired.main(["--run", f"nothing={ra}", "--run", f"model={tmp_path / 'plan'}",
+                       "--json", str(tmp_path / "out.json")])
     (pair,) = out["pairs"]
     d = b[:6] - a[:6]
     assert pair["episodes"] == 6 and pair["a"] == "nothing" and pair["b"] == "model"
@@ -44,6 +46,8 @@ def test_runs_that_cannot_be_compared_are_refused_with_the_reason(tmp_path):
     (tmp_path / "c.json").write_text(json.dumps({"metrics": {}}))
     with pytest.raises(ValueError, match="c.json: no per-episode list"):
         paired.main(["--run", f"a={ra}", "--run", f"c={tmp_path / 'c.json'}"])
+    with pytest.raises(FileNotFoundError, match="missing: no such results file"):
+        paired.main(["--run", f"a={ra}", "--run", f"b={tmp_path / 'missing'}"])
     with pytest.raises(SystemExit):
         paired.main(["--run", f"a={ra}"])
 

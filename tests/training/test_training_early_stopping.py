@@ -28,7 +28,8 @@ class _Worsening(L.LightningModule):
         return torch.optim.SGD(self.parameters(), lr=0.1)
 
 
-def test_early_stopping_restores_the_best_weights(tmp_path):
+def test_early_stopping_restores_the_best_weights(tmp_path, caplog):
+    caplog.set_level("INFO", logger="ddpwm.training.checkpointing")
     torch.manual_seed(0)
     data = DataLoader(TensorDataset(torch.randn(32, 4)), batch_size=8)
     module = _Worsening()
@@ -46,6 +47,22 @@ def test_early_stopping_restores_the_best_weights(tmp_path):
     for name, value in module.state_dict().items():
         assert torch.equal(value, best[name]), name
     assert not torch.equal(last["state_dict"]["layer.weight"], best["layer.weight"])  # it did train on
+    assert "stopped early at epoch 2; restored the best weights" in caplog.text
+
+
+def test_a_fit_that_reaches_its_epoch_limit_says_so_and_still_restores_the_best(tmp_path, caplog):
+    caplog.set_level("INFO", logger="ddpwm.training.checkpointing")
+    data = DataLoader(TensorDataset(torch.randn(32, 4)), batch_size=8)
+    module = _Worsening()
+    stop = EarlyStoppingToBest(monitor="val/loss", mode="min", patience=5)
+    ckpt = StageCheckpoint(dirpath=tmp_path, monitor="val/loss", mode="min", save_top_k=1, save_last=True,
+                           filename="epoch{epoch:03d}", auto_insert_metric_name=False)
+    trainer = L.Trainer(max_epochs=2, callbacks=[stop, ckpt], plugins=[AtomicCheckpointIO()], logger=False,
+                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0)
+    trainer.fit(module, data, data)
+    assert stop.stopped_epoch == 0 and stop.best_path == str(tmp_path / "epoch000.ckpt")
+    assert "ran to its limit (2 epochs); restored the best weights" in caplog.text
+    assert "stopped early" not in caplog.text
 
 
 def test_the_early_stopping_callbacks_train_a_stage(cfg_train, train_script, tmp_path):
