@@ -28,17 +28,23 @@ class _Worsening(L.LightningModule):
         return torch.optim.SGD(self.parameters(), lr=0.1)
 
 
-def test_early_stopping_restores_the_best_weights(tmp_path, caplog):
-    caplog.set_level("INFO", logger="ddpwm.training.checkpointing")
+def fit_worsening(tmp_path, patience: int, max_epochs: int):
+    """Fit ``_Worsening`` with the early-stopping and checkpoint callbacks of a stage: (module, stop, trainer)."""
     torch.manual_seed(0)
     data = DataLoader(TensorDataset(torch.randn(32, 4)), batch_size=8)
     module = _Worsening()
-    stop = EarlyStoppingToBest(monitor="val/loss", mode="min", patience=2)
+    stop = EarlyStoppingToBest(monitor="val/loss", mode="min", patience=patience)
     ckpt = StageCheckpoint(dirpath=tmp_path, monitor="val/loss", mode="min", save_top_k=1, save_last=True,
                            filename="epoch{epoch:03d}", auto_insert_metric_name=False)
-    trainer = L.Trainer(max_epochs=20, callbacks=[stop, ckpt], plugins=[AtomicCheckpointIO()], logger=False,
+    trainer = L.Trainer(max_epochs=max_epochs, callbacks=[stop, ckpt], plugins=[AtomicCheckpointIO()], logger=False,
                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0)
     trainer.fit(module, data, data)
+    return module, stop, trainer
+
+
+def test_early_stopping_restores_the_best_weights(tmp_path, caplog):
+    caplog.set_level("INFO", logger="ddpwm.training.checkpointing")
+    module, stop, trainer = fit_worsening(tmp_path, patience=2, max_epochs=20)
     assert stop.stopped_epoch == 2 and trainer.current_epoch == 3  # epochs 1 and 2 did not improve: stop
     best = torch.load(tmp_path / "epoch000.ckpt", weights_only=True)["state_dict"]
     last = torch.load(tmp_path / "last.ckpt", weights_only=True)
@@ -52,14 +58,7 @@ def test_early_stopping_restores_the_best_weights(tmp_path, caplog):
 
 def test_a_fit_that_reaches_its_epoch_limit_says_so_and_still_restores_the_best(tmp_path, caplog):
     caplog.set_level("INFO", logger="ddpwm.training.checkpointing")
-    data = DataLoader(TensorDataset(torch.randn(32, 4)), batch_size=8)
-    module = _Worsening()
-    stop = EarlyStoppingToBest(monitor="val/loss", mode="min", patience=5)
-    ckpt = StageCheckpoint(dirpath=tmp_path, monitor="val/loss", mode="min", save_top_k=1, save_last=True,
-                           filename="epoch{epoch:03d}", auto_insert_metric_name=False)
-    trainer = L.Trainer(max_epochs=2, callbacks=[stop, ckpt], plugins=[AtomicCheckpointIO()], logger=False,
-                        enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0)
-    trainer.fit(module, data, data)
+    _, stop, _ = fit_worsening(tmp_path, patience=5, max_epochs=2)
     assert stop.stopped_epoch == 0 and stop.best_path == str(tmp_path / "epoch000.ckpt")
     assert "ran to its limit (2 epochs); restored the best weights" in caplog.text
     assert "stopped early" not in caplog.text
