@@ -5,10 +5,11 @@
         --record docs/results/paired.json --record-task rope --record-setting cpu112 --record-seed 0
 
 Each run is a ``results.json`` of ``plan.py`` (its ``episodes_detail``) or of ``ddpwm.analysis.oracle_plan``
-(``episodes``), or the run folder that holds it. Runs of one evaluation seed plan the same instances (episode n
-has seed ``seed * n + 1``), so two runs are compared episode by episode on the episodes they share (matched by
-seed; a run may have fewer): the mean paired difference of the final ``--metric`` and its standard error, and how many episodes each side wins. The
-first run is the reference every other is compared with, and every pair of the others is compared too.
+(``episodes``), or the run folder that holds it. Runs of one evaluation seed plan the same instances (episode n has
+seed ``seed * n + 1``), so two runs are compared episode by episode on the episodes they share (matched by seed; a
+run may have fewer): the mean paired difference of the final ``--metric`` and its standard error, and how many
+episodes each side wins. The first run is the reference every other is compared with, and every pair of the others
+is compared too.
 ``--record`` appends every pair to the results table ``paired`` (``ddpwm.utils.results``), which the docs render.
 """
 
