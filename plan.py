@@ -6,7 +6,8 @@
     python plan.py ckpt=PATH dataset=DATA/wall_val goal_horizon=5     # Wall goals replayed from held-out data
 
 Writes ``results.json`` (success rate or Chamfer distance with its spread, per-episode outcomes, decision times,
-every setting) and ``videos/`` to the run folder (``outputs/plan/<env>/<time>``).
+every setting) and ``videos/`` to the run folder (``outputs/plan/<env>/<time>``). An interrupted run continues where
+it stopped when the same command is run again into its folder (``hydra.run.dir=<the folder>``; ``resume``).
 
 The evaluation's settings are the ``eval`` node (ddpwm/conf/eval/default.yaml, shared with the training callback).
 Without ``env=`` the env config is ddpwm/conf/env/<task>.yaml of the checkpoint's task, rendering at its image size;
@@ -112,7 +113,7 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     planner = hydra.utils.instantiate(cfg.planner)
     env = OmegaConf.to_container(cfg.env, resolve=True)
     results = evaluate_checkpoint(cfg.ckpt, env, planner, out_dir, eval_cfg, dataset=cfg.dataset,
-                                  decoder_ckpt=cfg.decoder_ckpt, device=cfg.device)
+                                  decoder_ckpt=cfg.decoder_ckpt, device=cfg.device, resume=cfg.get("resume", True))
     log.info("%s: %s", env["name"], summary(results))
     log.info("results: %s", Path(out_dir) / "results.json")
     if cfg.get("record"):

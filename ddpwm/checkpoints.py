@@ -117,11 +117,12 @@ def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def differing_settings(found: Mapping[str, Any], expected: Mapping[str, Any], prefix: str = "") -> list[str]:
-    """``"<prefix>key: checkpoint X, this run Y"`` for every (nested) key whose values differ."""
+def differing_settings(found: Mapping[str, Any], expected: Mapping[str, Any], prefix: str = "",
+                       found_name: str = "checkpoint") -> list[str]:
+    """``"<prefix>key: <found_name> X, this run Y"`` for every (nested) key whose values differ."""
     a, b = _flatten(found), _flatten(expected)
     return [
-        f"{prefix}{k}: checkpoint {a.get(k, '<missing>')!r}, this run {b.get(k, '<missing>')!r}"
+        f"{prefix}{k}: {found_name} {a.get(k, '<missing>')!r}, this run {b.get(k, '<missing>')!r}"
         for k in sorted(set(a) | set(b))
         if a.get(k) != b.get(k)
     ]

@@ -261,6 +261,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--goal-horizon", type=int, default=5, help="model steps of a goal segment (with --goal-data)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="outputs/oracle_plan")
+    p.add_argument("--no-resume", action="store_true",
+                   help="plan every episode again; by default a run into the same --out continues where an "
+                        "interrupted one stopped (OUT/<cost>-budget<B>/progress.json)")
     p.add_argument("--record", default=None,
                    help="results file (docs/results/planning.json) to add the encoder-cost row (model oracle) and the "
                         "nothing row (model nothing) to; needs a single --step-budget")
@@ -325,7 +328,10 @@ def main(argv: list[str] | None = None) -> dict:
             ev = MPCEvaluator(args.env, planner, stats, frameskip, settings, env_kwargs=env_kwargs, dataset=goal_ds,
                               goal_steps=frameskip * args.goal_horizon if goal_ds else None)
             t0 = time.perf_counter()
-            res = ev.run(model, out_dir=out / name)
+            key = {"cost": cost, "encoder": json.loads(args.encoder) if encoder is not None else None,
+                   "data": str(Path(args.data).resolve()) if args.data else None,
+                   "goal_data": str(Path(args.goal_data).resolve()) if args.goal_data else None}
+            res = ev.run(model, out_dir=out / name, resume=not args.no_resume, key=key)
             write_text_atomic(out / name / "results.json", json.dumps(
                 {k: res[k] for k in ("metrics", "settings", "episodes", "decision_times")}, indent=1, default=float))
             row = {"name": name, "cost": cost, "step_budget": budget, **res["metrics"],

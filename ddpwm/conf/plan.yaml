@@ -20,6 +20,10 @@ dataset: null
 # null = the env config's (5 for pusht, null = env.sample_start_goal elsewhere), e.g. Wall data goals: goal_horizon=5
 goal_horizon: null
 device: cpu
+# an interrupted run continues where it stopped when run again into the same folder (hydra.run.dir=<its folder>):
+# its progress.json keeps the finished episodes; another checkpoint or other settings there are refused;
+# false plans every episode again
+resume: true
 # a results file (e.g. docs/results/planning.json) to add this evaluation's record to (ddpwm.utils.results:
 # task, setting, model, seed, episodes, successes, final_distance, decision_s, k); record_seed: the model's
 # training seed

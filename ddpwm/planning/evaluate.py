@@ -12,26 +12,16 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-import numpy as np
 import torch
 
 from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.planning.config import EvalConfig, check_count
 from ddpwm.planning.evaluator import MPCEvaluator
+from ddpwm.planning.progress import to_json
 from ddpwm.planning.sparsity import SparsityMeter
-from ddpwm.utils.io import write_text_atomic
+from ddpwm.utils.io import file_sha256, write_text_atomic
 
 log = logging.getLogger(__name__)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.integer, np.floating, np.bool_)):
-        return o.item()
-    if isinstance(o, (np.ndarray, torch.Tensor)):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def check_checkpoint_env(ckpt: str | Path, data: Mapping[str, Any], env: Mapping[str, Any]) -> None:
@@ -138,14 +128,17 @@ def evaluate_checkpoint(
     dataset: str | Path | None = None,
     decoder_ckpt: str | Path | None = None,
     device: str = "cpu",
+    resume: bool = True,
 ) -> dict[str, Any]:
     """Plan ``config.episodes`` seeded episodes of ``env`` (a ``ddpwm/conf/env`` mapping) with the checkpoint's model.
 
     Unset (None) ``episodes``, ``step_budget`` and ``alpha`` of ``config`` come from the env config
     (:func:`resolve_run_settings`, which also checks them and ``dataset`` before the checkpoint is read).
-    Writes ``out_dir/results.json`` and ``out_dir/videos/*.mp4``; returns the results dict.
+    Writes ``out_dir/results.json`` and ``out_dir/videos/*.mp4``; returns the results dict. An interrupted run
+    resumes from ``out_dir/progress.json`` when it is run again into the same folder with the same checkpoint
+    (its sha256), goals, decoder and settings (``ddpwm.planning.progress``; ``resume=False`` starts over).
     """
-    from ddpwm.checkpoints import load_decoder, load_world_model
+    from ddpwm.checkpoints import checkpoint_file, load_decoder, load_world_model
 
     run = resolve_run_settings(env, config, dataset)
     model, meta = load_world_model(ckpt, map_location=device)
@@ -176,8 +169,12 @@ def evaluate_checkpoint(
         decoder=decoder, device=device,
     )
     model = evaluator.planning_model(model)  # the copy it plans with (eval.dtype): the meter hooks that one
+    key = {"checkpoint": str(Path(ckpt).resolve()), "checkpoint_sha256": file_sha256(checkpoint_file(ckpt)),
+           "encoder_cache_key": meta["encoder"].get("cache_key"),
+           "goal_dataset": str(Path(dataset).resolve()) if ds is not None else None,
+           "decoder_checkpoint": str(Path(decoder_ckpt).resolve()) if decoder_ckpt else None, "device": device}
     with SparsityMeter(model) as sparsity:
-        out = evaluator.run(model, out_dir=out_dir)
+        out = evaluator.run(model, out_dir=out_dir, resume=resume, key=key, meters={"sparsity": sparsity})
     metrics = out["metrics"]
     results = {
         "primary_metric": "chamfer" if "chamfer_mean" in metrics else "success_rate",
@@ -198,7 +195,7 @@ def evaluate_checkpoint(
         "episodes_detail": out["episodes"],
         "videos": out["videos"],
     }
-    write_text_atomic(Path(out_dir) / "results.json", json.dumps(results, indent=2, default=_json_default) + "\n")
+    write_text_atomic(Path(out_dir) / "results.json", json.dumps(results, indent=2, default=to_json) + "\n")
     return results
 
 

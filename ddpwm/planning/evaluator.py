@@ -44,6 +44,7 @@ from ddpwm.planning.config import EvalConfig, check_count
 from ddpwm.planning.cost import cost_mask
 from ddpwm.planning.instances import Instance, make_env, sample_instance
 from ddpwm.planning.normalize import Normalizer
+from ddpwm.planning.progress import Progress, run_key
 from ddpwm.planning.rollout import chunked_rollout, rollout_cost
 from ddpwm.planning.video import episode_frame, write_video
 from ddpwm.utils.memory import keep_host_memory
@@ -286,15 +287,32 @@ class MPCEvaluator:
         return inference_copy(model, resolve_dtype(self.cfg.dtype, self.device))
 
     @torch.no_grad()
-    def run(self, model: Any, out_dir: str | Path | None = None, episodes: int | None = None) -> dict[str, Any]:
+    def run(self, model: Any, out_dir: str | Path | None = None, episodes: int | None = None, *,
+            resume: bool = True, key: Mapping[str, Any] | None = None,
+            meters: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """Evaluate ``model`` (see the module docstring for the interface) closed-loop.
 
         Returns ``{"metrics": logger-ready dict, "episodes": [EpisodeRecord as dict], "decision_times": [...],
         "settings": ..., "videos": [paths]}``. Videos go to ``out_dir/videos`` (not written without ``out_dir``;
         the frames are then returned under ``"video_frames"``).
+
+        With ``out_dir`` the run is resumable (``ddpwm.planning.progress``): each finished episode is written to
+        ``out_dir/progress.json``, and a run into a folder that has one plans only the episodes it lacks
+        (``resume=False``: all of them, replacing the file). ``key`` (JSON-able) identifies the evaluation
+        beside its settings, e.g. the checkpoint; ``meters`` (name -> an object with ``state_dict()`` and
+        ``load_state_dict(state)``, like ``SparsityMeter``) are saved with each episode and restored on resume.
         """
         c = self.cfg
         n_episodes = c.episodes if episodes is None else check_count("episodes", episodes)
+        meters = dict(meters or {})
+        progress = None
+        if out_dir is not None:
+            progress = Progress.open(out_dir, run_key(self.settings(), key), resume)
+            for name, state in progress.meters.items():
+                if name in meters:
+                    meters[name].load_state_dict(state)
+            if progress.episodes:
+                log.info("resuming %s: %d of its episodes already planned", progress.path, len(progress.episodes))
         was_training = getattr(model, "training", False)
         if hasattr(model, "eval"):
             model.eval()
@@ -302,15 +320,18 @@ class MPCEvaluator:
         model = self.planning_model(model)
         if self.device.type == "cpu":
             keep_host_memory()  # the fixed-size rollouts reuse their freed activations (ddpwm.utils.memory)
-        records: list[EpisodeRecord] = []
-        decision_times: list[dict[str, float]] = []
+        stored = progress.episodes if progress is not None else []
+        records = [EpisodeRecord(**e) for e in stored if e["index"] < n_episodes]
+        kept = [EpisodeRecord(**e) for e in stored if e["index"] >= n_episodes]  # of a longer run: left in the file
+        decision_times: list[dict[str, float]] = list(progress.decision_times) if progress is not None else []
         video_frames: dict[int, list[np.ndarray]] = {}
-        videos: list[str] = []
-        bar_ep = tqdm(total=n_episodes, desc="episodes", disable=not c.progress, position=0)
+        videos: list[str] = [r.video for r in records if r.video]
+        todo = [i for i in range(n_episodes) if i not in {r.index for r in records}]
+        bar_ep = tqdm(total=n_episodes, initial=len(records), desc="episodes", disable=not c.progress, position=0)
         bar_dec = tqdm(desc="decisions", unit="dec", disable=not c.progress, position=1, leave=False)
         try:
-            for start in range(0, n_episodes, c.batch_episodes):
-                idx = list(range(start, min(start + c.batch_episodes, n_episodes)))
+            for start in range(0, len(todo), c.batch_episodes):
+                idx = todo[start : start + c.batch_episodes]
                 envs = self._envs_for(len(idx))
                 self._check_model(model, envs[0])
                 slots = [self._start(model, i, env) for i, env in zip(idx, envs)]
@@ -334,6 +355,9 @@ class MPCEvaluator:
                             s.done = True
                         if s.done:
                             records.append(self._record(s, ev, out_dir, videos, video_frames))
+                            if progress is not None:
+                                progress.save([r.__dict__ for r in records + kept], decision_times,
+                                              {name: m.state_dict() for name, m in meters.items()})
                             bar_ep.update(1)
                             if not c.progress:  # without the bars, a line per episode shows a long run's progress
                                 log.info("episode %d done (%d/%d): %s after %d env steps, %d decisions; %d successes"

@@ -54,6 +54,18 @@ class SparsityMeter:
             h.remove()
         self._handles = []
 
+    def state_dict(self) -> dict[str, float | int]:
+        """The counts so far (JSON-able): a resumed evaluation (``ddpwm.planning.progress``) restores them."""
+        return {"changed": float(self._changed), "frames": self._frames, "k_frames": self._k_frames,
+                "k_rows": self._k_rows}
+
+    def load_state_dict(self, state: dict[str, float | int]) -> None:
+        """Add the counts of ``state_dict()`` (of the interrupted part of the same evaluation) to these."""
+        self._changed = self._changed + float(state["changed"])
+        self._frames += int(state["frames"])
+        self._k_frames += int(state["k_frames"])
+        self._k_rows += int(state["k_rows"])
+
     def summary(self) -> dict[str, float | int | None]:
         changed = float(self._changed) / self._frames if self._frames else None
         k = self._k_frames / self._k_rows if self._k_rows else None

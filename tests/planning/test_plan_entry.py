@@ -33,6 +33,24 @@ def test_plan_writes_results_and_video(smoke_dense_ckpt, tmp_path):
     assert not [p for p in tmp_path.rglob(".*") if p.is_file()]
 
 
+def test_an_interrupted_plan_resumes_in_its_folder(smoke_dense_ckpt, tmp_path):
+    """A second plan.py into the same folder plans only the episodes its progress.json lacks (here: none), and
+    another checkpoint there is refused rather than mixed in."""
+    first = run_plan(smoke_dense_ckpt, tmp_path, ["eval.record_videos=0"])
+    progress = json.loads((tmp_path / "progress.json").read_text())
+    assert [e["index"] for e in progress["episodes"]] == [0, 1]
+    assert progress["key"]["checkpoint"] == str(smoke_dense_ckpt.resolve())
+    again = run_plan(smoke_dense_ckpt, tmp_path, ["eval.record_videos=0"])
+    assert again["episodes_detail"] == first["episodes_detail"]
+    assert again["decision_times"] == first["decision_times"]  # nothing planned again
+    other = tmp_path / "other.ckpt"
+    other.write_bytes(smoke_dense_ckpt.read_bytes() + b"\0")  # another file: another sha256
+    with pytest.raises(ValueError, match=r"another evaluation: checkpoint: progress.json"):
+        run_plan(other, tmp_path, ["eval.record_videos=0"])
+    fresh = run_plan(smoke_dense_ckpt, tmp_path, ["eval.record_videos=0", "resume=false"])
+    assert fresh["decision_times"] != first["decision_times"]
+
+
 def test_plan_takes_the_cem_options_and_records_them(smoke_dense_ckpt, tmp_path):
     run_plan(smoke_dense_ckpt, tmp_path, ["planner.return_best=true", "planner.keep_elites=1", "eval.record_videos=0"])
     planner = json.loads((tmp_path / "results.json").read_text())["settings"]["planner"]

@@ -54,3 +54,24 @@ def test_a_dense_model_has_no_k():
     with SparsityMeter(wm) as meter, torch.no_grad():
         wm.rollout(z0, actions[:, :1])
     assert not meter.active and meter.summary() == {"changed_mean": None, "k_mean": None, "predictions": 0}
+
+
+def test_the_meters_counts_survive_a_resume():
+    """A resumed evaluation (ddpwm.planning.progress) restores the counts of its interrupted part: the summary
+    is that of all the frames predicted by both."""
+    torch.manual_seed(0)
+    wm = DDPWM(tiny_ddpwm()).eval()
+    spread_localizer(wm)
+    z0, actions = _inputs()
+    with torch.no_grad():
+        with SparsityMeter(wm) as both:
+            wm.rollout(z0, actions[:, :1])
+            wm.rollout(z0, actions)
+        with SparsityMeter(wm) as first:
+            wm.rollout(z0, actions[:, :1])
+        with SparsityMeter(wm) as second:
+            wm.rollout(z0, actions)
+    second.load_state_dict(first.state_dict())
+    assert second.summary()["predictions"] == both.summary()["predictions"] == 24
+    assert abs(second.summary()["changed_mean"] - both.summary()["changed_mean"]) < 1e-6
+    assert abs(second.summary()["k_mean"] - both.summary()["k_mean"]) < 1e-6
