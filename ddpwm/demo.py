@@ -210,7 +210,8 @@ def main(argv: list[str] | None = None) -> dict:
     planner = CEMPlanner(horizon=5, num_samples=scale.num_samples, num_elites=scale.num_elites,
                          iterations=scale.iterations, seed=settings.seed)
     plan_dir = out / "plan"
-    results = evaluate_checkpoint(ckpt, env, planner, plan_dir, settings, dataset=heldout_dir)
+    # the demo trains its model anew each time: its plan starts over rather than resume another model's episodes
+    results = evaluate_checkpoint(ckpt, env, planner, plan_dir, settings, dataset=heldout_dir, resume=False)
     timing = decision_time_vs_dense(ckpt, scale, results["changed_mean"], settings.dtype)
     write_json_atomic(plan_dir / "decision_time.json", timing)
     if args.record:
