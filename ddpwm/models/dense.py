@@ -32,6 +32,18 @@ def frame_causal_mask(num_frames: int, num_patches: int, device=None) -> torch.T
     return frame[:, None] >= frame[None, :]
 
 
+def relay_positions(pos: torch.Tensor, old_hist: int, new_hist: int) -> torch.Tensor:
+    """The (frame, patch) position embedding (old_hist * N, D) of a dense model laid out for ``new_hist`` frames:
+    (new_hist * N, D), the last frames aligned (the current frame keeps its embedding, the one before it the one
+    before, ...); new frames earlier than the old model's first take that first frame's embedding. How a model
+    trained at one history length starts one at another (``warm_start``)."""
+    if pos.shape[0] % old_hist:
+        raise ValueError(f"relay_positions: {pos.shape[0]} position rows are not {old_hist} frames of patches")
+    frames = pos.view(old_hist, pos.shape[0] // old_hist, pos.shape[1])  # (H_old, N, D)
+    src = (torch.arange(new_hist) - (new_hist - old_hist)).clamp(min=0)  # new frame f <- old frame f - shift
+    return frames[src].reshape(new_hist * frames.shape[1], pos.shape[1])  # (H_new * N, D)
+
+
 class DenseWM(WorldModel):
     kind = "dense"
 

@@ -15,16 +15,20 @@ num_hist frames as the window), and the loss is the mean of the n steps' losses 
 
 from __future__ import annotations
 
+import logging
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from ddpwm import checkpoints as ck
-from ddpwm.models.dense import DenseConfig, DenseWM
+from ddpwm.models.dense import DenseConfig, DenseWM, relay_positions
 from ddpwm.models.embeddings import tile_tokens
 from ddpwm.models.labels import subpatch_change_labels
 from ddpwm.training.base import StageModule
 from ddpwm.training.metrics import check_proprio_weight, check_rollout_steps, masked_mse, zscored_proprio_mse
+
+log = logging.getLogger(__name__)
 
 
 class DenseModule(StageModule):
@@ -57,10 +61,22 @@ class DenseModule(StageModule):
 
     def load_warm_start(self, path: str) -> None:
         """Start from the weights of ``path``, a dense checkpoint of the same encoder, data settings and
-        architecture (refused otherwise)."""
+        architecture (refused otherwise) but for the history length: only the (frame, patch) position embedding
+        depends on it, and it is re-laid for this run's frames (``relay_positions``: the current frame keeps its
+        embedding)."""
         ckpt = ck.read_checkpoint(path, "warm_start=")
-        ck.check_compatible(path, ckpt["hyper_parameters"], stage="dense", data=self.settings,
-                            encoder_key=self.hparams.encoder["cache_key"], model=self.hparams.model)
+        meta = ckpt["hyper_parameters"]
+        old_hist, new_hist = int(meta["data"].get("num_hist") or 0), self.settings["num_hist"]
+        data = {**self.settings, "num_hist": meta["data"].get("num_hist")}
+        model = {k: v for k, v in self.hparams.model.items() if k != "num_hist"}
+        ck.check_compatible(path, meta, stage="dense", data=data, encoder_key=self.hparams.encoder["cache_key"],
+                            model=model)
+        if old_hist != new_hist:
+            log.info("warm_start %s was trained at num_hist %s, this run has %s: its position embedding is re-laid",
+                     path, old_hist, new_hist)
+            state = dict(ckpt["state_dict"])
+            state["model.pos"] = relay_positions(state["model.pos"], old_hist, new_hist)
+            ckpt = {**ckpt, "state_dict": state}
         ck.load_parts(self.model, ckpt, ("",), path)
 
     def trainable_modules(self) -> list[nn.Module]:

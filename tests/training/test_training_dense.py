@@ -83,3 +83,36 @@ def test_rollout_steps_continue_on_the_models_own_predictions(dense_ckpt, stage_
     torch.testing.assert_close(loss, (m.logged["loss_step1"] + step2) / 2, atol=1e-5, rtol=1e-4)
     with pytest.raises((ValueError, InstantiationException), match="rollout_steps must be an integer >= 1"):
         stage_module_and_batch(root, smoke_data_root, "dense", "module.rollout_steps=0")
+
+
+def test_relay_positions_aligns_the_current_frame():
+    from ddpwm.models.dense import relay_positions
+
+    pos = torch.arange(2 * 3 * 1, dtype=torch.float32).view(6, 1)  # 2 frames of 3 patches: rows 0-2, 3-5
+    assert relay_positions(pos, 2, 3).flatten().tolist() == [0, 1, 2, 0, 1, 2, 3, 4, 5]
+    assert relay_positions(pos, 2, 1).flatten().tolist() == [3, 4, 5]  # the current frame's
+    assert torch.equal(relay_positions(pos, 2, 2), pos)
+    with pytest.raises(ValueError, match="not 4 frames"):
+        relay_positions(pos, 4, 2)
+
+
+def test_warm_start_crosses_history_lengths(dense_ckpt, stage_module_and_batch, smoke_data_root):
+    """A dense model trained with two frames of history starts one with three (or one): every weight is
+    loaded, the position embedding re-laid with the current frame's kept; the rest of the architecture must still
+    agree."""
+    from ddpwm.models.dense import relay_positions
+
+    root, ckpt = dense_ckpt
+    trained = {k[len("model."):]: v for k, v in torch.load(ckpt, weights_only=True)["state_dict"].items()
+               if k.startswith("model.")}
+    for hist in (3, 1):
+        warm, batch = stage_module_and_batch(root, smoke_data_root, "dense", f"warm_start={ckpt}",
+                                             f"data.num_hist={hist}")
+        state = warm.model.state_dict()
+        assert warm.settings["num_hist"] == hist and state["pos"].shape[0] == hist * warm.model.cfg.num_patches
+        assert torch.equal(state["pos"], relay_positions(trained["pos"], 2, hist))
+        assert all(torch.equal(state[k], v) for k, v in trained.items() if k != "pos")
+        assert torch.isfinite(warm.shared_step(batch, "train"))
+    with pytest.raises((CheckpointError, InstantiationException), match="depth"):
+        stage_module_and_batch(root, smoke_data_root, "dense", f"warm_start={ckpt}", "data.num_hist=3",
+                               "model.dense.depth=2")
