@@ -12,6 +12,8 @@ others it was planned beside (``tests/planning/test_mpc.py``): a resumed run giv
 one would, up to the float rounding of differently sized batched rollouts. Episodes that were under way when the
 process stopped are planned again from their start. The meters' counts keep the decisions made before the stop
 up to the last finished episode, so ``k`` is the mean over every decision this run's models made.
+
+``python -m ddpwm.planning.status RUN`` says how far a run folder is.
 """
 
 from __future__ import annotations
@@ -99,3 +101,4 @@ class Progress:
         payload = {"format": FORMAT, "version": VERSION, "key": self.key, "episodes": self.episodes,
                    "decision_times": self.decision_times, "meters": self.meters}
         write_text_atomic(self.path, json.dumps(payload, default=to_json) + "\n")
+

@@ -120,3 +120,16 @@ def test_meters_are_saved_and_restored(tmp_path):
     again = Meter()
     small(episodes=1).run(wall_oracle(), out_dir=tmp_path, meters={"m": again})
     assert again.n == 7
+
+
+def test_status_says_how_far_a_run_is(tmp_path, capsys):
+    from ddpwm.planning import status
+
+    small(episodes=2).run(wall_oracle(), out_dir=tmp_path / "run", key={"checkpoint": "a.ckpt"})
+    status.main([str(tmp_path / "run"), str(tmp_path)])
+    lines = capsys.readouterr().out.splitlines()
+    saved = json.loads((tmp_path / "run" / FILE_NAME).read_text())
+    wins = sum(e["success"] for e in saved["episodes"])
+    assert lines[0].startswith(f"{tmp_path / 'run'}: 2 episodes planned, {wins} successes, ")
+    assert lines[0].endswith("checkpoint a.ckpt")
+    assert lines[1] == f"{tmp_path}: no {FILE_NAME} (not started, or not a run folder)"
