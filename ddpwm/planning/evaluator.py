@@ -326,7 +326,8 @@ class MPCEvaluator:
         decision_times: list[dict[str, float]] = list(progress.decision_times) if progress is not None else []
         video_frames: dict[int, list[np.ndarray]] = {}
         videos: list[str] = [r.video for r in records if r.video]
-        todo = [i for i in range(n_episodes) if i not in {r.index for r in records}]
+        planned = {r.index for r in records}
+        todo = [i for i in range(n_episodes) if i not in planned]
         bar_ep = tqdm(total=n_episodes, initial=len(records), desc="episodes", disable=not c.progress, position=0)
         bar_dec = tqdm(desc="decisions", unit="dec", disable=not c.progress, position=1, leave=False)
         try:

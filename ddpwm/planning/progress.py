@@ -19,7 +19,6 @@ up to the last finished episode, so ``k`` is the mean over every decision this r
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -27,8 +26,6 @@ import numpy as np
 import torch
 
 from ddpwm.utils.io import write_text_atomic
-
-log = logging.getLogger(__name__)
 
 FILE_NAME = "progress.json"
 FORMAT = "ddpwm-mpc-progress"
@@ -66,33 +63,40 @@ class Progress:
         self.meters: dict[str, Any] = {}
 
     @classmethod
-    def open(cls, out_dir: str | Path, key: Mapping[str, Any], resume: bool = True) -> "Progress":
-        """The progress of ``out_dir``: the stored one when ``resume`` and its file exists (refused when its key
-        differs from ``key`` or the file is not one), else an empty one that will replace the file."""
-        prog = cls(out_dir, key)
-        if not (resume and prog.path.is_file()):
-            return prog
-        hint = f"delete {prog.path} (or pass resume=false) to start this evaluation over"
+    def read(cls, out_dir: str | Path) -> "Progress | None":
+        """The progress stored in ``out_dir`` under the key it was written with; None without a file. A file that
+        is not one is refused, naming it."""
+        path = Path(out_dir) / FILE_NAME
+        if not path.is_file():
+            return None
+        hint = f"delete {path} (or pass resume=false) to start this evaluation over"
         try:
-            data = json.loads(prog.path.read_text())
+            data = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ValueError(f"{prog.path} is not a readable evaluation progress file ({e}); {hint}") from e
+            raise ValueError(f"{path} is not a readable evaluation progress file ({e}); {hint}") from e
         if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("version") != VERSION:
             got = (data.get("format"), data.get("version")) if isinstance(data, dict) else type(data).__name__
-            raise ValueError(f"{prog.path}: format {got!r}, expected ({FORMAT!r}, {VERSION}); {hint}")
-        if data["key"] != prog.key:
-            from ddpwm.checkpoints import differing_settings
-
-            diff = differing_settings(data["key"], prog.key, found_name="progress.json")
-            raise ValueError(f"{prog.path} holds episodes of another evaluation: {'; '.join(diff)}. Plan into "
-                             f"another folder, or {hint}")
+            raise ValueError(f"{path}: format {got!r}, expected ({FORMAT!r}, {VERSION}); {hint}")
+        prog = cls(out_dir, data["key"])
         prog.episodes, prog.decision_times = list(data["episodes"]), list(data["decision_times"])
         prog.meters = dict(data.get("meters") or {})
         return prog
 
-    def done(self) -> set[int]:
-        """Indices of the episodes with a record."""
-        return {int(e["index"]) for e in self.episodes}
+    @classmethod
+    def open(cls, out_dir: str | Path, key: Mapping[str, Any], resume: bool = True) -> "Progress":
+        """The progress of ``out_dir``: the stored one when ``resume`` and its file exists (refused when its key
+        differs from ``key`` or the file is not one), else an empty one that will replace the file."""
+        stored = cls.read(out_dir) if resume else None
+        if stored is None:
+            return cls(out_dir, key)
+        if stored.key != dict(key):
+            from ddpwm.checkpoints import differing_settings
+
+            diff = differing_settings(stored.key, dict(key), found_name="progress.json")
+            raise ValueError(f"{stored.path} holds episodes of another evaluation: {'; '.join(diff)}. Plan into "
+                             f"another folder, or delete {stored.path} (or pass resume=false) to start this "
+                             "evaluation over")
+        return stored
 
     def save(self, episodes: Sequence[Mapping[str, Any]], decision_times: Sequence[Mapping[str, float]],
              meters: Mapping[str, Any]) -> None:
@@ -101,4 +105,3 @@ class Progress:
         payload = {"format": FORMAT, "version": VERSION, "key": self.key, "episodes": self.episodes,
                    "decision_times": self.decision_times, "meters": self.meters}
         write_text_atomic(self.path, json.dumps(payload, default=to_json) + "\n")
-

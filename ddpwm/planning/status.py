@@ -6,26 +6,22 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from ddpwm.planning.progress import FILE_NAME
+from ddpwm.planning.progress import FILE_NAME, Progress
 
 
 def describe(out_dir: str | Path) -> str:
     """One line on how far the evaluation in ``out_dir`` is (its progress.json, read as stored)."""
-    path = Path(out_dir) / FILE_NAME
-    if not path.is_file():
+    prog = Progress.read(out_dir)
+    if prog is None:
         return f"{out_dir}: no {FILE_NAME} (not started, or not a run folder)"
-    data = json.loads(path.read_text())
-    eps = data.get("episodes") or []
-    wins = sum(bool(e.get("success")) for e in eps)
-    secs = sum(float(t["seconds"]) for t in data.get("decision_times") or [])
+    wins = sum(bool(e.get("success")) for e in prog.episodes)
+    secs = sum(float(t["seconds"]) for t in prog.decision_times)
     finished = " (results.json written)" if (Path(out_dir) / "results.json").is_file() else ""
-    return (f"{out_dir}: {len(eps)} episodes planned{finished}, {wins} successes, {secs / 3600:.2f} h of decisions;"
-            f" checkpoint {data['key'].get('checkpoint', '-')}")
-
+    return (f"{out_dir}: {len(prog.episodes)} episodes planned{finished}, {wins} successes, {secs / 3600:.2f} h of "
+            f"decisions; checkpoint {prog.key.get('checkpoint', '-')}")
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m ddpwm.planning.status", description=__doc__.split("\n")[0])
