@@ -45,9 +45,10 @@ STAGES = tuple(PREVIOUS_STAGE)
 PLANNABLE = {"lrm": "ddpwm", "primary": "naive_sparse", "dense": "dense"}
 #: data settings that must agree between chained stages (and between a checkpoint and the data it plans on)
 DATA_SETTINGS = ("env_id", "frameskip", "num_hist", "image_size", "action_dim", "proprio_dim")
-#: model-config keys that do not change a frozen component's weights or shapes (mask threshold, dropout, sparse
-#: padding size, initialisation): a later stage may set them differently from the checkpoint it loads
-NON_ARCH_KEYS = frozenset({"tau", "dropout", "k_min", "prior"})
+#: model-config keys that do not change a component's weights or shapes (mask threshold, dropout, sparse padding
+#: size, initialisation, the LRM's residual base): a later stage, or a warm start, may set them differently from the
+#: checkpoint it loads
+NON_ARCH_KEYS = frozenset({"tau", "dropout", "k_min", "prior", "residual"})
 #: name of a stage's checkpoint folder inside its run folder
 CHECKPOINT_DIR = "checkpoints"
 #: prefix of the frozen observation model's weights in a module's state dict; never stored

@@ -99,7 +99,8 @@ class DDPWMStageModule(StageModule):
     def load_warm_start(self, path: str) -> None:
         """Start this stage's modules from ``path``, a checkpoint of this stage or a later one with the same
         encoder, data settings and model architecture but for the frozen earlier stages' and, for the primary and
-        lrm stages, the history length (refused otherwise).
+        lrm stages, the history length (refused otherwise); settings that do not change the weights
+        (``checkpoints.NON_ARCH_KEYS``, e.g. the LRM's residual base) may differ, and are logged.
         Warns when its frozen earlier stages differ from the ones loaded here: its modules were then trained on
         another localizer's masks or another primary's foreground."""
         ckpt = ck.read_checkpoint(path, "warm_start=")
@@ -111,9 +112,13 @@ class DDPWMStageModule(StageModule):
         # localizer stage's): they may start from a model trained at another num_hist
         across = {"num_hist"} if self.stage in ("primary", "lrm") else set()
         data = {k: meta["data"].get(k) if k in across else v for k, v in self.settings.items()}
+        own = {k: v for k, v in self.hparams.model.items() if k not in frozen | across}
         ck.check_compatible(path, meta, stage=meta["stage"] if meta.get("stage") in later else self.stage,
-                            data=data, encoder_key=self.hparams.encoder["cache_key"],
-                            model={k: v for k, v in self.hparams.model.items() if k not in frozen | across})
+                            data=data, encoder_key=self.hparams.encoder["cache_key"], model=own)
+        # what is left to differ is in NON_ARCH_KEYS (e.g. the LRM's residual base): the same weights, used otherwise
+        changed = ck.differing_settings({k: meta["model"].get(k) for k in own}, own, prefix="model.")
+        if changed:
+            log.info("warm_start %s, settings that do not change its weights: %s", path, "; ".join(changed))
         if meta["data"].get("num_hist") != self.settings["num_hist"]:
             log.info("warm_start %s was trained at num_hist %s, this run has %s", path, meta["data"].get("num_hist"),
                      self.settings["num_hist"])

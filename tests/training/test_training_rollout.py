@@ -271,3 +271,33 @@ def test_warm_start_of_the_primary_and_lrm_crosses_history_lengths(
     with pytest.raises(Exception, match="incompatible with this run: model.primary"):  # the rest must still agree
         stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={hist3}", f"warm_start={primary}",
                                "data.num_hist=3", "model.ddpwm.primary.depth=2")
+
+
+def test_warm_start_of_the_lrm_may_change_its_residual_base(stage_module_and_batch, exp, smoke_data_root,
+                                                            compose_train, smoke_overrides, train_script, caplog):
+    """The residual base (``lrm.residual``: the current frame's tokens or the fused ones) decides what the LRM's
+    update is added to, not its weights: an LRM trained on one base starts a run on the other, with a log line
+    that says so; a change of its architecture is still refused."""
+    init = f"init_from={ck.best_checkpoint(exp / 'smoke' / 'primary' / 'checkpoints')}"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DDPWM_CACHE_DIR", str(exp / "cache"))
+        train_script.train(compose_train(smoke_overrides(exp, smoke_data_root, "stage=lrm", "trainer.max_epochs=1",
+                                                         "experiment_name=residual_current", init)))
+    lrm = ck.best_checkpoint(exp / "residual_current" / "lrm" / "checkpoints")
+    trained = ck.read_checkpoint(lrm)
+    assert trained["hyper_parameters"]["model"]["lrm"]["residual"] == "current"
+    with caplog.at_level("INFO"):
+        m, batch = stage_module_and_batch(exp, smoke_data_root, "lrm", init, f"warm_start={lrm}",
+                                          "model.ddpwm.lrm.residual=fused")
+    assert m.model.lrm.cfg.residual == "fused" and m.hparams["model"]["lrm"]["residual"] == "fused"
+    state, weights = m.model.state_dict(), ck.model_state(trained)
+    assert all(torch.equal(state[k], v) for k, v in weights.items() if k.startswith("lrm."))
+    assert "model.lrm.residual: checkpoint 'current', this run 'fused'" in caplog.text
+    # the same weights on the other base give another background
+    same, _ = stage_module_and_batch(exp, smoke_data_root, "lrm", init, f"warm_start={lrm}")
+    torch.manual_seed(0)
+    fused_loss = m.shared_step(batch, "val")
+    torch.manual_seed(0)
+    assert not torch.equal(fused_loss, same.shared_step(batch, "val"))
+    with pytest.raises(Exception, match="incompatible with this run: model.lrm"):
+        stage_module_and_batch(exp, smoke_data_root, "lrm", init, f"warm_start={lrm}", "model.ddpwm.lrm.heads=1")
