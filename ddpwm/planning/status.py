@@ -23,6 +23,7 @@ def describe(out_dir: str | Path) -> str:
     return (f"{out_dir}: {len(prog.episodes)} episodes planned{finished}, {wins} successes, {secs / 3600:.2f} h of "
             f"decisions; checkpoint {prog.key.get('checkpoint', '-')}")
 
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m ddpwm.planning.status", description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", help="run folders of plan.py (hydra.run.dir) or oracle_plan")
