@@ -14,8 +14,9 @@ An entry ``<root>/<task>/<name>/`` (``zoo/README.md``) holds
                    named relatively in ``hyper_parameters.encoder.ckpt``; a DINOv2 encoder is referenced by its
                    ``weights`` setting (hub id or path) and not copied, a seeded random one needs nothing
     config.yaml    the training run's composed config (the stage folder's ``config.yaml``), when it exists
-    metrics.json   the training outcome (``finished.json``: stopping epoch, best checkpoint and score; the last
-                   validation metrics of its CSV log), the export's float16 check and every file's size and sha256
+    metrics.json   the training outcome (``finished.json``: stopping epoch, best checkpoint and score; the
+                   validation metrics its CSV log has for the exported checkpoint's epoch), the export's float16
+                   check and every file's size and sha256
 
 Float16: the weights are rounded to float16 on disk and computed in float32 after loading. ``--dtype auto`` (the
 default) keeps float16 only when it is lossless for planning: on ``PROBES`` start states of the task (the
@@ -114,8 +115,9 @@ def fp16_check(model: torch.nn.Module, meta: dict[str, Any], seed: int = 99) -> 
             "probes": PROBES, "samples": SAMPLES, "elites": ELITES, "horizon": HORIZON, "seed": seed}
 
 
-def _training_outcome(run_dir: Path) -> dict[str, Any]:
-    """finished.json and the last validation metrics of the CSV log of a stage run folder (what exists)."""
+def _training_outcome(run_dir: Path, epoch: int | None = None) -> dict[str, Any]:
+    """finished.json and the validation metrics of the CSV log of a stage run folder (what exists): those of the
+    exported checkpoint's ``epoch`` (e.g. the best one, earlier than the log's end), else the log's last."""
     out: dict[str, Any] = {}
     finished = run_dir / "finished.json"
     if finished.is_file():
@@ -124,8 +126,11 @@ def _training_outcome(run_dir: Path) -> dict[str, Any]:
     if log.is_file():
         with open(log) as f:
             rows = [r for r in csv.DictReader(f) if any(k.startswith("val/") and v for k, v in r.items())]
+        # a resumed run may log an epoch twice: its last row counts
+        same = [r for r in rows if epoch is not None and r.get("epoch") and float(r["epoch"]) == epoch]
         if rows:
-            out["validation"] = {k: float(v) for k, v in rows[-1].items() if v and (k.startswith("val/") or k == "epoch")}
+            row = (same or rows)[-1]
+            out["validation"] = {k: float(v) for k, v in row.items() if v and (k.startswith("val/") or k == "epoch")}
     return out
 
 
@@ -192,7 +197,9 @@ def export(ckpt: str | Path, name: str, root: str | Path = "zoo", dtype: str = "
         loaded, _ = ck.load_world_model(tmp)  # as plan.py will load it: weights_only, encoder rebuilt and checked
         if loaded.kind != model.kind:
             raise ZooError(f"the entry loads as {loaded.kind!r}, the checkpoint is {model.kind!r}")
-        metrics = {"training": _training_outcome(src.parent.parent) if src.parent.name == ck.CHECKPOINT_DIR else {},
+        epoch = ck.read_checkpoint(src).get("epoch")  # Lightning's: the epoch the checkpoint was saved in
+        run = src.parent.parent
+        metrics = {"training": _training_outcome(run, epoch) if src.parent.name == ck.CHECKPOINT_DIR else {},
                    "export": {"dtype": hp["zoo"]["dtype"], "requested": dtype, "fp16_check": check,
                               "size_mb": round(size, 4), "max_mb": max_mb},
                    "files": files}

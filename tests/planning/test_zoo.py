@@ -34,6 +34,8 @@ def test_a_zoo_entry_loads_weights_only_from_its_folder_and_plans(smoke_ssl_chai
     assert hp["stage"] == "lrm" and hp["encoder"]["ckpt"] == "encoder.pt" and hp["init_from"] is None
     metrics = json.loads((entry / "metrics.json").read_text())
     assert metrics["training"]["finished"]["stage"] == "lrm" and "val/loss" in metrics["training"]["validation"]
+    src = ck.read_checkpoint(ck.best_checkpoint(smoke_ssl_chain / "lrm" / "checkpoints"))
+    assert metrics["training"]["validation"]["epoch"] == src["epoch"]
     assert metrics["export"]["dtype"] == hp["zoo"]["dtype"] and metrics["export"]["size_mb"] < 5
     assert set(metrics["files"]) == {"config.yaml", "encoder.pt", "model.ckpt"}
     assert zoo.check_entry(entry)["kind"] == "ddpwm"
@@ -127,3 +129,16 @@ def test_each_committed_entry_loads_weights_only_and_plans_an_episode(entry, tmp
     res = plan.plan(cfg, tmp_path / "plan")
     assert res["model_kind"] == info["kind"] and res["episodes"] == 1
     assert res["encoder_cache_key"] == ck.read_checkpoint(entry / "model.ckpt")["hyper_parameters"]["encoder"]["cache_key"]
+
+
+def test_the_training_outcome_is_the_exported_checkpoints_epoch(tmp_path):
+    """An entry exported from the best checkpoint, restored before the run's end, carries that epoch's validation,
+    not the log's last; a resumed run's repeated epoch counts once (its last row); no match: the last row."""
+    run = tmp_path / "run"
+    (run / "csv").mkdir(parents=True)
+    (run / "csv" / "metrics.csv").write_text(
+        "epoch,step,train/loss,val/loss\n0,9,0.9,\n0,10,,0.50\n1,20,,0.40\n1,20,,0.30\n2,30,,0.45\n")
+    assert zoo._training_outcome(run, 1)["validation"] == {"epoch": 1.0, "val/loss": 0.30}
+    assert zoo._training_outcome(run, None)["validation"] == {"epoch": 2.0, "val/loss": 0.45}
+    assert zoo._training_outcome(run, 7)["validation"]["epoch"] == 2.0
+    assert "finished" not in zoo._training_outcome(run)
