@@ -197,9 +197,10 @@ def export(ckpt: str | Path, name: str, root: str | Path = "zoo", dtype: str = "
         loaded, _ = ck.load_world_model(tmp)  # as plan.py will load it: weights_only, encoder rebuilt and checked
         if loaded.kind != model.kind:
             raise ZooError(f"the entry loads as {loaded.kind!r}, the checkpoint is {model.kind!r}")
-        epoch = ck.read_checkpoint(src).get("epoch")  # Lightning's: the epoch the checkpoint was saved in
-        run = src.parent.parent
-        metrics = {"training": _training_outcome(run, epoch) if src.parent.name == ck.CHECKPOINT_DIR else {},
+        training = {}
+        if src.parent.name == ck.CHECKPOINT_DIR:  # a stage run's checkpoint: Lightning's epoch it was saved in
+            training = _training_outcome(src.parent.parent, ck.read_checkpoint(src).get("epoch"))
+        metrics = {"training": training,
                    "export": {"dtype": hp["zoo"]["dtype"], "requested": dtype, "fp16_check": check,
                               "size_mb": round(size, 4), "max_mb": max_mb},
                    "files": files}

@@ -52,6 +52,10 @@ def run_key(settings: Mapping[str, Any], extra: Mapping[str, Any] | None = None)
     return json.loads(json.dumps(key, default=to_json))
 
 
+def _start_over(path: Path) -> str:
+    return f"delete {path} (or pass resume=false) to start this evaluation over"
+
+
 class Progress:
     """The finished episodes of one run folder and the file that keeps them (see the module docstring)."""
 
@@ -69,7 +73,7 @@ class Progress:
         path = Path(out_dir) / FILE_NAME
         if not path.is_file():
             return None
-        hint = f"delete {path} (or pass resume=false) to start this evaluation over"
+        hint = _start_over(path)
         try:
             data = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -94,8 +98,7 @@ class Progress:
 
             diff = differing_settings(stored.key, dict(key), found_name="progress.json")
             raise ValueError(f"{stored.path} holds episodes of another evaluation: {'; '.join(diff)}. Plan into "
-                             f"another folder, or delete {stored.path} (or pass resume=false) to start this "
-                             "evaluation over")
+                             f"another folder, or {_start_over(stored.path)}")
         return stored
 
     def save(self, episodes: Sequence[Mapping[str, Any]], decision_times: Sequence[Mapping[str, float]],
