@@ -10,6 +10,11 @@ seed ``seed * n + 1``), so two runs are compared episode by episode on the episo
 run may have fewer): the mean paired difference of the final ``--metric`` and its standard error, and how many
 episodes each side wins. The first run is the reference every other is compared with, and every pair of the others
 is compared too.
+
+A name may stand for several runs of one model on the same instances, e.g. its training seeds
+(``--run ddpwm=S0,S1,S2``, paths joined by commas): each episode's metric is then its mean over those runs, so a
+pair's standard error is taken over instances (goals), not over runs x goals, whose goals repeat. Such a name
+keeps the episodes every one of its runs has.
 ``--record`` appends every pair to the results table ``paired`` (``ddpwm.utils.results``), which the docs render.
 """
 
@@ -50,6 +55,15 @@ def read_run(path: str | Path) -> dict[str, Any]:
     return json.loads(p.read_text())
 
 
+def pooled_metrics(runs: list[dict[int, float]], name: str = "run") -> dict[int, float]:
+    """``{episode seed: mean metric over runs}`` on the episodes every run has (one model's runs on the same
+    instances, e.g. its training seeds)."""
+    shared = set.intersection(*(set(r) for r in runs))
+    if not shared:
+        raise ValueError(f"{name}: its {len(runs)} runs share no episode (different evaluation seeds?)")
+    return {s: sum(r[s] for r in runs) / len(runs) for s in sorted(shared)}
+
+
 def mean_se(values: list[float]) -> tuple[float, float]:
     """Mean and standard error of the mean (NaN s.e. below two values)."""
     n = len(values)
@@ -76,7 +90,8 @@ def compare(a: dict[int, float], b: dict[int, float]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.paired", description=__doc__.split("\n")[0])
     p.add_argument("--run", action="append", required=True, metavar="NAME=PATH",
-                   help="a results.json or its run folder; the first is the reference (repeat, at least two)")
+                   help="a results.json or its run folder, or several joined by commas (their per-episode mean); "
+                        "the first is the reference (repeat, at least two)")
     p.add_argument("--metric", default="chamfer", help="the episodes' final metric (chamfer, pos_dist, ...)")
     p.add_argument("--json", default=None, help="write the comparison here (atomically)")
     p.add_argument("--record", default=None, help="append every pair to this results file (table 'paired')")
@@ -87,8 +102,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = p.parse_args(argv)
     if args.record and not (args.record_task and args.record_setting):
         p.error("--record needs --record-task and --record-setting (the rows' names in docs/results/paired.json)")
-    runs = {name: episode_metrics(read_run(path), args.metric, path)
-            for name, path in named_paths(p, args.run, "--run").items()}  # name -> {episode seed: metric}
+    runs = {name: pooled_metrics([episode_metrics(read_run(q), args.metric, q) for q in paths.split(",")], name)
+            for name, paths in named_paths(p, args.run, "--run").items()}  # name -> {episode seed: metric}
     if len(runs) < 2:
         p.error("give at least two --run")
     per_run = {n: dict(zip(("mean", "se"), mean_se(list(v.values())), strict=True), episodes=len(v))

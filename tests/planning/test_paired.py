@@ -72,3 +72,23 @@ def test_recorded_pairs_are_rows_of_the_paired_table_and_a_rerun_replaces_them(t
     assert render_doc(doc) == ["paired"] and "| rope | cpu112 |" in doc.read_text()
     with pytest.raises(SystemExit):  # a row needs its task and setting
         paired.main(["--run", f"a={ra}", "--run", f"b={rb}", "--record", str(rec)])
+
+
+def test_a_name_with_several_runs_pools_them_per_episode_before_pairing(tmp_path):
+    rng = np.random.default_rng(1)
+    seeds = [99 * n + 1 for n in range(6)]
+    a = rng.uniform(0, 2, (3, 6))  # three training seeds of one model on the same six goals
+    b = rng.uniform(0, 2, (3, 6))
+    ra = [write(tmp_path / f"a{i}.json", "episodes_detail", a[i].tolist(), seeds) for i in range(3)]
+    # the last run of b has only the first five goals: the pooled name keeps those every run has
+    rb = [write(tmp_path / f"b{i}.json", "episodes_detail", b[i][: 6 - (i == 2)].tolist(), seeds[: 6 - (i == 2)])
+          for i in range(3)]
+    out = paired.main(["--run", "a=" + ",".join(map(str, ra)), "--run", "b=" + ",".join(map(str, rb))])
+    (pair,) = out["pairs"]
+    d = b[:, :5].mean(0) - a[:, :5].mean(0)  # per goal: the mean over seeds, then the pair over goals
+    assert pair["episodes"] == 5 and out["runs"]["a"]["episodes"] == 6 and out["runs"]["b"]["episodes"] == 5
+    assert pair["diff"] == pytest.approx(d.mean())
+    assert pair["diff_se"] == pytest.approx(d.std(ddof=1) / np.sqrt(5))
+    other = write(tmp_path / "other.json", "episodes_detail", [1.0], [7])
+    with pytest.raises(ValueError, match="b: its 2 runs share no episode"):
+        paired.main(["--run", f"a={ra[0]}", "--run", f"b={rb[0]},{other}"])
