@@ -7,8 +7,9 @@ A "successful" sequence: the ``--horizon`` recorded model-step actions of a vali
 window's last frame -- the goal -- in the real env by construction. As in Section 4.4, the first H - 1 actions
 are kept and the last one is perturbed: 1-D scans along each env-action axis (the axis offset added to every
 frameskip sub-step of the last model step, in z-scored action units) and a 2-D grid over the first two axes.
-Each point's cost is the planner's objective: ``goal_cost`` of the last predicted frame against the goal
-embedding (``--alpha`` proprio weight; ``--cost-mask`` adds the sparse MPC cost mask of Eq. 4).
+Each point's cost is the planner's objective (``rollout_cost``: ``goal_cost`` of the last predicted frame
+against the goal embedding): ``--alpha`` weighs its proprio term, measured in ``--proprio-space`` (as plan.py's
+``eval.proprio_space``); ``--cost-mask`` adds the sparse MPC cost mask of Eq. 4, normalised by ``--mask-norm``.
 
 Ruggedness, per model, averaged over ``--windows`` windows (the plots show the first):
 * ``tv_ratio``: total variation of each 1-D scan over that of the monotone-to-the-minimum curve with the same
@@ -30,7 +31,8 @@ from ddpwm.analysis.common import markdown_table, named_paths, run_dir, save_fig
 from ddpwm.checkpoints import load_world_model
 from ddpwm.data.windows import validation_windows
 from ddpwm.planning.config import EvalConfig
-from ddpwm.planning.cost import cost_mask, goal_cost
+from ddpwm.planning.cost import cost_mask
+from ddpwm.planning.rollout import PROPRIO_SPACES, rollout_cost
 from ddpwm.utils.io import write_text_atomic
 
 
@@ -55,14 +57,16 @@ def local_minima(grid: np.ndarray) -> int:
 class Scanner:
     """The cost of perturbed last actions for one world model and one validation window."""
 
-    def __init__(self, wm, meta, win: dict, h: int, horizon: int, alpha: float, use_mask: bool, batch_size: int):
+    def __init__(self, wm, meta, win: dict, h: int, horizon: int, alpha: float, use_mask: bool, batch_size: int,
+                 proprio_space: str = "embedding", mask_norm: str = "masked"):
         self.wm, self.alpha, self.batch_size = wm, alpha, batch_size
+        self.proprio_space, self.mask_norm = proprio_space, mask_norm
         hw = int(meta["data"]["num_hist"])
         vis, pro, act = win["visual"][:1], win["proprio"][:1], win["action"][:1]
         self.fs = int(meta["data"]["frameskip"])
         with torch.no_grad():
             self.z0 = wm.encode(vis[:, h - hw : h], pro[:, h - hw : h])
-            self.goal = wm.encode(vis[:, -1:], pro[:, -1:])
+            self.goal = wm.encode(vis[:, -1:], pro[:, -1:])  # (1, 1, ...)
         self.hist = act[:, h - hw : h - 1] if hw > 1 else None
         self.base = act[:, h - 1 : h - 1 + horizon]  # (1, H, Da)
         self.mask = None
@@ -81,33 +85,27 @@ class Scanner:
     @torch.no_grad()
     def costs(self, offsets: torch.Tensor) -> np.ndarray:
         """offsets (M, Da) added to the last action -> costs (M,)."""
-        out = []
-        for i in range(0, len(offsets), self.batch_size):
-            off = offsets[i : i + self.batch_size]
-            M = len(off)
-            actions = self.base.repeat(M, 1, 1)
-            actions[:, -1] += off
-            rep = lambda t: t.expand(M, *t.shape[1:])
-            z = self.wm.rollout({k: rep(v) for k, v in self.z0.items()}, actions,
-                                hist_actions=None if self.hist is None else rep(self.hist))
-            last = {k: z[k][:, -1] for k in ("visual", "proprio")}
-            goal = {k: rep(self.goal[k][:, -1]) for k in ("visual", "proprio")}
-            out.append(goal_cost(last, goal, None if self.mask is None else rep(self.mask), self.alpha))
-        return torch.cat(out).numpy()
+        actions = self.base.repeat(len(offsets), 1, 1)  # (M, H, Da)
+        actions[:, -1] += offsets
+        cost = rollout_cost(self.wm, self.z0, self.goal, self.mask, self.alpha, self.hist, self.batch_size,
+                            self.mask_norm, self.proprio_space)  # one problem, M candidates
+        return cost(actions[None]).reshape(-1).numpy()
 
 
 def scan(ckpts: dict[str, str], data: str, windows: int = 4, grid: int = 21, radius: float = 2.0, horizon: int = 5,
-         alpha: float = 1.0, use_mask: bool = False, seed: int = 0, batch_size: int = 128) -> dict:
+         alpha: float = 1.0, use_mask: bool = False, seed: int = 0, batch_size: int = 128,
+         proprio_space: str = "embedding", mask_norm: str = "masked") -> dict:
     models = {name: load_world_model(path) for name, path in ckpts.items()}
     ref = next(iter(models.values()))[1]
     h = max(int(m["data"]["num_hist"]) for _, m in models.values())
     ticks = torch.linspace(-radius, radius, grid)
     out = {"offsets": ticks.tolist(), "models": {}, "settings": dict(windows=windows, grid=grid, radius=radius,
-           horizon=horizon, alpha=alpha, cost_mask=use_mask, seed=seed)}
+           horizon=horizon, alpha=alpha, cost_mask=use_mask, seed=seed, proprio_space=proprio_space,
+           mask_norm=mask_norm)}
     for name, (wm, meta) in models.items():
         rec = {"scans_1d": [], "grid_2d": None, "tv_ratio": [], "local_minima": [], "argmin_offset": []}
         for w, win in enumerate(validation_windows(data, ref, h + horizon, windows, seed, batch_size=1)):
-            sc = Scanner(wm, meta, win, h, horizon, alpha, use_mask, batch_size)
+            sc = Scanner(wm, meta, win, h, horizon, alpha, use_mask, batch_size, proprio_space, mask_norm)
             A = sc.base.shape[-1] // sc.fs
             scans = [sc.costs(ticks[:, None] * sc.direction(a)) for a in range(A)]
             dx, dy = sc.direction(0), sc.direction(min(1, A - 1))
@@ -172,12 +170,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--horizon", type=int, default=5)
     ap.add_argument("--alpha", type=float, default=1.0)
     ap.add_argument("--cost-mask", action="store_true")
+    ap.add_argument("--mask-norm", choices=["masked", "all"], default="masked",
+                    help="the masked error over the masked patches |M| (plan.py's default) or all N (Eq. 4)")
+    ap.add_argument("--proprio-space", choices=list(PROPRIO_SPACES), default="embedding",
+                    help="where the proprio term is measured, as plan.py's eval.proprio_space")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch-size", type=int, default=128)
     args = ap.parse_args(argv)
     ckpts = named_paths(ap, args.ckpt)
     res = scan(ckpts, args.data, args.windows, args.grid, args.radius, args.horizon, args.alpha, args.cost_mask,
-               args.seed, args.batch_size)
+               args.seed, args.batch_size, args.proprio_space, args.mask_norm)
     out = run_dir(args.out)
     plot(res, out)
     write_json(out / "cost_landscape.json", res)

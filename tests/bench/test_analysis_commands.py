@@ -117,6 +117,20 @@ def test_cost_landscape(tiny_world, tmp_path):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
 
 
+def test_cost_landscape_measures_the_proprio_term_where_the_planner_does(tiny_world, tmp_path):
+    c = tiny_world["ckpt"]
+
+    def grid(*extra):
+        res = cost_landscape.main(["--ckpt", f"ddpwm={c['lrm']}", "--data", tiny_world["data"], "--out",
+                                   str(tmp_path), "--windows", "1", "--grid", "3", "--horizon", "2", *extra])
+        assert res["settings"]["proprio_space"] == ("zscore" if "zscore" in extra else "embedding")
+        return np.asarray(res["models"]["ddpwm"]["grid_2d"])
+
+    # without the proprio term the two spaces give the same landscape; with it, each its own
+    np.testing.assert_allclose(grid("--alpha", "0"), grid("--alpha", "0", "--proprio-space", "zscore"), rtol=1e-6)
+    assert not np.allclose(grid("--alpha", "1"), grid("--alpha", "1", "--proprio-space", "zscore"))
+
+
 def test_roughness_measures():
     assert cost_landscape.tv_ratio(np.array([3.0, 2.0, 1.0, 2.0, 3.0])) == pytest.approx(1.0)
     assert cost_landscape.tv_ratio(np.array([3.0, 1.0, 2.0, 1.0, 3.0])) == pytest.approx(6.0 / 4.0)
