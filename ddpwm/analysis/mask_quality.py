@@ -27,11 +27,19 @@ from ddpwm.training.metrics import mask_metrics
 from ddpwm.utils.io import write_text_atomic
 
 
-def evaluate(ckpts: dict[str, str], data: str, samples: int = 400, seed: int = 0, batch_size: int = 32) -> dict:
-    """IoU / precision / recall / F1 of each named localizer checkpoint on the same validation windows."""
+def evaluate(ckpts: dict[str, str], data: str, samples: int = 400, seed: int = 0, batch_size: int = 32,
+             truth_from: str | None = None) -> dict:
+    """IoU / precision / recall / F1 of each named localizer checkpoint on the same validation windows.
+
+    The ground truth is the 2x2 sub-patch pixel (or feature) labels with the label mode and threshold of the
+    checkpoint named ``truth_from`` (default: the first), whatever granularity each localizer was trained with.
+    """
     loaded = {name: load_ddpwm_checkpoint(path, need="localizer") for name, path in ckpts.items()}
-    ref_meta = next(iter(loaded.values()))[1]
-    labels = dict({"mode": "pixel", "threshold": None}, **(ref_meta.get("labels") or {}))
+    if truth_from is not None and truth_from not in loaded:
+        raise ValueError(f"mask_quality: truth_from={truth_from!r} is none of the checkpoints {sorted(loaded)}")
+    ref_meta = loaded[truth_from or next(iter(loaded))][1]
+    trained = ref_meta.get("labels") or {}
+    labels = {"mode": trained.get("mode", "pixel"), "threshold": trained.get("threshold"), "granularity": "subpatch"}
     h = max(int(m["data"]["num_hist"]) for _, m in loaded.values())
     out = {}
     for name, (wm, meta) in loaded.items():
@@ -74,7 +82,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--batch-size", type=int, default=32)
     args = ap.parse_args(argv)
     res = evaluate({"Patch-level": args.patch, "High-Precision": args.hp}, args.data, args.samples, args.seed,
-                   args.batch_size)
+                   args.batch_size, truth_from="High-Precision")
     out = run_dir(args.out)
     rows = [[n, r["mask_iou"], r["mask_precision"], r["mask_recall"], r["mean_changed"], r["mean_true_changed"]]
             for n, r in res["results"].items()]

@@ -41,7 +41,8 @@ DDPWM_PARTS = dict(
 DENSE_PARTS = dict(depth=1, heads=2, head_dim=8, mlp_dim=32, dropout=0.0)
 
 
-def save_stage(path, stage: str, model: torch.nn.Module, model_cfg: dict, encoder_meta: dict, env_id: str) -> str:
+def save_stage(path, stage: str, model: torch.nn.Module, model_cfg: dict, encoder_meta: dict, env_id: str,
+               labels: dict | None = None) -> str:
     hp = {
         "stage": stage,
         "model": model_cfg,
@@ -50,7 +51,7 @@ def save_stage(path, stage: str, model: torch.nn.Module, model_cfg: dict, encode
                  "action_dim": 2, "env_action_dim": 2, "proprio_dim": 2},
         "stats": {"action_mean": [0.0, 0.0], "action_std": [1.0, 1.0], "proprio_mean": [32.0, 32.0],
                   "proprio_std": [15.0, 15.0]},
-        "labels": {"mode": "pixel", "threshold": None},
+        "labels": labels or {"mode": "pixel", "threshold": None},
     }
     torch.save({"hyper_parameters": hp, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()}}, path)
     return str(path)
@@ -93,7 +94,9 @@ def tiny_world(tmp_path_factory):
         ckpt[stage] = save_stage(root / f"{stage}.ckpt", stage, ddpwm, cfg, enc_meta, env_id)
     torch.manual_seed(1)
     other = build_world_model("ddpwm", dict(SIZES, use_lrm=True, **DDPWM_PARTS))
-    ckpt["localizer_patch"] = save_stage(root / "localizer_patch.ckpt", "localizer", other, cfg, enc_meta, env_id)
+    # trained on per-patch labels of another threshold: the ground truth must still be the high-precision one's
+    ckpt["localizer_patch"] = save_stage(root / "localizer_patch.ckpt", "localizer", other, cfg, enc_meta, env_id,
+                                         labels={"mode": "pixel", "threshold": 0.3, "granularity": "patch"})
     dense = build_world_model("dense", dict(SIZES, **DENSE_PARTS))
     ckpt["dense"] = save_stage(root / "dense.ckpt", "dense", dense, {"kind": "dense", **dense.cfg.to_dict()},
                                enc_meta, env_id)

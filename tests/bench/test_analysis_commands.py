@@ -42,6 +42,9 @@ def test_mask_quality(tiny_world, tmp_path):
     assert 0 < hp["mean_changed"] < 16  # the fixture's localizer flags some patches, not all
     assert "IoU" in (tmp_path / "mask_quality.md").read_text()
     assert json.loads((tmp_path / "mask_quality.json").read_text())["samples"] == 8
+    # the ground truth is the high-precision localizer's sub-patch labels, though the patch-level one comes first
+    assert res["results"]["Patch-level"]["trained_labels"]["granularity"] == "patch"
+    assert res["ground_truth_labels"] == {"mode": "pixel", "threshold": None, "granularity": "subpatch"}
 
 
 def test_embedding_probe(tiny_world, tmp_path):
