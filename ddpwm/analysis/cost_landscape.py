@@ -59,8 +59,6 @@ class Scanner:
 
     def __init__(self, wm, meta, win: dict, h: int, horizon: int, alpha: float, use_mask: bool, batch_size: int,
                  proprio_space: str = "embedding", mask_norm: str = "masked"):
-        self.wm, self.alpha, self.batch_size = wm, alpha, batch_size
-        self.proprio_space, self.mask_norm = proprio_space, mask_norm
         hw = int(meta["data"]["num_hist"])
         vis, pro, act = win["visual"][:1], win["proprio"][:1], win["action"][:1]
         self.fs = int(meta["data"]["frameskip"])
@@ -74,6 +72,9 @@ class Scanner:
             imgs = vis[:, [h - 1, -1]].permute(0, 1, 3, 4, 2)  # (1, 2, S, S, 3)
             mask_cfg = EvalConfig.default().cost_mask  # the planner's mask settings (ddpwm/conf/eval/default.yaml)
             self.mask = cost_mask(imgs[:, 0], imgs[:, 1], wm.cfg.grid, mask_cfg.threshold, mask_cfg.dilation)
+        # the planner's objective for this one problem: actions (1, M, H, Da) -> costs (1, M)
+        self.cost = rollout_cost(wm, self.z0, self.goal, self.mask, alpha, self.hist, batch_size, mask_norm,
+                                 proprio_space)
 
     def direction(self, axis: int) -> torch.Tensor:
         """(Da,) the env-action axis ``axis`` in every frameskip sub-step of a model-step action."""
@@ -87,9 +88,7 @@ class Scanner:
         """offsets (M, Da) added to the last action -> costs (M,)."""
         actions = self.base.repeat(len(offsets), 1, 1)  # (M, H, Da)
         actions[:, -1] += offsets
-        cost = rollout_cost(self.wm, self.z0, self.goal, self.mask, self.alpha, self.hist, self.batch_size,
-                            self.mask_norm, self.proprio_space)  # one problem, M candidates
-        return cost(actions[None]).reshape(-1).numpy()
+        return self.cost(actions[None]).reshape(-1).numpy()
 
 
 def scan(ckpts: dict[str, str], data: str, windows: int = 4, grid: int = 21, radius: float = 2.0, horizon: int = 5,
