@@ -20,7 +20,8 @@ then executes each in the env and applies the task's success test to the final s
 ``--ckpt`` scores both with a trained world model instead of the simulator (``load_world_model``: its encoder,
 the cost mask, the env's alpha), so the same rows say whether a trained model's planning fails in the search or in
 the model: a plan the model finds cheaper than the reference that fails in the env is the model's error, exploited
-by the search.
+by the search. The decision is made from the one observed start frame, as the closed loop's first decision is, so a
+model of any history length is scored the way it plans its first step.
 
     python -m ddpwm.analysis.plan_search --env pusht --env-kwargs '{"image_size": 112}' --data DATA \\
         --goal-data HELD --cost state --episodes 10 --cem 100x5 300x10 --json OUT.json
@@ -96,7 +97,7 @@ def _encode(model: Any, norm: Normalizer, visual: np.ndarray, proprio: np.ndarra
     """One observation -> the model's z (T = 1); the simulator also keeps the true state it restores."""
     v = torch.as_tensor(np.ascontiguousarray(visual))[None, None].permute(0, 1, 4, 2, 3)  # (1, 1, 3, S, S)
     p = torch.as_tensor(norm.proprio(np.asarray(proprio)[None, None]))  # (1, 1, P)
-    if not isinstance(model, SimulatorWorldModel):  # a trained world model (history 1: one frame)
+    if not isinstance(model, SimulatorWorldModel):  # a trained world model: one observed frame, any history
         return model.encode(v, p)
     return model.encode(v, p, state=torch.as_tensor(np.asarray(state, dtype=np.float64))[None, None])
 
@@ -107,7 +108,7 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
                on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
                proprio_space: str = "embedding") -> list[dict[str, Any]]:
     """One row per instance and planner (the reference first): its cost under the planner's objective and the
-    env's verdict on executing it. ``model``: a ``SimulatorWorldModel`` or a trained world model of history 1;
+    env's verdict on executing it. ``model``: a ``SimulatorWorldModel`` or a trained world model (planned from one frame);
     ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask; ``proprio_space``: ``rollout_cost``'s;
     ``on_rows``: called with the rows so far after each instance (the command writes its file then)."""
     rows = []
@@ -163,16 +164,13 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def trained_model(ckpt: str, error: Callable[[str], Any]) -> Any:
-    """A plannable checkpoint with its encoder attached and its action/proprio statistics, refused unless its
-    history is 1 (one decision from one observed frame, as the simulator's)."""
+def trained_model(ckpt: str) -> tuple[Any, dict[str, Any], int]:
+    """A plannable checkpoint with its encoder attached, its action/proprio statistics and its history length
+    (the decision is made from one observed frame whatever the history, as the closed loop's first one)."""
     from ddpwm.checkpoints import load_world_model
 
     model, meta = load_world_model(ckpt)
-    hist = int(meta["model"].get("num_hist", 1))
-    if hist != 1:
-        error(f"--ckpt {ckpt}: model history {hist}; plan_search plans from one observed frame (history 1)")
-    return model, meta["stats"]
+    return model, meta["stats"], int(meta["model"].get("num_hist", 1))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -185,7 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--goal-horizon", type=int, default=5, help="model steps of a goal segment = the plan's horizon")
     p.add_argument("--cost", default="state", choices=["state", "encoder"])
     p.add_argument("--ckpt", default=None,
-                   help="a trained world model's checkpoint (lrm, primary or dense; history 1) instead of the "
+                   help="a trained world model's checkpoint (lrm, primary or dense; any history: planned from the "
+                        "one observed start frame, as the closed loop's first decision) instead of the "
                         "simulator, with its own encoder's cost and scaling (--cost and --data are not used)")
     p.add_argument("--encoder", default=None, help="JSON encoder config, required for --cost encoder")
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (--cost encoder; default the env's)")
@@ -214,8 +213,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.ckpt:  # a trained model plans with its own encoder's cost
         args.cost = "encoder"
     alpha = 0.0 if args.cost == "state" else (env_alpha if args.alpha is None else args.alpha)
+    model_history = None
     if args.ckpt:
-        model, stats = trained_model(args.ckpt, p.error)
+        model, stats, model_history = trained_model(args.ckpt)
     else:
         stats = dataset_stats(args.data)
         encoder = build_encoder(json.loads(args.encoder)).eval() if args.cost == "encoder" else None
@@ -234,7 +234,8 @@ def main(argv: list[str] | None = None) -> dict:
             "settings": {"env": args.env, "env_kwargs": env_kwargs, "cost": args.cost, "alpha": alpha,
                          "mask": mask is not None, "goal_horizon": args.goal_horizon, "seed": args.seed,
                          "episodes": args.episodes, "cem": args.cem, "data": args.data, "goal_data": args.goal_data,
-                         "dynamics": args.ckpt or "simulator", "proprio_space": args.proprio_space}}
+                         "dynamics": args.ckpt or "simulator", "proprio_space": args.proprio_space,
+                         "model_history": model_history, "observed_frames": 1}}
 
     def save(rows: list[dict[str, Any]]) -> dict:
         out = {**head, "summary": summarise(rows), "rows": rows, "wall_s": round(time.perf_counter() - t0, 1)}

@@ -101,3 +101,20 @@ def test_a_trained_model_scores_the_reference_with_its_own_cost(pusht_data, tmp_
         ps.main(["--goal-data", str(pusht_data), "--ckpt", str(entry), "--encoder", "{}", "--json", str(out)])
     with pytest.raises(SystemExit):  # without a checkpoint the scaling comes from --data
         ps.main(["--goal-data", str(pusht_data), "--json", str(out)])
+
+
+def test_a_history_3_model_is_scored_from_the_one_observed_start_frame(pusht_data, tmp_path):
+    """A model trained at history 3 (the zoo's Push-T entry) plans its first decision from one frame in the closed
+    loop; plan_search scores it the same way instead of refusing it, and says so in its settings."""
+    from pathlib import Path
+
+    entry = Path(__file__).resolve().parents[2] / "zoo" / "pusht" / "ddpwm-h3-smallloc-rollout3-112px"
+    out = tmp_path / "search_h3.json"
+    ps.main(["--env", "pusht", "--env-kwargs", json.dumps(KW), "--goal-data", str(pusht_data), "--goal-horizon",
+             "2", "--ckpt", str(entry), "--episodes", "1", "--cem", "6x1", "--proprio-space", "zscore",
+             "--json", str(out)])
+    d = json.loads(out.read_text())
+    assert d["settings"]["model_history"] == 3 and d["settings"]["observed_frames"] == 1
+    ref, zero, cem = d["rows"]
+    assert ref["success"] and ref["cost"] > 1e-3 and np.isfinite(cem["cost"])
+    assert zero["cost_over_reference"] == pytest.approx(zero["cost"] - ref["cost"])
