@@ -21,7 +21,8 @@ then executes each in the env and applies the task's success test to the final s
 the cost mask, the env's alpha), so the same rows say whether a trained model's planning fails in the search or in
 the model: a plan the model finds cheaper than the reference that fails in the env is the model's error, exploited
 by the search. The decision is made from the one observed start frame, as the closed loop's first decision is, so a
-model of any history length is scored the way it plans its first step.
+model of any history length is scored the way it plans its first step. Several ``--ckpt`` plan with their mean cost
+(``ensemble_cost``): does a plan that fools one model also fool the others?
 
     python -m ddpwm.analysis.plan_search --env pusht --env-kwargs '{"image_size": 112}' --data DATA \\
         --goal-data HELD --cost state --episodes 10 --cem 100x5 300x10 --json OUT.json
@@ -51,7 +52,7 @@ from ddpwm.planning.config import EvalConfig
 from ddpwm.planning.cost import cost_mask
 from ddpwm.planning.instances import Instance, make_env, sample_instance
 from ddpwm.planning.normalize import Normalizer
-from ddpwm.planning.rollout import PROPRIO_SPACES, rollout_cost
+from ddpwm.planning.rollout import PROPRIO_SPACES, ensemble_cost, rollout_cost
 from ddpwm.utils.io import write_text_atomic
 
 REFERENCE = "reference"
@@ -108,21 +109,25 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
                on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
                proprio_space: str = "embedding") -> list[dict[str, Any]]:
     """One row per instance and planner (the reference first): its cost under the planner's objective and the
-    env's verdict on executing it. ``model``: a ``SimulatorWorldModel`` or a trained world model (planned from one frame);
+    env's verdict on executing it. ``model``: a ``SimulatorWorldModel``, a trained world model (planned from one
+    frame), or a list of trained models sharing their action scaling (their mean cost, ``ensemble_cost``);
     ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask; ``proprio_space``: ``rollout_cost``'s;
     ``on_rows``: called with the rows so far after each instance (the command writes its file then)."""
     rows = []
     for inst in instances:
         env.reset(seed=inst.seed, options={"state": inst.start_state})
         obs = env.observation()
-        z0 = _encode(model, norm, obs["visual"], obs["proprio"], inst.start_state)
-        z_goal = _encode(model, norm, inst.goal_visual, inst.goal_proprio, inst.goal_state)
-        m = None
-        if mask is not None:
-            grid = int(round(z0["visual"].shape[-2] ** 0.5))
-            m = cost_mask(obs["visual"][None], inst.goal_visual[None], grid, mask.threshold, mask.dilation)
-        objective = rollout_cost(model, z0, z_goal, m, alpha, mask_norm=getattr(mask, "norm", "masked"),
-                                 proprio_space=proprio_space)
+        objectives = []
+        for member in (model if isinstance(model, list) else [model]):
+            z0 = _encode(member, norm, obs["visual"], obs["proprio"], inst.start_state)
+            z_goal = _encode(member, norm, inst.goal_visual, inst.goal_proprio, inst.goal_state)
+            m = None
+            if mask is not None:
+                grid = int(round(z0["visual"].shape[-2] ** 0.5))
+                m = cost_mask(obs["visual"][None], inst.goal_visual[None], grid, mask.threshold, mask.dilation)
+            objectives.append(rollout_cost(member, z0, z_goal, m, alpha, mask_norm=getattr(mask, "norm", "masked"),
+                                           proprio_space=proprio_space))
+        objective = ensemble_cost(objectives)
         ref = reference_plan(inst, norm, frameskip, horizon)
         zero = torch.from_numpy(np.stack([norm.model_action(np.zeros_like(inst.reference_actions[:frameskip]))
                                           for _ in range(horizon)]))  # (H, Da): the zero env action throughout
@@ -173,6 +178,19 @@ def trained_model(ckpt: str) -> tuple[Any, dict[str, Any], int]:
     return model, meta["stats"], int(meta["model"].get("num_hist", 1))
 
 
+def trained_ensemble(ckpts: list[str], error: Callable[[str], Any]) -> tuple[list[Any], dict[str, Any], list[int]]:
+    """Several checkpoints planned with their mean cost: refused unless they share the first one's action and
+    proprio statistics (the same normalised action must mean the same env action to every member)."""
+    loaded = [trained_model(c) for c in ckpts]
+    stats = loaded[0][1]
+    for ckpt, (_, other, _) in zip(ckpts[1:], loaded[1:]):
+        for key, value in stats.items():
+            if not np.allclose(np.asarray(other.get(key, np.nan), dtype=float), np.asarray(value, dtype=float)):
+                error(f"--ckpt {ckpt}: its {key} {other.get(key)} differs from {ckpts[0]}'s {value}; an ensemble's "
+                      f"members must be trained on the same action/proprio statistics")
+    return [m for m, _, _ in loaded], stats, [h for _, _, h in loaded]
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m ddpwm.analysis.plan_search", description=__doc__.split("\n")[0])
     p.add_argument("--env", default="pusht")
@@ -182,9 +200,10 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--goal-data", required=True, help="held-out dataset whose segments give the goals")
     p.add_argument("--goal-horizon", type=int, default=5, help="model steps of a goal segment = the plan's horizon")
     p.add_argument("--cost", default="state", choices=["state", "encoder"])
-    p.add_argument("--ckpt", default=None,
+    p.add_argument("--ckpt", nargs="+", default=None,
                    help="a trained world model's checkpoint (lrm, primary or dense; any history: planned from the "
-                        "one observed start frame, as the closed loop's first decision) instead of the "
+                        "one observed start frame, as the closed loop's first decision), or several planned with "
+                        "their mean cost, instead of the "
                         "simulator, with its own encoder's cost and scaling (--cost and --data are not used)")
     p.add_argument("--encoder", default=None, help="JSON encoder config, required for --cost encoder")
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (--cost encoder; default the env's)")
@@ -213,9 +232,13 @@ def main(argv: list[str] | None = None) -> dict:
     if args.ckpt:  # a trained model plans with its own encoder's cost
         args.cost = "encoder"
     alpha = 0.0 if args.cost == "state" else (env_alpha if args.alpha is None else args.alpha)
-    model_history = None
-    if args.ckpt:
-        model, stats, model_history = trained_model(args.ckpt)
+    model_history = dynamics = None
+    if args.ckpt and len(args.ckpt) == 1:
+        model, stats, model_history = trained_model(args.ckpt[0])
+        dynamics = args.ckpt[0]
+    elif args.ckpt:
+        model, stats, model_history = trained_ensemble(args.ckpt, p.error)
+        dynamics = list(args.ckpt)
     else:
         stats = dataset_stats(args.data)
         encoder = build_encoder(json.loads(args.encoder)).eval() if args.cost == "encoder" else None
@@ -234,7 +257,7 @@ def main(argv: list[str] | None = None) -> dict:
             "settings": {"env": args.env, "env_kwargs": env_kwargs, "cost": args.cost, "alpha": alpha,
                          "mask": mask is not None, "goal_horizon": args.goal_horizon, "seed": args.seed,
                          "episodes": args.episodes, "cem": args.cem, "data": args.data, "goal_data": args.goal_data,
-                         "dynamics": args.ckpt or "simulator", "proprio_space": args.proprio_space,
+                         "dynamics": dynamics or "simulator", "proprio_space": args.proprio_space,
                          "model_history": model_history, "observed_frames": 1}}
 
     def save(rows: list[dict[str, Any]]) -> dict:

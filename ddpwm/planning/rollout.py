@@ -3,13 +3,14 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import torch
 
 from ddpwm.planning.cost import goal_cost
 
 PROPRIO_SPACES = ("embedding", "zscore")  # where the goal cost measures the proprio term (rollout_cost)
+Objective = Callable[[torch.Tensor], torch.Tensor]  # actions (B, S, H, Da) -> cost (B, S)
 
 
 def chunked_rollout(
@@ -91,5 +92,24 @@ def rollout_cost(
         last = {"visual": z["visual"][:, -1].float(), "proprio": space(z["proprio"][:, -1].float())}
         goal = {"visual": rep(goal_visual), "proprio": rep(goal_proprio)}
         return goal_cost(last, goal, None if mask is None else rep(mask), alpha, mask_norm).reshape(B, S)
+
+    return cost
+
+
+def ensemble_cost(objectives: Sequence[Objective]) -> Objective:
+    """The mean of several world models' objectives (each ``rollout_cost``'s) on the same candidates:
+    actions (B, S, H, Da) -> cost (B, S).
+
+    A plan the search finds by exploiting one model's prediction error must then fool every member; independently
+    trained models rarely share such an error (the model ensembles of PETS, Chua et al. 2018). The members must
+    read actions in the same normalised units (the same action statistics)."""
+    if not objectives:
+        raise ValueError("ensemble_cost needs at least one objective")
+    objectives = list(objectives)
+    if len(objectives) == 1:
+        return objectives[0]
+
+    def cost(actions: torch.Tensor) -> torch.Tensor:
+        return torch.stack([f(actions) for f in objectives]).mean(0)  # (members, B, S) -> (B, S)
 
     return cost

@@ -118,3 +118,38 @@ def test_a_history_3_model_is_scored_from_the_one_observed_start_frame(pusht_dat
     ref, zero, cem = d["rows"]
     assert ref["success"] and ref["cost"] > 1e-3 and np.isfinite(cem["cost"])
     assert zero["cost_over_reference"] == pytest.approx(zero["cost"] - ref["cost"])
+
+
+def test_several_checkpoints_plan_with_their_mean_cost(pusht_data, tmp_path):
+    """Two checkpoints: every row's cost is the mean of the two models' own costs for the same plan (the reference
+    and the zero action are the same plans in all three runs)."""
+    from pathlib import Path
+
+    zoo = Path(__file__).resolve().parents[2] / "zoo" / "pusht"
+    a, b = str(zoo / "ddpwm-h3-smallloc-rollout3-112px"), str(zoo / "dense-h3-proprio10-112px")
+    common = ["--env", "pusht", "--env-kwargs", json.dumps(KW), "--goal-data", str(pusht_data), "--goal-horizon", "2",
+              "--episodes", "1", "--cem", "6x1", "--proprio-space", "zscore"]
+    runs = {}
+    for name, ckpts in (("a", [a]), ("b", [b]), ("ab", [a, b])):
+        ps.main(common + ["--ckpt", *ckpts, "--json", str(tmp_path / f"{name}.json")])
+        runs[name] = {r["planner"]: r for r in json.loads((tmp_path / f"{name}.json").read_text())["rows"]}
+    settings = json.loads((tmp_path / "ab.json").read_text())["settings"]
+    assert settings["dynamics"] == [a, b] and settings["model_history"] == [3, 3]
+    for planner in (ps.REFERENCE, ps.ZERO_ACTION):
+        mean = (runs["a"][planner]["cost"] + runs["b"][planner]["cost"]) / 2
+        assert runs["ab"][planner]["cost"] == pytest.approx(mean, rel=1e-5)
+    assert runs["a"][ps.REFERENCE]["cost"] != pytest.approx(runs["b"][ps.REFERENCE]["cost"])
+
+
+def test_an_ensemble_refuses_members_with_other_action_scaling(monkeypatch):
+    stats = {"action_mean": [0.0, 0.0], "action_std": [1.0, 1.0], "proprio_mean": [0.0] * 4, "proprio_std": [1.0] * 4}
+    other = {**stats, "action_std": [2.0, 1.0]}
+    monkeypatch.setattr(ps, "trained_model", lambda c: (object(), stats if c == "a" else other, 1))
+
+    def error(msg):
+        raise SystemExit(msg)
+
+    with pytest.raises(SystemExit, match=r"--ckpt b: its action_std \[2.0, 1.0\] differs from a's"):
+        ps.trained_ensemble(["a", "b"], error)
+    models, got, hists = ps.trained_ensemble(["a", "a"], error)
+    assert len(models) == 2 and got == stats and hists == [1, 1]
