@@ -100,9 +100,9 @@ def ensemble_cost(objectives: Sequence[Objective]) -> Objective:
     """The mean of several world models' objectives (each ``rollout_cost``'s) on the same candidates:
     actions (B, S, H, Da) -> cost (B, S).
 
-    A plan the search finds by exploiting one model's prediction error must then fool every member; independently
-    trained models rarely share such an error (the model ensembles of PETS, Chua et al. 2018). The members must
-    read actions in the same normalised units (the same action statistics)."""
+    A plan the search finds by exploiting one model's prediction error must then fool every member, which helps
+    where the members' errors differ (the model ensembles of PETS, Chua et al. 2018). The members must read actions
+    in the same normalised units (the same action statistics)."""
     if not objectives:
         raise ValueError("ensemble_cost needs at least one objective")
     objectives = list(objectives)
