@@ -117,12 +117,11 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
     for inst in instances:
         env.reset(seed=inst.seed, options={"state": inst.start_state})
         obs = env.observation()
-        objectives = []
+        objectives, m = [], None
         for member in (model if isinstance(model, list) else [model]):
             z0 = _encode(member, norm, obs["visual"], obs["proprio"], inst.start_state)
             z_goal = _encode(member, norm, inst.goal_visual, inst.goal_proprio, inst.goal_state)
-            m = None
-            if mask is not None:
+            if mask is not None and m is None:  # from the pixels: the same for every member
                 grid = int(round(z0["visual"].shape[-2] ** 0.5))
                 m = cost_mask(obs["visual"][None], inst.goal_visual[None], grid, mask.threshold, mask.dilation)
             objectives.append(rollout_cost(member, z0, z_goal, m, alpha, mask_norm=getattr(mask, "norm", "masked"),
@@ -179,7 +178,7 @@ def trained_model(ckpt: str) -> tuple[Any, dict[str, Any], int]:
 
 
 def trained_ensemble(ckpts: list[str], error: Callable[[str], Any]) -> tuple[list[Any], dict[str, Any], list[int]]:
-    """Several checkpoints planned with their mean cost: refused unless they share the first one's action and
+    """One checkpoint, or several planned with their mean cost: refused unless they share the first one's action and
     proprio statistics (the same normalised action must mean the same env action to every member)."""
     loaded = [trained_model(c) for c in ckpts]
     stats = loaded[0][1]
@@ -233,12 +232,11 @@ def main(argv: list[str] | None = None) -> dict:
         args.cost = "encoder"
     alpha = 0.0 if args.cost == "state" else (env_alpha if args.alpha is None else args.alpha)
     model_history = dynamics = None
-    if args.ckpt and len(args.ckpt) == 1:
-        model, stats, model_history = trained_model(args.ckpt[0])
-        dynamics = args.ckpt[0]
-    elif args.ckpt:
-        model, stats, model_history = trained_ensemble(args.ckpt, p.error)
-        dynamics = list(args.ckpt)
+    if args.ckpt:  # one model, or several planned with their mean cost
+        models, stats, histories = trained_ensemble(args.ckpt, p.error)
+        one = len(models) == 1
+        model, model_history = (models[0], histories[0]) if one else (models, histories)
+        dynamics = args.ckpt[0] if one else list(args.ckpt)
     else:
         stats = dataset_stats(args.data)
         encoder = build_encoder(json.loads(args.encoder)).eval() if args.cost == "encoder" else None
