@@ -18,7 +18,7 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import cv2
 import numpy as np
@@ -117,17 +117,45 @@ class MemmapCache:
         return self.open()
 
 
+def frame_cache_entry(ds: TrajectoryDataset, image_size: int) -> MemmapCache:
+    """The frame cache's entry for ``ds`` at ``image_size`` (built or not)."""
+    key = {"dataset": dataset_fingerprint(ds), "image_size": int(image_size), "resize": "cv2.INTER_AREA"}
+    return MemmapCache("frames", key, (int(frame_offsets(ds)[-1]), 3, image_size, image_size), "uint8")
+
+
 def image_cache(ds: TrajectoryDataset, image_size: int, progress: bool = True) -> np.memmap:
     """All frames of ``ds`` as (F, 3, S, S) uint8 at ``image_size`` (INTER_AREA), cached."""
     offsets = frame_offsets(ds)
-    key = {"dataset": dataset_fingerprint(ds), "image_size": int(image_size), "resize": "cv2.INTER_AREA"}
-    cache = MemmapCache("frames", key, (int(offsets[-1]), 3, image_size, image_size), "uint8")
+    cache = frame_cache_entry(ds, image_size)
 
     def fill(out):
         for i in tqdm(range(len(ds)), desc=f"caching frames at {image_size}px", disable=not progress):
             out[offsets[i]:offsets[i + 1]] = resize_frames(ds.episode(i).images, image_size)
 
     return cache.open_or_build(fill)
+
+
+def frame_batches(ds: TrajectoryDataset, image_size: int, batch_size: int) -> Iterator[tuple[int, np.ndarray]]:
+    """(first frame row, (b, 3, S, S) uint8) for consecutive runs of ``batch_size`` frames of ``ds`` in episode
+    order, the last run shorter. Read from the frame cache when it is built, else decoded and resized episode by
+    episode, so that encoding a large dataset needs no frame cache on disk beside its features."""
+    offsets = frame_offsets(ds)
+    cached = frame_cache_entry(ds, image_size)
+    if cached.status() == "ok":
+        frames = cached.open()
+        for start in range(0, int(offsets[-1]), batch_size):
+            yield start, np.array(frames[start:start + batch_size])
+        return
+    pending, start = [], 0
+    for i in range(len(ds)):
+        pending.append(resize_frames(ds.episode(i).images, image_size))
+        buf = np.concatenate(pending) if len(pending) > 1 else pending[0]
+        n = len(buf) - len(buf) % batch_size
+        for j in range(0, n, batch_size):
+            yield start + j, buf[j:j + batch_size]
+        pending, start = ([buf[n:]] if n < len(buf) else []), start + n
+    if pending:
+        yield start, pending[0]
 
 
 def feature_cache(
@@ -141,7 +169,7 @@ def feature_cache(
     """All frames of ``ds`` encoded by ``encoder`` (``forward((B,3,S,S) uint8) -> (B,N,D)``) as an (F, N, D)
     float16 memmap. ``autocast``: None runs the encoder as it is configured (its own dtype, which its
     ``cache_key()`` names), True adds bf16 autocast on its device, False runs it as is; part of the key."""
-    frames = image_cache(ds, image_size, progress=progress)
+    n_frames = int(frame_offsets(ds)[-1])
     device = next((p.device for p in encoder.parameters()), torch.device("cpu"))
     compute = {None: "encoder", True: "bfloat16-autocast", False: "as-is"}[autocast]
     key = {
@@ -150,17 +178,18 @@ def feature_cache(
         "image_size": int(image_size),
         "compute": compute,
     }
-    shape = (len(frames), int(encoder.num_patches), int(encoder.embed_dim))
+    shape = (n_frames, int(encoder.num_patches), int(encoder.embed_dim))
     cache = MemmapCache("features", key, shape, "float16")
 
     def fill(out):
         was_training = encoder.training
         encoder.eval()
         ctx = torch.autocast(device.type, dtype=torch.bfloat16) if autocast is True else contextlib.nullcontext()
+        batches = tqdm(frame_batches(ds, image_size, batch_size), total=-(-n_frames // batch_size),
+                       desc=f"encoding frames ({encoder.cache_key()})", disable=not progress)
         with torch.inference_mode(), ctx:
-            for start in tqdm(range(0, len(frames), batch_size), desc=f"encoding frames ({encoder.cache_key()})",
-                              disable=not progress):
-                x = torch.from_numpy(np.array(frames[start:start + batch_size])).to(device)  # (b, 3, S, S)
+            for start, images in batches:
+                x = torch.from_numpy(images).to(device)  # (b, 3, S, S)
                 z = encoder(x)  # (b, N, D)
                 if tuple(z.shape[1:]) != shape[1:]:
                     raise ValueError(f"encoder {encoder.cache_key()} returned tokens of shape {tuple(z.shape)}, "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import torch
 
@@ -106,3 +108,22 @@ def test_image_cache_resizes_with_inter_area(hand_dataset):
     assert frames.shape == (sum(len(e) for e in eps), 3, 8, 8) and frames.dtype == np.uint8
     want = cv2.resize(eps[1].images[2], (8, 8), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
     np.testing.assert_array_equal(frames[len(eps[0]) + 2], want)
+
+
+def test_features_need_no_frame_cache_and_match_one(hand_dataset, tiny_encoder):
+    """Encoding streams the episodes when no frame cache is built (writing none), in batches that cross episode
+    boundaries, and gives the tokens the frame cache's path gives."""
+    d, eps, _ = hand_dataset
+    ds = TrajectoryDataset(d)
+    enc = tiny_encoder()
+    streamed = np.array(feature_cache(ds, enc, 16, batch_size=7, progress=False))
+    assert _entries("frames") == [] and streamed.shape[0] == sum(len(e) for e in eps)
+    for p in _entries("features"):
+        shutil.rmtree(p)
+    image_cache(ds, 16, progress=False)
+    from_frames = np.array(feature_cache(ds, enc, 16, batch_size=7, progress=False))
+    np.testing.assert_array_equal(streamed, from_frames)
+    with torch.no_grad():  # the last frame of the third episode: its row, encoded alone
+        row = int(sum(len(e) for e in eps[:3])) - 1
+        alone = enc(torch.from_numpy(np.array(image_cache(ds, 16, progress=False)[row:row + 1])))
+    np.testing.assert_allclose(streamed[row], alone[0].numpy(), atol=2e-3, rtol=1e-2)
