@@ -123,14 +123,22 @@ def frame_cache_entry(ds: TrajectoryDataset, image_size: int) -> MemmapCache:
     return MemmapCache("frames", key, (int(frame_offsets(ds)[-1]), 3, image_size, image_size), "uint8")
 
 
+def resized_episodes(ds: TrajectoryDataset, image_size: int) -> Iterator[np.ndarray]:
+    """Each episode's frames of ``ds`` decoded and resized, (T, 3, S, S) uint8, in episode order."""
+    for i in range(len(ds)):
+        yield resize_frames(ds.episode(i).images, image_size)
+
+
 def image_cache(ds: TrajectoryDataset, image_size: int, progress: bool = True) -> np.memmap:
     """All frames of ``ds`` as (F, 3, S, S) uint8 at ``image_size`` (INTER_AREA), cached."""
     offsets = frame_offsets(ds)
     cache = frame_cache_entry(ds, image_size)
 
     def fill(out):
-        for i in tqdm(range(len(ds)), desc=f"caching frames at {image_size}px", disable=not progress):
-            out[offsets[i]:offsets[i + 1]] = resize_frames(ds.episode(i).images, image_size)
+        episodes = tqdm(resized_episodes(ds, image_size), total=len(ds), desc=f"caching frames at {image_size}px",
+                        disable=not progress)
+        for i, images in enumerate(episodes):
+            out[offsets[i]:offsets[i + 1]] = images
 
     return cache.open_or_build(fill)
 
@@ -147,8 +155,8 @@ def frame_batches(ds: TrajectoryDataset, image_size: int, batch_size: int) -> It
             yield start, np.array(frames[start:start + batch_size])
         return
     pending, start = [], 0
-    for i in range(len(ds)):
-        pending.append(resize_frames(ds.episode(i).images, image_size))
+    for images in resized_episodes(ds, image_size):
+        pending.append(images)
         buf = np.concatenate(pending) if len(pending) > 1 else pending[0]
         n = len(buf) - len(buf) % batch_size
         for j in range(0, n, batch_size):
