@@ -249,6 +249,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (default: the env config's)")
     p.add_argument("--keep-elites", type=int, default=0,
                    help="CEM's elite carry-over between iterations (CEMPlanner.keep_elites; 0 = off)")
+    p.add_argument("--noise-beta", type=float, default=0.0,
+                   help="CEM's colored noise over env steps (CEMPlanner.noise_beta; 0 = white)")
     p.add_argument("--return-best", action="store_true",
                    help="CEM returns the cheapest sequence scored, not the final mean (CEMPlanner.return_best)")
     p.add_argument("--no-mask", action="store_true", help="plan with the dense cost (no Eq. 4 mask)")
@@ -320,7 +322,8 @@ def main(argv: list[str] | None = None) -> dict:
             model = SimulatorWorldModel(args.env, env_kwargs, stats, frameskip, encoder, cost=cost)
             planner = CEMPlanner(horizon=5, num_samples=args.samples, num_elites=args.elites,
                                  iterations=args.iterations, seed=args.seed, keep_elites=args.keep_elites,
-                                 return_best=args.return_best)
+                                 return_best=args.return_best, noise_beta=args.noise_beta,
+                                 noise_substeps=frameskip)
             settings = defaults.replace(
                 episodes=args.episodes, seed=args.seed, step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
                 cost_mask=dataclasses.replace(defaults.cost_mask, enabled=cost == "encoder" and not args.no_mask),
@@ -352,6 +355,7 @@ def main(argv: list[str] | None = None) -> dict:
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
                                                           "keep_elites": args.keep_elites,
+                                                          "noise_beta": args.noise_beta,
                                                           "iterations": args.iterations, "horizon": 5},
                "episodes": args.episodes, "seed": args.seed, "n_exec": args.n_exec, "redraw_solved": not args.keep_solved,
                "rows": rows,

@@ -49,6 +49,27 @@ def _randn(shape: tuple[int, ...], gens: list[torch.Generator] | torch.Generator
     return torch.stack([torch.randn(shape[1:], generator=g, device=g.device, dtype=dtype) for g in gens]).to(device)
 
 
+def colored_noise_filter(steps: int, beta: float) -> torch.Tensor:
+    """The (2 * steps, steps) matrix that turns 2 * steps white draws into ``steps`` of power-law noise.
+
+    Noise whose power spectrum falls as 1 / f^beta (iCEM, Pinneri et al. 2020: beta 0 is white, 2 is Brownian-like):
+    white noise over twice the horizon is shaped in the Fourier domain and its first half kept, so the end of a
+    sequence is not tied to its start as the periodic FFT construction would tie it. Columns are scaled so every
+    step has unit variance. Written here rather than taken from a package: the draws must come from the planner's
+    per-problem torch generators, and the filter is one (2T, T) matrix computed once.
+    """
+    if steps < 1 or beta < 0:
+        raise ValueError(f"colored noise: need steps >= 1 and beta >= 0, got steps={steps}, beta={beta}")
+    n = 2 * steps
+    freq = torch.fft.rfftfreq(n, dtype=torch.float64)  # (n // 2 + 1,)
+    freq[0] = freq[1]  # the constant component gets the lowest frequency's weight (finite, the largest)
+    scale = freq.pow(-beta / 2)
+    impulse = torch.eye(n, dtype=torch.float64)  # (n, n): row j is the unit draw at time j
+    shaped = torch.fft.irfft(torch.fft.rfft(impulse, dim=-1) * scale, n=n, dim=-1)  # (n, n): draw j -> all times
+    filt = shaped[:, :steps]  # (2T, T)
+    return (filt / filt.pow(2).sum(dim=0, keepdim=True).sqrt()).float()
+
+
 def _check_costs(cost: torch.Tensor, batch: int, samples: int) -> torch.Tensor:
     if not isinstance(cost, torch.Tensor) or cost.shape != (batch, samples):
         shape = tuple(cost.shape) if isinstance(cost, torch.Tensor) else type(cost).__name__
@@ -66,6 +87,12 @@ class CEMPlanner:
     ``keep_elites`` (iCEM, Pinneri et al. 2020: 0 = off, as DINO-WM): the cheapest ``keep_elites`` sequences of an
     iteration replace the last samples of the next one, so a good sequence found early is not lost when the
     distribution moves; the other samples are drawn exactly as without it.
+
+    ``noise_beta`` (iCEM's colored noise: 0 = white, as DINO-WM): draws are correlated in time with a 1 / f^beta
+    spectrum over the ``H * noise_substeps`` env steps of a sequence, where a model step's Da values are
+    ``noise_substeps`` env actions one after the other (the frameskip); each value keeps unit variance before
+    sigma scales it. With frameskip 5, white noise makes the agent zig-zag within every model step, which a
+    data policy of straight pushes never shows the world model.
 
     ``return_best`` (False = the final mu, as DINO-WM): return the cheapest sequence scored in any iteration
     instead, and its cost. The mean of the elites is not itself an elite: where the cost is sharp (contacts), it
@@ -86,6 +113,8 @@ class CEMPlanner:
         generator: torch.Generator | None = None,
         keep_elites: int = 0,
         return_best: bool = False,
+        noise_beta: float = 0.0,
+        noise_substeps: int = 1,
     ) -> None:
         if not 1 <= num_elites <= num_samples:
             raise ValueError(f"CEMPlanner: need 1 <= num_elites <= num_samples, got {num_elites}, {num_samples}")
@@ -96,6 +125,9 @@ class CEMPlanner:
             raise ValueError(
                 f"CEMPlanner: horizon, iterations must be >= 1 and init_std > 0, got {horizon}, {iterations}, {init_std}"
             )
+        if noise_beta < 0 or noise_substeps < 1:
+            raise ValueError(f"CEMPlanner: need noise_beta >= 0 and noise_substeps >= 1, got {noise_beta}, "
+                             f"{noise_substeps}")
         self.horizon = horizon
         self.num_samples = num_samples
         self.num_elites = num_elites
@@ -103,7 +135,27 @@ class CEMPlanner:
         self.init_std = init_std
         self.keep_elites = keep_elites
         self.return_best = bool(return_best)
+        self.noise_beta = float(noise_beta)
+        self.noise_substeps = int(noise_substeps)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
+
+    def _noise(self, B: int, H: int, Da: int, gens, device, dtype) -> Callable[[], torch.Tensor]:
+        """A function drawing one iteration's standard-normal (B, S, H, Da) sample noise, white or colored."""
+        S = self.num_samples
+        if self.noise_beta == 0:
+            return lambda: _randn((B, S, H, Da), gens, device, dtype)
+        k = self.noise_substeps
+        if Da % k:
+            raise ValueError(f"CEMPlanner: action_dim {Da} is not noise_substeps={k} env actions of equal size")
+        T, A = H * k, Da // k
+        filt = colored_noise_filter(T, self.noise_beta).to(device, dtype)  # (2T, T)
+
+        def draw() -> torch.Tensor:
+            white = _randn((B, S, A, 2 * T), gens, device, dtype)  # (B, S, A, 2T)
+            colored = white @ filt  # (B, S, A, T)
+            return colored.transpose(-1, -2).reshape(B, S, H, Da)  # (B, S, T, A) -> (B, S, H, k * A)
+
+        return draw
 
     @torch.no_grad()
     def plan(
@@ -129,8 +181,9 @@ class CEMPlanner:
         best_cost = torch.full((B,), float("inf"), device=device)  # (B,) the cheapest sequence scored so far
         best = mu.clone()  # (B, H, Da)
         K = self.keep_elites
+        draw = self._noise(B, H, action_dim, gens, device, mu.dtype)
         for it in range(self.iterations):
-            eps = _randn((B, S, H, action_dim), gens, device, mu.dtype)  # (B, S, H, Da)
+            eps = draw()  # (B, S, H, Da)
             samples = mu[:, None] + sigma[:, None] * eps
             samples[:, 0] = mu
             if kept is not None:  # the previous iteration's best, re-scored beside the new draws

@@ -147,3 +147,64 @@ def test_cem_return_best_gives_the_cheapest_scored_sequence():
     assert torch.equal(best.actions[0], a[0, i]) and float(best.cost[0]) == float(c[0, i])
     as_cost = lambda x: float(two_wells(x[None, None])[0, 0])
     assert as_cost(best.actions[0]) < as_cost(mean.actions[0])
+
+
+def test_colored_noise_filter_gives_unit_variance_and_power_law_correlation():
+    from ddpwm.planning.cem import colored_noise_filter
+
+    assert torch.allclose(colored_noise_filter(6, 0.0), torch.eye(12)[:, :6], atol=1e-6)  # beta 0: the white draws
+    filt = colored_noise_filter(25, 2.0)  # (50, 25)
+    cov = filt.T @ filt  # (25, 25): the covariance of the colored steps
+    assert torch.allclose(cov.diagonal(), torch.ones(25), atol=1e-5)
+    lag1 = cov.diagonal(offset=1)
+    assert lag1.min() > 0.9  # Brownian-like: neighbours nearly equal
+    # correlation falls with the lag, and the last step is not tied to the first (no periodic wrap-around)
+    assert cov[0, 1] > cov[0, 5] > cov[0, 24]
+    assert cov[0, 24] < cov[0, 12]
+    with pytest.raises(ValueError, match="beta >= 0"):
+        colored_noise_filter(5, -1.0)
+
+
+def test_cem_colored_noise_correlates_the_env_steps_inside_a_model_step():
+    """noise_substeps=5: a model step's 10 values are 5 env actions of 2; colored draws make consecutive env
+    actions alike (white ones do not), the same seed repeats, and CEM still finds the minimum."""
+    seen = []
+
+    def cost(actions):
+        seen.append(actions.clone())
+        return actions.pow(2).sum(dim=(-1, -2))
+
+    def draws(beta):
+        seen.clear()
+        cem = CEMPlanner(horizon=4, num_samples=400, num_elites=10, iterations=1, noise_beta=beta, noise_substeps=5,
+                         seed=3)
+        cem.plan(cost, batch=2, action_dim=10)
+        return seen[0][:, 1:].reshape(2, 399, 20, 2)  # (B, S, env steps, 2) without sample 0 (the mean)
+
+    white, colored = draws(0.0), draws(2.0)
+    for x in (white, colored):
+        assert abs(float(x.std()) - 1.0) < 0.05  # init_std 1: unit variance per value either way
+    def lag1(x):
+        return float(torch.corrcoef(torch.stack([x[:, :, :-1].flatten(), x[:, :, 1:].flatten()]))[0, 1])
+    assert abs(lag1(white)) < 0.05 and lag1(colored) > 0.8
+    # the two action dimensions stay independent
+    assert abs(float(torch.corrcoef(torch.stack([colored[..., 0].flatten(), colored[..., 1].flatten()]))[0, 1])) < 0.05
+    assert torch.equal(draws(2.0), colored)
+
+    # a smooth optimum (a push per problem that turns slowly): colored draws get nearer in 10 iterations than white
+    steps = torch.linspace(0, 1, 20)[:, None]  # (20, 1) env steps
+    target = torch.stack([torch.cat([1.0 + 0.5 * steps, -0.8 + steps], 1), torch.cat([-steps, 0.3 * steps], 1)])
+    target = target.reshape(2, 4, 10)  # (B, 20 env steps, 2) -> (B, H, 5 * 2)
+    def final_cost(beta):
+        cem = CEMPlanner(horizon=4, num_samples=300, num_elites=30, iterations=10, noise_beta=beta, noise_substeps=5,
+                         seed=1)
+        return cem.plan(quadratic(target), batch=2, action_dim=10).cost_history[-1]  # (B,) mean elite cost
+    assert (final_cost(2.0) < 0.5 * final_cost(0.0)).all()
+
+
+def test_cem_colored_noise_refuses_an_action_that_is_not_whole_env_actions():
+    cem = CEMPlanner(horizon=2, num_samples=10, num_elites=2, iterations=1, noise_beta=1.0, noise_substeps=3)
+    with pytest.raises(ValueError, match="action_dim 10 is not noise_substeps=3"):
+        cem.plan(lambda a: a.pow(2).sum(dim=(-1, -2)), batch=1, action_dim=10)
+    with pytest.raises(ValueError, match="noise_beta >= 0"):
+        CEMPlanner(noise_beta=-0.5)

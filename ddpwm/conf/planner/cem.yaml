@@ -6,5 +6,7 @@ num_elites: 30
 iterations: ${env.planner.iterations}
 init_std: 1.0
 keep_elites: 0                # iCEM's elite carry-over: the best this many of an iteration join the next (0 = off)
+noise_beta: 0.0               # iCEM's colored noise: draws correlated in time with a 1 / f^beta spectrum (0 = white)
+noise_substeps: ${env.frameskip}   # env actions in one model-step action: colored over env steps, not model steps
 return_best: false            # return the cheapest sequence scored instead of the final mean (false: DINO-WM)
 seed: ${..eval.seed}          # its default generator; the evaluator gives each episode its own (seed * n + 1)
