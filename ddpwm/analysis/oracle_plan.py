@@ -249,6 +249,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--alpha", type=float, default=None, help="proprio weight (default: the env config's)")
     p.add_argument("--keep-elites", type=int, default=0,
                    help="CEM's elite carry-over between iterations (CEMPlanner.keep_elites; 0 = off)")
+    p.add_argument("--proprio-dims", type=int, nargs="+", default=None,
+                   help="the z-scored proprio components of the encoder cost's proprio term (eval.proprio_dims; "
+                        "default all), e.g. 0 1 for Push-T's agent position")
     p.add_argument("--noise-beta", type=float, default=0.0,
                    help="CEM's colored noise over env steps (CEMPlanner.noise_beta; 0 = white)")
     p.add_argument("--return-best", action="store_true",
@@ -327,7 +330,8 @@ def main(argv: list[str] | None = None) -> dict:
             settings = defaults.replace(
                 episodes=args.episodes, seed=args.seed, step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
                 cost_mask=dataclasses.replace(defaults.cost_mask, enabled=cost == "encoder" and not args.no_mask),
-                batch_episodes=args.episodes, max_rollout_batch=None, record_videos=0, progress=False)
+                batch_episodes=args.episodes, max_rollout_batch=None, record_videos=0, progress=False,
+                **({} if args.proprio_dims is None else {"proprio_space": "zscore", "proprio_dims": args.proprio_dims}))
             ev = MPCEvaluator(args.env, planner, stats, frameskip, settings, env_kwargs=env_kwargs, dataset=goal_ds,
                               goal_steps=frameskip * args.goal_horizon if goal_ds else None)
             t0 = time.perf_counter()
@@ -353,6 +357,7 @@ def main(argv: list[str] | None = None) -> dict:
                     seed=args.record_seed if cost == "encoder" else None,  # the encoder's; the others have none
                     variant={"encoder": args.record_variant, "state": STATE_COST_VARIANT}.get(cost)))
     summary = {"env": args.env, "env_kwargs": env_kwargs, "frameskip": frameskip, "alpha": alpha,
+               "proprio_dims": args.proprio_dims,
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
                                                           "keep_elites": args.keep_elites,
                                                           "noise_beta": args.noise_beta,

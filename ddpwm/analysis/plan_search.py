@@ -107,11 +107,13 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
                budgets: list[tuple[int, int]], horizon: int = 5, alpha: float = 0.0,
                mask: Any = None, elite_frac: float = 0.1,
                on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
-               proprio_space: str = "embedding") -> list[dict[str, Any]]:
+               proprio_space: str = "embedding", proprio_dims: list[int] | None = None,
+               noise_beta: float = 0.0) -> list[dict[str, Any]]:
     """One row per instance and planner (the reference first): its cost under the planner's objective and the
     env's verdict on executing it. ``model``: a ``SimulatorWorldModel``, a trained world model (planned from one
     frame), or a list of trained models sharing their action scaling (their mean cost, ``ensemble_cost``);
-    ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask; ``proprio_space``: ``rollout_cost``'s;
+    ``mask``: a ``CostMask`` (its threshold and dilation), or None for no mask; ``proprio_space``, ``proprio_dims``:
+    ``rollout_cost``'s; ``noise_beta``: the CEM's colored noise over env steps (``CEMPlanner.noise_beta``);
     ``on_rows``: called with the rows so far after each instance (the command writes its file then)."""
     rows = []
     for inst in instances:
@@ -125,7 +127,7 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
                 grid = int(round(z0["visual"].shape[-2] ** 0.5))
                 m = cost_mask(obs["visual"][None], inst.goal_visual[None], grid, mask.threshold, mask.dilation)
             objectives.append(rollout_cost(member, z0, z_goal, m, alpha, mask_norm=getattr(mask, "norm", "masked"),
-                                           proprio_space=proprio_space))
+                                           proprio_space=proprio_space, proprio_dims=proprio_dims))
         objective = ensemble_cost(objectives)
         ref = reference_plan(inst, norm, frameskip, horizon)
         zero = torch.from_numpy(np.stack([norm.model_action(np.zeros_like(inst.reference_actions[:frameskip]))
@@ -133,7 +135,7 @@ def search_gap(model: Any, env: Any, instances: list[Instance], norm: Normalizer
         plans = [(REFERENCE, ref, 0.0), (ZERO_ACTION, zero.to(ref.dtype), 0.0)]
         for samples, iterations in budgets:
             planner = CEMPlanner(horizon=horizon, num_samples=samples, num_elites=max(1, round(samples * elite_frac)),
-                                 iterations=iterations)
+                                 iterations=iterations, noise_beta=noise_beta, noise_substeps=frameskip)
             t0 = time.perf_counter()
             res = planner.plan(objective, 1, ref.shape[-1], generator=[torch.Generator().manual_seed(inst.seed)])
             plans.append((f"cem{samples}x{iterations}", res.actions[0], time.perf_counter() - t0))
@@ -210,6 +212,10 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--proprio-space", default="embedding", choices=PROPRIO_SPACES,
                    help="with --ckpt: the proprio term between the model's embeddings or the z-scored proprio "
                         "(rollout_cost); the simulator's is z-scored either way")
+    p.add_argument("--proprio-dims", type=int, nargs="+", default=None,
+                   help="the z-scored proprio components of the proprio term (eval.proprio_dims; default all)")
+    p.add_argument("--noise-beta", type=float, default=0.0,
+                   help="CEM's colored noise over env steps (CEMPlanner.noise_beta; 0 = white)")
     p.add_argument("--cem", nargs="+", default=["100x5", "300x10"], help="SAMPLESxITERATIONS budgets")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=EvalConfig.default().seed)
@@ -256,6 +262,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "mask": mask is not None, "goal_horizon": args.goal_horizon, "seed": args.seed,
                          "episodes": args.episodes, "cem": args.cem, "data": args.data, "goal_data": args.goal_data,
                          "dynamics": dynamics or "simulator", "proprio_space": args.proprio_space,
+                         "proprio_dims": args.proprio_dims, "noise_beta": args.noise_beta,
                          "model_history": model_history, "observed_frames": 1}}
 
     def save(rows: list[dict[str, Any]]) -> dict:
@@ -264,7 +271,8 @@ def main(argv: list[str] | None = None) -> dict:
         return out
 
     out = save(search_gap(model, env, instances, norm, frameskip, budgets, args.goal_horizon, alpha, mask,
-                          on_rows=save, proprio_space=args.proprio_space))
+                          on_rows=save, proprio_space=args.proprio_space, proprio_dims=args.proprio_dims,
+                          noise_beta=args.noise_beta))
     for s in out["summary"]:
         print(json.dumps(s), flush=True)
     return out

@@ -78,6 +78,7 @@ class EvalConfig:
     record_videos: int  # the first this many episodes are recorded
     video_fps: int
     progress: bool
+    proprio_dims: tuple[int, ...] | None = None  # the z-scored proprio components the term compares; None: all
     history: InitVar[Any] = None
 
     def __post_init__(self, history: Any) -> None:
@@ -91,6 +92,15 @@ class EvalConfig:
         if self.proprio_space not in PROPRIO_SPACES:
             raise ValueError(f"eval.proprio_space={self.proprio_space!r} is invalid: it must be one of "
                              f"{', '.join(PROPRIO_SPACES)}")
+        if self.proprio_dims is not None:
+            dims = self.proprio_dims
+            if isinstance(dims, (str, bytes)) or not all(isinstance(d, int) and not isinstance(d, bool) for d in dims):
+                raise ValueError(f"eval.proprio_dims={dims!r} is invalid: it must be a list of proprio indices, "
+                                 f"e.g. [0, 1], or null for all")
+            if self.proprio_space != "zscore":
+                raise ValueError(f"eval.proprio_dims={list(dims)} picks z-scored proprio components: it needs "
+                                 f"eval.proprio_space=zscore, got {self.proprio_space!r}")
+            object.__setattr__(self, "proprio_dims", tuple(dims))
         if self.dtype not in DTYPES:
             raise ValueError(f"eval.dtype={self.dtype!r} is invalid: it must be one of {', '.join(DTYPES)}")
 

@@ -148,6 +148,7 @@ class MPCEvaluator:
             "dtype": dtype_name(resolve_dtype(c.dtype, self.device)),
             "alpha": c.alpha,
             "proprio_space": c.proprio_space,
+            "proprio_dims": None if c.proprio_dims is None else list(c.proprio_dims),
             "cost_mask": {"enabled": c.cost_mask.enabled, "threshold": c.cost_mask.threshold,
                           "dilation": c.cost_mask.dilation, "norm": c.cost_mask.norm},
             "batch_episodes": c.batch_episodes,
@@ -210,7 +211,7 @@ class MPCEvaluator:
             init_mean = torch.stack([zeros if s.warm_start is None else s.warm_start for s in slots])
         result = self.planner.plan(
             rollout_cost(model, z0, z_goal, mask, c.alpha, hist, c.max_rollout_batch, c.cost_mask.norm,
-                         c.proprio_space),
+                         c.proprio_space, c.proprio_dims),
             batch=len(slots),
             action_dim=model.action_dim,
             init_mean=init_mean,

@@ -62,6 +62,7 @@ def rollout_cost(
     max_batch: int | None = None,
     mask_norm: str = "masked",
     proprio_space: str = "embedding",
+    proprio_dims: Sequence[int] | None = None,
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """The planner's objective for B problems: actions (B, S, H, Da) -> cost (B, S).
 
@@ -76,11 +77,26 @@ def rollout_cost(
     ``"zscore"``: between the z-scored proprio vectors the embeddings encode (``StepEmbedding.invert``), the units
     of the true-dynamics planner's cost (``oracle_plan``) and of ``analysis.landscape``. A model without a proprio
     embedding (the simulator) already carries the z-scored proprio.
+
+    ``proprio_dims``: the z-scored proprio components the term compares (None: all), e.g. ``[0, 1]`` for Push-T's
+    agent position without its velocity, which no success test looks at. Needs the z-scored space.
     """
     if proprio_space not in PROPRIO_SPACES:
         raise ValueError(f"proprio_space must be one of {PROPRIO_SPACES}, got {proprio_space!r}")
     embedding = getattr(model, "proprio_encoder", None) if proprio_space == "zscore" else None
-    space = (lambda p: p) if embedding is None else embedding.invert
+    to_space = (lambda p: p) if embedding is None else embedding.invert
+    space = to_space
+    if proprio_dims is not None:
+        if proprio_space != "zscore" and getattr(model, "proprio_encoder", None) is not None:
+            raise ValueError(f"proprio_dims={list(proprio_dims)} picks components of the z-scored proprio: it needs "
+                             f"proprio_space='zscore', got {proprio_space!r} (the embedding's dims have no meaning)")
+        dims = [int(d) for d in proprio_dims]
+        size = to_space(z_goal["proprio"][:1, -1].float()).shape[-1]
+        if not dims or len(set(dims)) != len(dims) or not all(0 <= d < size for d in dims):
+            raise ValueError(f"proprio_dims={dims} must be distinct indices in 0..{size - 1} of the {size}-dim "
+                             f"z-scored proprio")
+        index = torch.tensor(dims, device=z_goal["proprio"].device)
+        space = lambda p: to_space(p).index_select(-1, index)  # (..., P) -> (..., len(dims))
     goal_visual = z_goal["visual"][:, -1].float()  # (B, N, D)
     goal_proprio = space(z_goal["proprio"][:, -1].float())  # (B, Dp), or (B, P) z-scored: once per decision
 

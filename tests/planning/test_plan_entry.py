@@ -291,6 +291,13 @@ def test_the_proprio_space_reaches_the_planner(smoke_dense_ckpt, tmp_path, monke
 
     with pytest.raises((ValueError, InstantiationException), match="eval.proprio_space='raw' is invalid"):
         run_plan(smoke_dense_ckpt, tmp_path / "bad", ["eval.proprio_space=raw"])
+    dims.clear()
+    run_plan(smoke_dense_ckpt, tmp_path / "dims", ["eval.proprio_space=zscore", "eval.proprio_dims=[1]",
+                                                   "eval.episodes=1"])
+    saved = json.loads((tmp_path / "dims" / "results.json").read_text())
+    assert saved["settings"]["proprio_dims"] == [1] and set(dims) == {1}
+    with pytest.raises((ValueError, InstantiationException), match="needs eval.proprio_space=zscore"):
+        run_plan(smoke_dense_ckpt, tmp_path / "bad_dims", ["eval.proprio_dims=[0]"])
 
 
 def test_plan_adds_its_record(smoke_dense_ckpt, tmp_path):

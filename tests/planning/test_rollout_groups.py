@@ -101,3 +101,31 @@ def test_the_zscore_proprio_term_measures_the_proprio_the_embeddings_encode(setu
     torch.testing.assert_close(costs["zscore"][2.0] - costs["zscore"][0.0], 2.0 * expected, atol=1e-4, rtol=1e-4)
     with pytest.raises(ValueError, match="proprio_space must be one of"):
         rollout_cost(wm, z0, goal, None, 1.0, hist, proprio_space="raw")
+
+
+def test_proprio_dims_compare_only_the_chosen_zscored_components(setup):
+    """``proprio_dims=[0, 1]``: the proprio term is alpha x the MSE over those z-scored components alone (Push-T's
+    agent position without its velocity); dims outside the proprio, repeated dims and the embedding space are refused."""
+    wm, z0, hist, actions, z_goal = setup
+    B, S = actions.shape[:2]
+    raw = torch.randn(B, 1, wm.cfg.proprio_dim, generator=torch.Generator().manual_seed(2))
+    goal = {"visual": z_goal["visual"], "proprio": wm.proprio_encoder(raw)}
+    torch.manual_seed(3)
+    z = chunked_rollout(wm, z0, actions.reshape(B * S, *actions.shape[2:]), hist, group=S)
+    pred = wm.proprio_encoder.invert(z["proprio"][:, -1])  # (B * S, P)
+    err = (pred - raw.repeat_interleave(S, dim=0)[:, 0]).pow(2)  # (B * S, P)
+    def term(dims):
+        costs = []
+        for a in (0.0, 3.0):
+            torch.manual_seed(3)
+            costs.append(rollout_cost(wm, z0, goal, None, a, hist, proprio_space="zscore", proprio_dims=dims)(actions))
+        return costs[1] - costs[0]
+    torch.testing.assert_close(term([0, 1]), 3.0 * err[:, :2].mean(-1).reshape(B, S), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(term([1]), 3.0 * err[:, 1].reshape(B, S), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(term(None), 3.0 * err.mean(-1).reshape(B, S), atol=1e-4, rtol=1e-4)
+    P = wm.cfg.proprio_dim
+    for bad in ([P], [0, 0], [], [-1]):
+        with pytest.raises(ValueError, match=r"must be distinct indices in 0\.\." + str(P - 1)):
+            rollout_cost(wm, z0, goal, None, 1.0, hist, proprio_space="zscore", proprio_dims=bad)
+    with pytest.raises(ValueError, match="needs proprio_space='zscore'"):
+        rollout_cost(wm, z0, goal, None, 1.0, hist, proprio_space="embedding", proprio_dims=[0])
