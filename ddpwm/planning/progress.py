@@ -52,6 +52,25 @@ def run_key(settings: Mapping[str, Any], extra: Mapping[str, Any] | None = None)
     return json.loads(json.dumps(key, default=to_json))
 
 
+def upgrade_key(stored: Mapping[str, Any], current: Mapping[str, Any]) -> dict[str, Any]:
+    """``stored`` with the settings that a file written before they existed lacks, set to what that version did:
+    white CEM noise (``noise_beta`` 0, under which ``noise_substeps`` does nothing, so it takes the current value)
+    and the proprio term over every component (``proprio_dims`` None). A run with other values still differs."""
+    key = json.loads(json.dumps(stored))
+    settings, now = key.get("settings"), current.get("settings")
+    if not isinstance(settings, dict) or not isinstance(now, Mapping):
+        return key
+    planner, now_planner = settings.get("planner"), now.get("planner")
+    if (isinstance(planner, dict) and isinstance(now_planner, Mapping) and planner.get("type") == "CEMPlanner"
+            and "noise_beta" not in planner):
+        planner["noise_beta"] = 0.0
+        if "noise_substeps" in now_planner:
+            planner.setdefault("noise_substeps", now_planner["noise_substeps"])
+    if "proprio_space" in settings and "proprio_dims" in now:
+        settings.setdefault("proprio_dims", None)
+    return key
+
+
 def _start_over(path: Path) -> str:
     return f"delete {path} (or pass resume=false) to start this evaluation over"
 
@@ -93,6 +112,7 @@ class Progress:
         stored = cls.read(out_dir) if resume else None
         if stored is None:
             return cls(out_dir, key)
+        stored.key = upgrade_key(stored.key, key)
         if stored.key != dict(key):
             from ddpwm.checkpoints import differing_settings
 

@@ -91,6 +91,25 @@ def test_another_evaluation_in_the_folder_is_refused(tmp_path):
     assert saved["key"]["settings"]["step_budget_env_steps"] == 25
 
 
+def test_a_file_from_before_the_newer_settings_resumes_when_they_keep_their_old_behaviour(tmp_path):
+    """A progress.json written before CEM's colored noise and ``proprio_dims`` existed lacks them: a run with white
+    noise and the whole proprio term continues it; a run with colored noise is refused, naming the setting."""
+    first = small(episodes=2).run(wall_oracle(), out_dir=tmp_path)
+    path = tmp_path / FILE_NAME
+    saved = json.loads(path.read_text())
+    for k in ("noise_beta", "noise_substeps"):
+        del saved["key"]["settings"]["planner"][k]
+    del saved["key"]["settings"]["proprio_dims"]
+    path.write_text(json.dumps(saved))
+    rest = Counting(wall_oracle())
+    longer = small().run(rest, out_dir=tmp_path)
+    assert longer["episodes"][:2] == first["episodes"] and len(longer["episodes"]) == 4 and rest.rollouts > 0
+    path.write_text(json.dumps(saved))
+    colored = CEMPlanner(horizon=5, num_samples=30, num_elites=5, iterations=2, noise_beta=2.0, noise_substeps=5)
+    with pytest.raises(ValueError, match=r"settings.planner.noise_beta: progress.json 0.0, this run 2.0"):
+        small(planner=colored).run(wall_oracle(), out_dir=tmp_path)
+
+
 def test_a_broken_progress_file_is_named(tmp_path):
     (tmp_path / FILE_NAME).write_text('{"episodes": [')
     with pytest.raises(ValueError, match=rf"{tmp_path / FILE_NAME} is not a readable evaluation progress file.*"
