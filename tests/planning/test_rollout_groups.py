@@ -81,18 +81,27 @@ def test_dense_chunks_of_any_size_give_the_repeated_rollout(setup, max_batch):
 
 
 @torch.no_grad()
+def proprio_goal_and_error(setup, seed):
+    """A goal whose proprio embeds random z-scored values ``raw`` (B, 1, P), and the squared error (B * S, P) between
+    them and the z-scored proprio of the predicted last frame (the rollout seeded 3, as the costs below)."""
+    wm, z0, hist, actions, z_goal = setup
+    B, S = actions.shape[:2]
+    raw = torch.randn(B, 1, wm.cfg.proprio_dim, generator=torch.Generator().manual_seed(seed))
+    goal = {"visual": z_goal["visual"], "proprio": wm.proprio_encoder(raw)}
+    torch.manual_seed(3)
+    z = chunked_rollout(wm, z0, actions.reshape(B * S, *actions.shape[2:]), hist, group=S)
+    pred = wm.proprio_encoder.invert(z["proprio"][:, -1])  # (B * S, P)
+    return raw, goal, (pred - raw.repeat_interleave(S, dim=0)[:, 0]).pow(2)
+
+
 def test_the_zscore_proprio_term_measures_the_proprio_the_embeddings_encode(setup):
     """``proprio_space="zscore"``: the cost's proprio term is alpha x MSE between the z-scored proprio vectors that the
     predicted and goal embeddings encode, so a map that shrank in training no longer shrinks the term."""
     wm, z0, hist, actions, z_goal = setup
     B, S = actions.shape[:2]
-    raw = torch.randn(B, 1, wm.cfg.proprio_dim, generator=torch.Generator().manual_seed(1))
-    goal = {"visual": z_goal["visual"], "proprio": wm.proprio_encoder(raw)}
-    torch.manual_seed(3)
-    z = chunked_rollout(wm, z0, actions.reshape(B * S, *actions.shape[2:]), hist, group=S)
-    pred = wm.proprio_encoder.invert(z["proprio"][:, -1])  # (B * S, P)
+    raw, goal, err = proprio_goal_and_error(setup, 1)
     torch.testing.assert_close(wm.proprio_encoder.invert(goal["proprio"]), raw, atol=1e-4, rtol=0)  # exact inverse
-    expected = (pred - raw.repeat_interleave(S, dim=0)[:, 0]).pow(2).mean(-1).reshape(B, S)
+    expected = err.mean(-1).reshape(B, S)
     costs = {}
     for space in ("embedding", "zscore"):
         torch.manual_seed(3)
@@ -108,12 +117,7 @@ def test_proprio_dims_compare_only_the_chosen_zscored_components(setup):
     agent position without its velocity); dims outside the proprio, repeated dims and the embedding space are refused."""
     wm, z0, hist, actions, z_goal = setup
     B, S = actions.shape[:2]
-    raw = torch.randn(B, 1, wm.cfg.proprio_dim, generator=torch.Generator().manual_seed(2))
-    goal = {"visual": z_goal["visual"], "proprio": wm.proprio_encoder(raw)}
-    torch.manual_seed(3)
-    z = chunked_rollout(wm, z0, actions.reshape(B * S, *actions.shape[2:]), hist, group=S)
-    pred = wm.proprio_encoder.invert(z["proprio"][:, -1])  # (B * S, P)
-    err = (pred - raw.repeat_interleave(S, dim=0)[:, 0]).pow(2)  # (B * S, P)
+    _, goal, err = proprio_goal_and_error(setup, 2)  # err (B * S, P)
     def term(dims):
         costs = []
         for a in (0.0, 3.0):
