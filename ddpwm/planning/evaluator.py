@@ -134,7 +134,9 @@ class MPCEvaluator:
     def settings(self) -> dict[str, Any]:
         """Every setting of this evaluation, for results.json and logs."""
         p, c = self.planner, self.cfg
-        planner = {"type": type(p).__name__, **{k: getattr(p, k) for k in ("horizon", "num_samples", "num_elites", "iterations", "init_std", "keep_elites", "return_best", "noise_beta", "noise_substeps", "lr") if hasattr(p, k)}}
+        names = ("horizon", "num_samples", "num_elites", "iterations", "init_std", "keep_elites", "return_best",
+                 "noise_beta", "noise_substeps", "lr")
+        planner = {"type": type(p).__name__, **{k: getattr(p, k) for k in names if hasattr(p, k)}}
         return {
             "env_id": self.env_id,
             "env_kwargs": self.env_kwargs,

@@ -114,7 +114,8 @@ def test_the_zscore_proprio_term_measures_the_proprio_the_embeddings_encode(setu
 
 def test_proprio_dims_compare_only_the_chosen_zscored_components(setup):
     """``proprio_dims=[0, 1]``: the proprio term is alpha x the MSE over those z-scored components alone (Push-T's
-    agent position without its velocity); dims outside the proprio, repeated dims and the embedding space are refused."""
+    agent position without its velocity); dims outside the proprio, repeated dims and the embedding space are
+    refused."""
     wm, z0, hist, actions, z_goal = setup
     B, S = actions.shape[:2]
     _, goal, err = proprio_goal_and_error(setup, 2)  # err (B * S, P)

@@ -10,7 +10,7 @@ redraw_solved: true       # an instance whose start already meets its goal is dr
 context_frames: 1         # observed frames given to the model at each decision (DINO-WM: 1, the current frame)
 alpha: null               # proprio weight of the cost; null = env.planner.alpha
 proprio_space: embedding  # that term between the learned proprio embeddings (DINO-WM) | zscore: between the z-scored proprio they encode
-proprio_dims: null        # with zscore: the proprio components compared, e.g. [0, 1] = Push-T's agent position without its velocity; null = all
+proprio_dims: null        # with zscore: the components compared (null = all), e.g. [0, 1] = Push-T's agent position
 cost_mask:                # sparse MPC cost mask (Eq. 4)
   enabled: true
   threshold: 0.1          # sqrt(mean ||delta rgb||^2) per patch, RGB in [0, 1]
