@@ -15,6 +15,8 @@ A name may stand for several runs of one model on the same instances, e.g. its t
 (``--run ddpwm=S0,S1,S2``, paths joined by commas): each episode's metric is then its mean over those runs, so a
 pair's standard error is taken over instances (goals), not over runs x goals, whose goals repeat. Such a name
 keeps the episodes every one of its runs has.
+Where every name is one run whose episodes carry ``success``, the output's ``successes`` pairs them too: the goals
+both solve, each alone, and the exact two-sided sign test of the discordant ones (``success_discordance``).
 ``--record`` appends every pair to the results table ``paired`` (``ddpwm.utils.results``), which the docs render.
 """
 
@@ -43,6 +45,25 @@ def episode_metrics(results: dict[str, Any], metric: str, path: str = "results.j
                              f"{sorted(e.get('final', {}))}")
         out[int(e["seed"])] = float(e["final"][metric])
     return out
+
+
+def episode_successes(results: dict[str, Any]) -> dict[int, bool] | None:
+    """``{episode seed: success}`` of a results file, or None where its episodes carry no success (Rope, Granular)."""
+    episodes = results.get("episodes_detail", results.get("episodes")) or []
+    if not episodes or not all("success" in e for e in episodes):
+        return None
+    return {int(e["seed"]): bool(e["success"]) for e in episodes}
+
+
+def success_discordance(a: dict[int, bool], b: dict[int, bool]) -> dict[str, Any]:
+    """On the shared episodes: how many both solve, a only, b only, and the exact two-sided sign test of the
+    discordant ones (McNemar's exact test: is b-only as likely as a-only?)."""
+    shared = sorted(set(a) & set(b))
+    a_only, b_only = sum(a[s] and not b[s] for s in shared), sum(b[s] and not a[s] for s in shared)
+    n, k = a_only + b_only, min(a_only, b_only)
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
+    return {"episodes": len(shared), "both": sum(a[s] and b[s] for s in shared), "a_only": a_only,
+            "b_only": b_only, "sign_test_p": p}
 
 
 def read_run(path: str | Path) -> dict[str, Any]:
@@ -102,20 +123,31 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = p.parse_args(argv)
     if args.record and not (args.record_task and args.record_setting):
         p.error("--record needs --record-task and --record-setting (the rows' names in docs/results/paired.json)")
-    runs = {name: pooled_metrics([episode_metrics(read_run(q), args.metric, q) for q in paths.split(",")], name)
-            for name, paths in named_paths(p, args.run, "--run").items()}  # name -> {episode seed: metric}
+    results = {name: [(q, read_run(q)) for q in paths.split(",")]
+               for name, paths in named_paths(p, args.run, "--run").items()}
+    runs = {name: pooled_metrics([episode_metrics(r, args.metric, q) for q, r in rs], name)
+            for name, rs in results.items()}  # name -> {episode seed: metric}
     if len(runs) < 2:
         p.error("give at least two --run")
     per_run = {n: dict(zip(("mean", "se"), mean_se(list(v.values())), strict=True), episodes=len(v))
                for n, v in runs.items()}
     pairs = [{"a": a, "b": b, **compare(runs[a], runs[b])} for a, b in itertools.combinations(runs, 2)]
     out = {"metric": args.metric, "runs": per_run, "pairs": pairs}
+    wins = {name: episode_successes(rs[0][1]) for name, rs in results.items() if len(rs) == 1}
+    if len(wins) == len(runs) and all(w is not None for w in wins.values()):  # one run per name, with successes
+        out["successes"] = [{"a": a, "b": b, **success_discordance(wins[a], wins[b])}
+                            for a, b in itertools.combinations(runs, 2)]
     print(markdown_table(["run", "episodes", f"mean {args.metric}", "s.e."],
                          [[n, r["episodes"], r["mean"], r["se"]] for n, r in per_run.items()]))
     print()
     print(markdown_table(["b vs a", "shared episodes", "mean b - a", "s.e.", "z", "b lower / higher"],
                          [[f"{q['b']} vs {q['a']}", q["episodes"], q["diff"], q["diff_se"], q["z"],
                            f"{q['b_lower']} / {q['b_higher']}"] for q in pairs]))
+    if "successes" in out:
+        print()
+        print(markdown_table(["b vs a", "both solve", "a only", "b only", "sign test p"],
+                             [[f"{q['b']} vs {q['a']}", q["both"], q["a_only"], q["b_only"], q["sign_test_p"]]
+                              for q in out["successes"]]))
     if args.json:
         write_json(args.json, out)
     if args.record:

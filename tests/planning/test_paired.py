@@ -92,3 +92,24 @@ def test_a_name_with_several_runs_pools_them_per_episode_before_pairing(tmp_path
     other = write(tmp_path / "other.json", "episodes_detail", [1.0], [7])
     with pytest.raises(ValueError, match="b: its 2 runs share no episode"):
         paired.main(["--run", f"a={ra[0]}", "--run", f"b={rb[0]},{other}"])
+
+
+def test_successes_are_paired_with_the_exact_sign_test_of_the_discordant_episodes(tmp_path):
+    seeds = [99 * n + 1 for n in range(11)]
+    def run(name, wins):
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"episodes": [{"index": i, "seed": s, "success": w, "final": {"pos_dist": 1.0}}
+                                                 for i, (s, w) in enumerate(zip(seeds, wins, strict=True))]}))
+        return f"{name}={path}"
+    a = [True] * 9 + [False, False]  # 9 solved, two of them by a alone
+    b = [True] * 7 + [False, False, True, True]  # 9 solved, two of them by b alone: discordant 2 vs 2
+    c = [False] * 9 + [True, True]  # a alone solves 9, c alone 2 -> p = 2 * (1 + 11 + 55) / 2**11
+    out = paired.main(["--metric", "pos_dist", "--run", run("a", a), "--run", run("b", b), "--run", run("c", c)])
+    ab, ac, _ = out["successes"]
+    assert (ab["both"], ab["a_only"], ab["b_only"], ab["sign_test_p"]) == (7, 2, 2, 1.0)
+    assert (ac["both"], ac["a_only"], ac["b_only"]) == (0, 9, 2)
+    assert ac["sign_test_p"] == pytest.approx(2 * (1 + 11 + 55) / 2**11)
+    # a pooled run (several files under one name) has no single success per episode: no success pairs
+    out = paired.main(["--metric", "pos_dist", "--run", run("a", a), "--run",
+                       f"bc={tmp_path / 'b.json'},{tmp_path / 'c.json'}"])
+    assert "successes" not in out
