@@ -193,6 +193,16 @@ def best_checkpoint(checkpoint_dir: str | Path) -> Path:
     return last
 
 
+def holds_stage(found: str | None, needed: str) -> bool:
+    """Whether a checkpoint of stage ``found`` holds stage ``needed``'s modules: the same stage or a later one of
+    its chain (an ``lrm`` checkpoint, e.g. a zoo entry's, holds the localizer's and the primary's)."""
+    while found is not None:
+        if found == needed:
+            return True
+        found = PREVIOUS_STAGE.get(found)
+    return False
+
+
 def previous_stage_checkpoint(stage: str, init_from: str | Path | None, experiment_dir: str | Path) -> Path:
     """The checkpoint stage ``stage`` starts from: ``init_from`` or the best of the previous stage."""
     prev = PREVIOUS_STAGE[stage]

@@ -54,11 +54,20 @@ def make_env(env_id: str, env_kwargs: dict[str, Any]):
 def rollout(env, index: int, run_seed: int, episode_length: int) -> fmt.Episode:
     """One episode of ``episode_length`` env steps (fewer if the env terminates) with the task's data policy."""
     seed = episode_seed(run_seed, index)
+    return record_episode(env, index, seed, episode_length,
+                          lambda: env.unwrapped.data_policy(np.random.default_rng(seed)))
+
+
+def record_episode(env, index: int, seed: int, steps: int, make_policy: Callable[[], Callable[[Any], Any]],
+                   start_state: np.ndarray | None = None) -> fmt.Episode:
+    """Reset ``env`` with ``seed`` (into ``start_state`` when given), then run ``make_policy()`` (built after the
+    reset; ``policy(obs) -> action``) for ``steps`` env steps or until the env terminates, recording every frame:
+    the one loop behind a collected episode (:func:`rollout`) and a replayed one (:mod:`ddpwm.data.aggregate`)."""
     task = env.unwrapped
-    obs, info = env.reset(seed=seed)
-    policy = task.data_policy(np.random.default_rng(seed))
+    obs, info = env.reset(seed=seed, options=None if start_state is None else {"state": start_state})
+    policy = make_policy()
     images, proprio, states, actions = [obs["visual"]], [obs["proprio"]], [_state(task, info)], []
-    for _ in range(episode_length):
+    for _ in range(steps):
         action = np.asarray(policy(obs), np.float32)
         obs, _, terminated, truncated, info = env.step(action)
         actions.append(action)

@@ -58,7 +58,8 @@ class StageModule(L.LightningModule):
         lr: this stage's learning rate, replacing ``optimizer.lr`` (train.yaml's ``lr.<kind>``; null keeps it);
             the checkpoint's ``optimizer`` records the one used.
         scheduler: an optional ``_partial_`` LR-scheduler node (null = constant learning rate).
-        init_from: the previous stage's checkpoint (stages with a previous stage); null = best in experiment_dir.
+        init_from: the previous stage's checkpoint, or a later stage's of the same chain (stages with a previous
+            stage); null = best in experiment_dir.
         experiment_dir: folder of this experiment's stage run folders.
     """
 
@@ -145,16 +146,19 @@ class StageModule(L.LightningModule):
     def load_previous(self, prefixes: tuple[str, ...], model_keys: tuple[str, ...]) -> dict[str, Any]:
         """Load the parameters under ``prefixes`` (``model.``-relative) from the previous stage's checkpoint.
 
-        Refuses a checkpoint of another stage, another encoder, other data settings, or other configs of the
-        loaded components (``model_keys`` of the model config). Returns its hyperparameters.
+        The checkpoint may be of the previous stage or a later one of the chain, which holds its modules too
+        (``init_from=<zoo entry>/model.ckpt``). Refuses a checkpoint of an earlier or unrelated stage, of another
+        encoder, other data settings, or other configs of the loaded components (``model_keys`` of the model
+        config). Returns its hyperparameters.
         """
         path = self.previous_path
         ckpt = ck.read_checkpoint(path)
         meta = ckpt["hyper_parameters"]
+        prev = ck.PREVIOUS_STAGE[self.stage]
         ck.check_compatible(
             path,
             meta,
-            stage=ck.PREVIOUS_STAGE[self.stage],
+            stage=meta["stage"] if ck.holds_stage(meta.get("stage"), prev) else prev,
             data=self.settings,
             encoder_key=self.hparams.encoder["cache_key"],
             model={k: self.hparams.model.get(k) for k in model_keys},

@@ -105,7 +105,6 @@ class DDPWMStageModule(StageModule):
         another localizer's masks or another primary's foreground."""
         ckpt = ck.read_checkpoint(path, "warm_start=")
         meta = ckpt["hyper_parameters"]
-        later = list(STAGE_MODULES)[list(STAGE_MODULES).index(self.stage):]  # which hold this stage's modules too
         # the frozen earlier stages come from init_from: their sub-configs (e.g. a narrower localizer) may differ
         frozen = {k for k in self.loaded_model_keys if isinstance(self.hparams.model.get(k), Mapping)}
         # the primary's and the LRM's weights do not depend on the history length (the fusion, which does, is the
@@ -113,8 +112,8 @@ class DDPWMStageModule(StageModule):
         across = {"num_hist"} if self.stage in ("primary", "lrm") else set()
         data = {k: meta["data"].get(k) if k in across else v for k, v in self.settings.items()}
         own = {k: v for k, v in self.hparams.model.items() if k not in frozen | across}
-        ck.check_compatible(path, meta, stage=meta["stage"] if meta.get("stage") in later else self.stage,
-                            data=data, encoder_key=self.hparams.encoder["cache_key"], model=own)
+        stage = meta["stage"] if ck.holds_stage(meta.get("stage"), self.stage) else self.stage
+        ck.check_compatible(path, meta, stage=stage, data=data, encoder_key=self.hparams.encoder["cache_key"], model=own)
         # what is left to differ is in NON_ARCH_KEYS (e.g. the LRM's residual base): the same weights, used otherwise
         changed = ck.differing_settings({k: meta["model"].get(k) for k in own}, own, prefix="model.")
         if changed:

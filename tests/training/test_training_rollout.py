@@ -150,6 +150,23 @@ def test_warm_start_takes_this_stages_modules_from_a_later_stages_checkpoint(sta
     assert not any(torch.equal(state[k], v) for k, v in trained.items() if k.startswith("primary.") and v.ndim == 2)
 
 
+def test_init_from_takes_the_frozen_stages_from_a_later_stages_checkpoint(stage_module_and_batch, exp,
+                                                                         smoke_data_root):
+    """``init_from`` may be a later stage's checkpoint (a zoo entry holds every stage): the primary stage then
+    loads the localizer from a primary checkpoint as from the localizer's own; an earlier stage's is refused."""
+    localizer = ck.best_checkpoint(exp / "smoke" / "localizer" / "checkpoints")
+    primary = ck.best_checkpoint(exp / "smoke" / "primary" / "checkpoints")
+    assert ck.holds_stage("lrm", "localizer") and ck.holds_stage("primary", "primary")
+    assert not ck.holds_stage("localizer", "primary") and not ck.holds_stage("dense", "localizer")
+    m, _ = stage_module_and_batch(exp, smoke_data_root, "primary", f"init_from={primary}")
+    trained = ck.model_state(ck.read_checkpoint(localizer))
+    state = m.model.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in trained.items() if k.startswith("localizer."))
+    assert m.hparams["init_from"] == str(primary)
+    with pytest.raises(Exception, match="checkpoint of stage 'localizer', but stage 'primary'"):
+        stage_module_and_batch(exp, smoke_data_root, "lrm", f"init_from={localizer}")
+
+
 def test_fixed_step_embeddings_are_orthonormal_and_are_not_trained(stage_module_and_batch, exp, smoke_data_root,
                                                                   compose_train, smoke_overrides, train_script):
     """``module.embeddings=fixed``: the localizer stage replaces the action and proprio embeddings (also
