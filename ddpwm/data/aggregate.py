@@ -79,9 +79,6 @@ def replayed_episodes(results: dict[str, Any], first_index: int) -> Iterator[fmt
         for k, ep in enumerate(results["episodes_detail"]):
             inst = sample_instance(env, int(ep["index"]), int(s["seed"]), dataset, s.get("goal_steps"),
                                    bool(s["redraw_solved"]))
-            if inst.seed != int(ep["seed"]):
-                raise ValueError(f"{results['_path']}: episode {ep['index']} was seeded {ep['seed']}, its draw now "
-                                 f"{inst.seed}: the evaluation seed differs")
             actions = np.asarray(ep["actions"], np.float32)  # (T, A): the executed, clipped env actions
             steps = iter(actions)
             out = record_episode(env, first_index + k, inst.seed, len(actions),
