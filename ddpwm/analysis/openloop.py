@@ -13,7 +13,8 @@ the mean error-pixel count per window. Every model gets the same windows; a mode
 the last ``num_hist`` observed frames. ``decoder_floor`` is the same count for the decoded *true* features of
 that frame: what the decoder alone contributes. Beside it, ``latent_mse`` gives each model's mean squared error
 of the predicted visual tokens against the encoder's tokens of the true frames, per open-loop step (1..steps):
-where pixel counts are dominated by the decoder, it says at which step a model's predictions drift; and
+where pixel counts are dominated by the decoder, it says at which step a model's predictions drift (with its
+standard error over the windows, ``latent_mse_stderr``); and
 ``proprio_mse``, the same for the predicted proprio in z-scored units (``StepEmbedding.invert`` of the predicted
 embedding against the true frame's z-scored proprio: what a planner's proprio term in z-scored units sees), and
 ``proprio_mse_by_dim`` per step and proprio dim. Without
@@ -42,9 +43,11 @@ def error_pixels(decoded: torch.Tensor, target: torch.Tensor, threshold: float) 
 
 
 def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples: int = 400, steps: int = 5,
-             threshold: float = 0.1, seed: int = 0, batch_size: int = 16) -> dict:
+             threshold: float = 0.1, seed: int = 0, batch_size: int = 16,
+             episodes: tuple[int, int] | None = None) -> dict:
     """Mean error-pixel count of each named world-model checkpoint (and of the decoder alone) and the token MSE
-    per open-loop step; with ``decoder_path=None`` the token MSE only (pixel figures are None)."""
+    per open-loop step; with ``decoder_path=None`` the token MSE only (pixel figures are None). ``episodes``:
+    windows from those episode positions instead of the validation split."""
     models = {name: load_world_model(path) for name, path in ckpts.items()}
     decoder = load_decoder(decoder_path)[0] if decoder_path is not None else None
     metas = [m for _, m in models.values()]
@@ -54,7 +57,7 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
     latent = {name: [] for name in models}  # per window batch: (B, steps) token MSE
     proprio = {name: [] for name in models}  # per window batch: (B, steps, P) z-scored proprio squared error
     floor = []
-    for win in validation_windows(data, ref, h + steps, samples, seed, batch_size):
+    for win in validation_windows(data, ref, h + steps, samples, seed, batch_size, episodes=episodes):
         vis, pro, act = win["visual"], win["proprio"], win["action"]  # (B, h+steps, ...), act (B, h+steps-1, Da)
         any_wm = next(iter(models.values()))[0]
         with torch.no_grad():
@@ -79,6 +82,10 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
 
     res = {name: {"error_pixels_mean": stat(c, "mean"), "error_pixels_std": stat(c, "std"),
                   "latent_mse": [float(v) for v in torch.cat(latent[name]).mean(0)],
+                  # over the windows, which every model shares: differences between models are paired, so this
+                  # unpaired error is the conservative one
+                  "latent_mse_stderr": [float(v) for v in torch.cat(latent[name]).std(0)
+                                        / len(torch.cat(latent[name])) ** 0.5],
                   "proprio_mse": [float(v) for v in torch.cat(proprio[name]).mean(dim=(0, 2))],
                   "proprio_mse_by_dim": [[float(v) for v in step] for step in torch.cat(proprio[name]).mean(0)],
                   # the scale the embedding-space cost sees the proprio at (a small one: the proprio hardly counts)
@@ -93,6 +100,7 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
         "decoder": None if decoder_path is None else str(decoder_path),
         "decoder_output_px": None if decoder is None else int(size),
         "samples": samples, "steps": steps, "threshold": threshold, "seed": seed,
+        "data": str(data), "episodes": "validation split" if episodes is None else list(episodes),
     }
 
 
@@ -109,10 +117,19 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--threshold", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--episodes", default=None, metavar="A:B",
+                    help="windows from the episodes at positions A..B-1 (default: the validation split)")
     args = ap.parse_args(argv)
     ckpts = named_paths(ap, args.ckpt)
+    episodes = None
+    if args.episodes is not None:
+        try:
+            a, b = (int(v) for v in args.episodes.split(":"))
+        except ValueError:
+            ap.error(f"--episodes {args.episodes!r}: expected A:B, two integers")
+        episodes = (a, b)
     res = evaluate(ckpts, args.decoder, args.data, args.samples, args.steps, args.threshold, args.seed,
-                   args.batch_size)
+                   args.batch_size, episodes)
     na = "n/a (no --decoder)"
     rows = [[n, r["kind"], na if r["error_pixels_mean"] is None else r["error_pixels_mean"],
              "" if r["error_pixels_std"] is None else r["error_pixels_std"],
@@ -124,8 +141,9 @@ def main(argv: list[str] | None = None) -> dict:
                             f"token MSE, steps 1..{args.steps}", "proprio MSE (z-scored)"], rows)
     out = run_dir(args.out)
     write_json(out / "openloop.json", res)
+    where = f"episodes {args.episodes}" if episodes else "the validation episodes"
     write_text_atomic(out / "openloop.md", f"# {args.steps}-step open-loop pixel error\n\n{table}\n\n"
-                      f"{args.samples} validation windows, seed {args.seed}, |error| > {args.threshold} (max over RGB, "
+                      f"{args.samples} windows of {where}, seed {args.seed}, |error| > {args.threshold} (max over RGB, "
                       + (f"[0, 1] units) on {res['decoder_output_px']} px decoded frames\n" if res["decoder"] is not None
                          else "[0, 1] units); no decoder: token MSE only\n"))
     print(table)

@@ -12,7 +12,8 @@ the goal) is refused: the env, the goal dataset or the settings differ from the 
 Why: a planner scores thousands of action sequences with the model, and the data policy's episodes cover few of
 them. The search finds the sequences the model predicts wrongly in its favour and executes them; with the
 resulting frames in the training data the model learns what those actions really do (the DAgger / model-based
-RL data loop; DINO-WM trains offline only). Its planning episodes for this should come from goals of the
+RL data loop; DINO-WM trains offline only). A few hundred planning episodes are a small share of the windows of a
+thousand offline ones; ``--copies N`` writes each of them N times, so an epoch samples them N times as often. Its planning episodes for this should come from goals of the
 *training* data (``plan.py dataset=<the training data>``), so the held-out goals stay held out.
 
 The new folder's ``ddpwm.dataset`` record is the base's with ``policy`` naming both sources and ``source``
@@ -102,16 +103,18 @@ def check_final(where: str, ep: dict[str, Any], final: dict[str, Any]) -> None:
                          f"the run's")
 
 
-def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, shard_size: int = 50,
+def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, shard_size: int = 50, copies: int = 1,
               progress: bool = True) -> Path:
-    """Write ``out`` = ``base``'s episodes + the runs' replayed planning episodes (module docstring); returns it."""
+    """Write ``out`` = ``base``'s episodes + the runs' replayed planning episodes (module docstring), each planning
+    episode ``copies`` times (consecutive indices; a training epoch then sees it that often); returns ``out``."""
     from tqdm.auto import tqdm
 
     base, out = Path(base), Path(out)
     if out.resolve() == base.resolve():
         raise ValueError(f"--out {out} is the base dataset: aggregation writes a new folder")
-    if shard_size < 1:
-        raise ValueError(f"shard_size={shard_size}: must be >= 1")
+    for name, value in (("shard_size", shard_size), ("copies", copies)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name}={value!r}: must be an integer >= 1")
     src = TrajectoryDataset(base)
     results = [read_run(r) for r in runs]
     for r in results:  # a run's env config also lists the defaults a dataset record leaves out: compare the shared
@@ -122,7 +125,7 @@ def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, sha
     meta = {k: v for k, v in src.meta.items() if k != fmt.CHECKSUM_FIELD}
     meta.update(policy=f"{src.meta['policy']} + MPC episodes", source=SOURCE)
     n_base = len(src)
-    planned = n_base + sum(len(r["episodes_detail"]) for r in results)
+    planned = n_base + copies * sum(len(r["episodes_detail"]) for r in results)
     if out.exists() and any(out.iterdir()):
         if not (out / "aggregate.json").exists():
             raise ValueError(f"--out {out} exists and is not an earlier aggregation's output (no aggregate.json): "
@@ -138,8 +141,11 @@ def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, sha
             yield ep
         first = n_base
         for r in results:
-            yield from replayed_episodes(r, first)
-            first += len(r["episodes_detail"])
+            for ep in replayed_episodes(r, 0):
+                for _ in range(copies):
+                    ep.index = first
+                    first += 1
+                    yield ep
 
     bar = tqdm(total=planned, desc=f"aggregating {out.name}", unit="ep", disable=not progress)
     stream = episodes()
@@ -156,10 +162,10 @@ def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, sha
             mf.set_shard(manifest, mf.shard_entry(path, indices, w.frames))
         mf.write_manifest(out, manifest)
     bar.close()
-    provenance = {"base": str(base), "base_episodes": [0, n_base], "runs": []}
+    provenance = {"base": str(base), "base_episodes": [0, n_base], "copies": copies, "runs": []}
     first = n_base
     for r in results:
-        n = len(r["episodes_detail"])
+        n = copies * len(r["episodes_detail"])
         provenance["runs"].append({"results": r["_path"], "checkpoint": r.get("checkpoint"),
                                    "goal_dataset": r.get("goal_dataset"), "episodes": [first, first + n],
                                    "success_rate": r.get("success_rate"), "settings": r["settings"]})
@@ -175,9 +181,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--runs", nargs="+", required=True, help="plan.py output folders (or their results.json)")
     p.add_argument("--out", required=True, help="the new dataset folder (replaced if it exists)")
     p.add_argument("--shard-size", type=int, default=50)
+    p.add_argument("--copies", type=int, default=1, help="write each planning episode this many times (oversampling)")
     args = p.parse_args(argv)
     try:
-        out = aggregate(args.base, args.runs, args.out, args.shard_size)
+        out = aggregate(args.base, args.runs, args.out, args.shard_size, args.copies)
     except (ValueError, fmt.DatasetFormatError) as e:
         sys.exit(f"aggregate: {e}")
     print(f"wrote {out} ({mf.read_manifest(out)['episodes']} episodes)")

@@ -215,6 +215,7 @@ def validation_windows(
     batch_size: int = 32,
     val_fraction: float = 0.1,
     split_seed: int = 42,
+    episodes: tuple[int, int] | None = None,
 ) -> Iterator[dict[str, torch.Tensor]]:
     """``samples`` seeded windows of ``num_frames`` frames (every ``frameskip`` env steps) from the validation
     episodes of ``data_dir``, in batches: ``visual`` (B, T, 3, S, S) uint8 at the dataset's image size,
@@ -224,6 +225,8 @@ def validation_windows(
     ``meta`` is a checkpoint's hyperparameters (``data.env_id``, ``data.frameskip``, ``stats``). The validation
     episodes are the DataModule's (seeded split, ``val_fraction`` / ``split_seed`` of ``ddpwm/conf/data/default.yaml``);
     each window's episode and start are drawn with ``seed``, and the windows come ordered by episode.
+    ``episodes=(a, b)`` draws from the dataset's episodes at positions a..b-1 instead (e.g. the planning episodes of
+    an aggregated dataset, ``ddpwm.data.aggregate``: another distribution of actions than the data policy's).
     """
     ds = TrajectoryDataset(data_dir)
     data = meta["data"]
@@ -233,12 +236,19 @@ def validation_windows(
     stats = meta.get("stats")
     if not stats:
         raise ValueError(f"checkpoint {meta.get('path')} holds no normalisation stats (hyper_parameters.stats)")
-    _, val = split_episodes(len(ds), val_fraction, split_seed)
+    if episodes is None:
+        _, val = split_episodes(len(ds), val_fraction, split_seed)
+    elif not 0 <= episodes[0] < episodes[1] <= len(ds):
+        raise ValueError(f"episodes={episodes}: expected a range a:b with 0 <= a < b <= {len(ds)}, the episodes of "
+                         f"{data_dir}")
+    else:
+        val = np.arange(*episodes)
     span = window_span(num_frames, fs)
     lengths = np.asarray(ds.episode_lengths)
     val = val[lengths[val] >= span]
     if val.size == 0:
-        raise ValueError(f"{data_dir}: no validation episode has the {span} frames a window of {num_frames} "
+        which = "validation episode" if episodes is None else f"episode at positions {episodes[0]}:{episodes[1]}"
+        raise ValueError(f"{data_dir}: no {which} has the {span} frames a window of {num_frames} "
                          f"frames at frameskip {fs} needs")
     rng = np.random.default_rng(seed)
     eps = rng.choice(val, size=samples)

@@ -25,6 +25,11 @@ def test_validation_windows_are_seeded_and_normalised(tiny_world):
     assert w["action"].shape == (4, 3, 2)
     # proprio is z-scored with the checkpoint's stats: the Wall dot's position in [0, 64] px -> about [-2, 2]
     assert w["proprio"].abs().max() < 3
+    # episodes=(a, b): windows from those episode positions instead of the validation split
+    c = list(validation_windows(tiny_world["data"], meta, 4, 10, seed=3, batch_size=4, episodes=(0, 2)))
+    assert set(torch.cat([x["episode"] for x in c]).tolist()) <= {0, 1}
+    with pytest.raises(ValueError, match=r"episodes=\(3, 9\): expected a range a:b with 0 <= a < b <= 6"):
+        next(validation_windows(tiny_world["data"], meta, 4, 10, episodes=(3, 9)))
 
 
 def test_stage_too_early_is_refused(tiny_world):
@@ -76,6 +81,8 @@ def test_openloop(tiny_world, tmp_path):
     for r in res["results"].values():
         assert 0 <= r["error_pixels_mean"] <= 64 * 64
         assert len(r["latent_mse"]) == 3 and all(v > 0 for v in r["latent_mse"])
+        assert len(r["latent_mse_stderr"]) == 3 and all(0 < e < v for e, v in zip(r["latent_mse_stderr"],
+                                                                                  r["latent_mse"]))
         assert len(r["proprio_mse"]) == 3 and all(v > 0 for v in r["proprio_mse"])
         by_dim = r["proprio_mse_by_dim"]  # (steps, P): its mean over the dims is proprio_mse
         assert len(by_dim) == 3 and all(len(d) == 2 for d in by_dim)
@@ -87,7 +94,10 @@ def test_openloop(tiny_world, tmp_path):
     # naive sparse copies the background, DDP-WM corrects it: same foreground, so their token errors differ
     assert res["results"]["naive_sparse"]["latent_mse"] != res["results"]["ddpwm"]["latent_mse"]
     assert res["decoder_output_px"] == 64
-    assert (tmp_path / "openloop.md").is_file()
+    assert (tmp_path / "openloop.md").is_file() and res["episodes"] == "validation split"
+    part = openloop.main(["--ckpt", f"ddpwm={c['lrm']}", "--data", tiny_world["data"], "--out", str(tmp_path / "p"),
+                          "--samples", "6", "--steps", "3", "--episodes", "0:3"])
+    assert part["episodes"] == [0, 3] and part["results"]["ddpwm"]["latent_mse"] != res["results"]["ddpwm"]["latent_mse"]
     # without a decoder: the same windows, the same token errors, no pixel figures
     tok = openloop.main(["--ckpt", f"naive_sparse={c['primary']}", "--ckpt", f"ddpwm={c['lrm']}",
                          "--data", tiny_world["data"], "--out", str(tmp_path / "tokens"), "--samples", "6", "--steps", "3"])

@@ -61,9 +61,17 @@ def test_aggregation_keeps_the_base_and_replays_the_planned_episodes(wall_data, 
                               progress=False)
     dm.setup()
     assert len(dm.train_set) + len(dm.val_set) > 0
-    # a rerun rewrites an earlier aggregation's folder; a folder of something else is refused
-    aggregate(wall_data, [plan_run], tmp_path / "agg", progress=False)
-    assert len(TrajectoryDataset(tmp_path / "agg")) == 5
+    # a rerun rewrites an earlier aggregation's folder (here with every planned episode written twice); a folder
+    # of something else is refused
+    second = agg.episode(4).images
+    aggregate(wall_data, [plan_run], tmp_path / "agg", copies=2, progress=False)
+    twice = TrajectoryDataset(tmp_path / "agg")
+    assert len(twice) == 3 + 2 * 2
+    assert np.array_equal(twice.episode(3).images, twice.episode(4).images)
+    assert np.array_equal(twice.episode(5).images, second)
+    assert json.loads((tmp_path / "agg" / "aggregate.json").read_text())["runs"][0]["episodes"] == [3, 7]
+    with pytest.raises(ValueError, match="copies=0: must be an integer >= 1"):
+        aggregate(wall_data, [plan_run], tmp_path / "agg", copies=0, progress=False)
     with pytest.raises(ValueError, match="is not an earlier aggregation's output"):
         aggregate(wall_data, [plan_run], wall_data.parent, progress=False)
     with pytest.raises(ValueError, match="is the base dataset"):
