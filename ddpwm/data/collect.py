@@ -62,7 +62,7 @@ def record_episode(env, index: int, seed: int, steps: int, make_policy: Callable
                    start_state: np.ndarray | None = None) -> fmt.Episode:
     """Reset ``env`` with ``seed`` (into ``start_state`` when given), then run ``make_policy()`` (built after the
     reset; ``policy(obs) -> action``) for ``steps`` env steps or until the env terminates, recording every frame:
-    the one loop behind a collected episode (:func:`rollout`) and a replayed one (:mod:`ddpwm.data.aggregate`)."""
+    the one loop behind a collected episode (:func:`rollout`) and a replayed one (:mod:`ddpwm.planning.aggregate`)."""
     task = env.unwrapped
     obs, info = env.reset(seed=seed, options=None if start_state is None else {"state": start_state})
     policy = make_policy()

@@ -226,7 +226,7 @@ def validation_windows(
     episodes are the DataModule's (seeded split, ``val_fraction`` / ``split_seed`` of ``ddpwm/conf/data/default.yaml``);
     each window's episode and start are drawn with ``seed``, and the windows come ordered by episode.
     ``episodes=(a, b)`` draws from the dataset's episodes at positions a..b-1 instead (e.g. the planning episodes of
-    an aggregated dataset, ``ddpwm.data.aggregate``: another distribution of actions than the data policy's).
+    an aggregated dataset, ``ddpwm.planning.aggregate``: another distribution of actions than the data policy's).
     """
     ds = TrajectoryDataset(data_dir)
     data = meta["data"]

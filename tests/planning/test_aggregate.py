@@ -1,4 +1,4 @@
-"""Data aggregation (``ddpwm.data.aggregate``): a plan.py run's episodes replayed into a new dataset beside the
+"""Data aggregation (``ddpwm.planning.aggregate``): a plan.py run's episodes replayed into a new dataset beside the
 offline one, each checked against what the run recorded."""
 
 import json
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import compose
 
-from ddpwm.data.aggregate import aggregate
+from ddpwm.planning.aggregate import aggregate
 from ddpwm.data.collect import collect
 from ddpwm.data.reader import TrajectoryDataset
 
@@ -50,7 +50,7 @@ def test_aggregation_keeps_the_base_and_replays_the_planned_episodes(wall_data, 
         assert len(got.images) == len(got.actions) + 1 == ep["env_steps"] + 1
         assert got.seed == ep["seed"]
     assert agg.meta["policy"] == f"{base.meta['policy']} + MPC episodes"
-    assert agg.meta["source"] == "ddpwm.data.aggregate"
+    assert agg.meta["source"] == "ddpwm.planning.aggregate"
     provenance = json.loads((out / "aggregate.json").read_text())
     assert provenance["base_episodes"] == [0, 3] and provenance["runs"][0]["episodes"] == [3, 5]
     assert provenance["runs"][0]["checkpoint"] == run["checkpoint"]

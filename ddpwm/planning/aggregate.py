@@ -1,7 +1,7 @@
 """Data aggregation: a dataset of the offline data plus the episodes a planner executed with a world model.
 
-``python -m ddpwm.data.aggregate --base DATA --runs RUN [RUN ...] --out NEW`` writes a new dataset folder that
-holds every episode of ``DATA`` (indices kept) followed by one episode per planning episode of each run (a
+``python -m ddpwm.planning.aggregate --base DATA --runs RUN [RUN ...] --out NEW`` writes a new dataset folder
+that holds every episode of ``DATA`` (indices kept) followed by one episode per planning episode of each run (a
 ``plan.py`` output folder or its ``results.json``). Those are replayed in the env, not read from the run: each
 run's ``results.json`` names its goal dataset and evaluation settings, from which the episode's start state is
 drawn again (:func:`ddpwm.planning.instances.sample_instance`, the evaluator's own draw), and its executed env
@@ -12,12 +12,13 @@ the goal) is refused: the env, the goal dataset or the settings differ from the 
 Why: a planner scores thousands of action sequences with the model, and the data policy's episodes cover few of
 them. The search finds the sequences the model predicts wrongly in its favour and executes them; with the
 resulting frames in the training data the model learns what those actions really do (the DAgger / model-based
-RL data loop; DINO-WM trains offline only). A few hundred planning episodes are a small share of the windows of a
-thousand offline ones; ``--copies N`` writes each of them N times, so an epoch samples them N times as often. Its planning episodes for this should come from goals of the
-*training* data (``plan.py dataset=<the training data>``), so the held-out goals stay held out.
+RL data loop; DINO-WM trains offline only). Its planning episodes for this should come from goals of the
+*training* data (``plan.py dataset=<the training data>``), so the held-out goals stay held out. A few hundred
+planning episodes are a small share of the windows of a thousand offline ones; ``--copies N`` writes each of them
+N times, so an epoch samples them N times as often.
 
 The new folder's ``ddpwm.dataset`` record is the base's with ``policy`` naming both sources and ``source``
-``ddpwm.data.aggregate``; ``aggregate.json`` beside the shards lists which episode indices came from which run
+``ddpwm.planning.aggregate``; ``aggregate.json`` beside the shards lists which episode indices came from which run
 (checkpoint, goal dataset, planner settings). Shards are written atomically; a rerun rewrites an earlier
 aggregation's folder from scratch, and any other existing folder is refused as ``--out``.
 """
@@ -44,7 +45,7 @@ from ddpwm.utils.io import atomic_write
 #: a replay must end this close to the run's recorded final distance (the env's units): float32 actions against
 #: the run's float64 ones move a contact simulation by far less
 FINAL_TOLERANCE = 1e-2
-SOURCE = "ddpwm.data.aggregate"
+SOURCE = "ddpwm.planning.aggregate"
 
 
 def read_run(run: str | Path) -> dict[str, Any]:
@@ -103,8 +104,8 @@ def check_final(where: str, ep: dict[str, Any], final: dict[str, Any]) -> None:
                          f"the run's")
 
 
-def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, shard_size: int = 50, copies: int = 1,
-              progress: bool = True) -> Path:
+def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, shard_size: int = 50,
+              copies: int = 1, progress: bool = True) -> Path:
     """Write ``out`` = ``base``'s episodes + the runs' replayed planning episodes (module docstring), each planning
     episode ``copies`` times (consecutive indices; a training epoch then sees it that often); returns ``out``."""
     from tqdm.auto import tqdm
