@@ -240,6 +240,9 @@ def main(argv: list[str] | None = None) -> dict:
                                                 " required unless --cost nothing alone")
     p.add_argument("--frameskip", type=int, default=None, help="default: the env config's")
     p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--batch-episodes", type=int, default=None,
+                   help="episodes planned side by side (default: all of them); part of a run's resume key, so a run "
+                        "continued with more --episodes keeps the batch size it was started with")
     defaults = EvalConfig.default()
     p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--samples", type=int, default=100)
@@ -330,7 +333,7 @@ def main(argv: list[str] | None = None) -> dict:
             settings = defaults.replace(
                 episodes=args.episodes, seed=args.seed, step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
                 cost_mask=dataclasses.replace(defaults.cost_mask, enabled=cost == "encoder" and not args.no_mask),
-                batch_episodes=args.episodes, max_rollout_batch=None, record_videos=0, progress=False,
+                batch_episodes=args.batch_episodes or args.episodes, max_rollout_batch=None, record_videos=0, progress=False,
                 **({} if args.proprio_dims is None else {"proprio_space": "zscore", "proprio_dims": args.proprio_dims}))
             ev = MPCEvaluator(args.env, planner, stats, frameskip, settings, env_kwargs=env_kwargs, dataset=goal_ds,
                               goal_steps=frameskip * args.goal_horizon if goal_ds else None)

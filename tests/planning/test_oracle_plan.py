@@ -143,6 +143,22 @@ def test_oracle_plan_command_solves_near_goals_with_the_state_cost(wall_data, tm
     assert (tmp_path / "state-budget20" / "results.json").is_file()
 
 
+def test_an_oracle_run_continues_with_more_episodes_at_its_batch_size(wall_data, tmp_path):
+    """``--batch-episodes`` is part of the resume key: a run of 2 episodes continued to 3 with the same batch size
+    plans only the third, and its first two episodes are the first run's."""
+    args = ["--env", "wall", "--env-kwargs", '{"image_size": 16}', "--cost", "state", "--data", str(wall_data),
+            "--goal-data", str(wall_data), "--goal-horizon", "2", "--samples", "20", "--iterations", "2",
+            "--step-budget", "10", "--batch-episodes", "2", "--out", str(tmp_path)]
+    op.main([*args, "--episodes", "2"])
+    first = json.loads((tmp_path / "state-budget10" / "results.json").read_text())
+    assert first["settings"]["batch_episodes"] == 2
+    op.main([*args, "--episodes", "3"])
+    more = json.loads((tmp_path / "state-budget10" / "results.json").read_text())
+    assert [e["index"] for e in more["episodes"]] == [0, 1, 2]
+    assert more["episodes"][:2] == first["episodes"]
+    assert len(more["decision_times"]) > len(first["decision_times"])
+
+
 def test_nothing_and_the_oracle_write_planning_records(wall_data, tmp_path):
     # the floor (no action: each instance scored at its start) and the ceiling (true dynamics, the encoder's
     # cost) go to the planning results with the writer plan.py uses; the state cost as the oracle's variant
