@@ -19,8 +19,10 @@ N times, so an epoch samples them N times as often.
 
 The new folder's ``ddpwm.dataset`` record is the base's with ``policy`` naming both sources and ``source``
 ``ddpwm.planning.aggregate``; ``aggregate.json`` beside the shards lists which episode indices came from which run
-(checkpoint, goal dataset, planner settings). Shards are written atomically; a rerun rewrites an earlier
-aggregation's folder from scratch, and any other existing folder is refused as ``--out``.
+(checkpoint, goal dataset, planner settings); it is written first, so an interrupted aggregation's folder is
+known as one. Shards are written atomically; a rerun rewrites an earlier aggregation's folder from scratch (the
+manifest's ``episodes`` equals its ``planned_episodes`` once it is complete), and any other existing folder is
+refused as ``--out``.
 """
 
 from __future__ import annotations
@@ -134,6 +136,17 @@ def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, sha
         shutil.rmtree(out)  # an earlier aggregation's output is rewritten from scratch
     out.mkdir(parents=True, exist_ok=True)
     manifest = mf.new_manifest(meta, planned_episodes=planned)
+    provenance = {"base": str(base), "base_episodes": [0, n_base], "copies": copies, "runs": []}
+    first = n_base
+    for r in results:
+        n = copies * len(r["episodes_detail"])
+        provenance["runs"].append({"results": r["_path"], "checkpoint": r.get("checkpoint"),
+                                   "goal_dataset": r.get("goal_dataset"), "episodes": [first, first + n],
+                                   "success_rate": r.get("success_rate"), "settings": r["settings"]})
+        first += n
+    # written first: a folder left by an interrupted aggregation is then known as one and rewritten by a rerun
+    with atomic_write(out / "aggregate.json") as f:
+        json.dump(provenance, f, indent=1)
 
     def episodes() -> Iterator[fmt.Episode]:
         for i in range(n_base):
@@ -163,16 +176,6 @@ def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, sha
             mf.set_shard(manifest, mf.shard_entry(path, indices, w.frames))
         mf.write_manifest(out, manifest)
     bar.close()
-    provenance = {"base": str(base), "base_episodes": [0, n_base], "copies": copies, "runs": []}
-    first = n_base
-    for r in results:
-        n = copies * len(r["episodes_detail"])
-        provenance["runs"].append({"results": r["_path"], "checkpoint": r.get("checkpoint"),
-                                   "goal_dataset": r.get("goal_dataset"), "episodes": [first, first + n],
-                                   "success_rate": r.get("success_rate"), "settings": r["settings"]})
-        first += n
-    with atomic_write(out / "aggregate.json") as f:
-        json.dump(provenance, f, indent=1)
     return out
 
 
@@ -180,7 +183,8 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--base", required=True, help="the offline dataset folder")
     p.add_argument("--runs", nargs="+", required=True, help="plan.py output folders (or their results.json)")
-    p.add_argument("--out", required=True, help="the new dataset folder (replaced if it exists)")
+    p.add_argument("--out", required=True,
+                   help="the new dataset folder (an earlier aggregation's is rewritten, any other refused)")
     p.add_argument("--shard-size", type=int, default=50)
     p.add_argument("--copies", type=int, default=1, help="write each planning episode this many times (oversampling)")
     args = p.parse_args(argv)

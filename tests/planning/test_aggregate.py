@@ -72,6 +72,12 @@ def test_aggregation_keeps_the_base_and_replays_the_planned_episodes(wall_data, 
     assert json.loads((tmp_path / "agg" / "aggregate.json").read_text())["runs"][0]["episodes"] == [3, 7]
     with pytest.raises(ValueError, match="copies=0: must be an integer >= 1"):
         aggregate(wall_data, [plan_run], tmp_path / "agg", copies=0, progress=False)
+    # an interrupted aggregation (its aggregate.json is written first, a shard half done) is rewritten too
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    (partial / "aggregate.json").write_text("{}")
+    (partial / "shard_00000.mcap").write_bytes(b"half a shard")
+    assert len(TrajectoryDataset(aggregate(wall_data, [plan_run], partial, progress=False))) == 5
     with pytest.raises(ValueError, match="is not an earlier aggregation's output"):
         aggregate(wall_data, [plan_run], wall_data.parent, progress=False)
     with pytest.raises(ValueError, match="is the base dataset"):
