@@ -80,12 +80,12 @@ def evaluate(ckpts: dict[str, str], decoder_path: str | None, data: str, samples
     def stat(c: list[torch.Tensor], fn: str) -> float | None:
         return float(getattr(torch.cat(c).float(), fn)()) if c else None
 
+    latent = {name: torch.cat(v) for name, v in latent.items()}  # (windows, steps)
     res = {name: {"error_pixels_mean": stat(c, "mean"), "error_pixels_std": stat(c, "std"),
-                  "latent_mse": [float(v) for v in torch.cat(latent[name]).mean(0)],
+                  "latent_mse": [float(v) for v in latent[name].mean(0)],
                   # over the windows, which every model shares: differences between models are paired, so this
                   # unpaired error is the conservative one
-                  "latent_mse_stderr": [float(v) for v in torch.cat(latent[name]).std(0)
-                                        / len(torch.cat(latent[name])) ** 0.5],
+                  "latent_mse_stderr": [float(v) for v in latent[name].std(0) / len(latent[name]) ** 0.5],
                   "proprio_mse": [float(v) for v in torch.cat(proprio[name]).mean(dim=(0, 2))],
                   "proprio_mse_by_dim": [[float(v) for v in step] for step in torch.cat(proprio[name]).mean(0)],
                   # the scale the embedding-space cost sees the proprio at (a small one: the proprio hardly counts)

@@ -333,7 +333,8 @@ def main(argv: list[str] | None = None) -> dict:
             settings = defaults.replace(
                 episodes=args.episodes, seed=args.seed, step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
                 cost_mask=dataclasses.replace(defaults.cost_mask, enabled=cost == "encoder" and not args.no_mask),
-                batch_episodes=args.batch_episodes or args.episodes, max_rollout_batch=None, record_videos=0, progress=False,
+                batch_episodes=args.batch_episodes or args.episodes, max_rollout_batch=None, record_videos=0,
+                progress=False,
                 **({} if args.proprio_dims is None else {"proprio_space": "zscore", "proprio_dims": args.proprio_dims}))
             ev = MPCEvaluator(args.env, planner, stats, frameskip, settings, env_kwargs=env_kwargs, dataset=goal_ds,
                               goal_steps=frameskip * args.goal_horizon if goal_ds else None)

@@ -24,13 +24,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import math
-from pathlib import Path
 from typing import Any
 
 from ddpwm.analysis.common import markdown_table, named_paths, write_json
-from ddpwm.utils.results import append_record
+from ddpwm.utils.results import append_record, read_results
 
 
 def episode_metrics(results: dict[str, Any], metric: str, path: str = "results.json") -> dict[int, float]:
@@ -64,16 +62,6 @@ def success_discordance(a: dict[int, bool], b: dict[int, bool]) -> dict[str, Any
     p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
     return {"episodes": len(shared), "both": sum(a[s] and b[s] for s in shared), "a_only": a_only,
             "b_only": b_only, "sign_test_p": p}
-
-
-def read_run(path: str | Path) -> dict[str, Any]:
-    """The results of a run: ``path`` is its ``results.json`` or the folder holding one."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / "results.json"
-    if not p.is_file():
-        raise FileNotFoundError(f"{path}: no such results file (expected a results.json or a run folder with one)")
-    return json.loads(p.read_text())
 
 
 def pooled_metrics(runs: list[dict[int, float]], name: str = "run") -> dict[int, float]:
@@ -123,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = p.parse_args(argv)
     if args.record and not (args.record_task and args.record_setting):
         p.error("--record needs --record-task and --record-setting (the rows' names in docs/results/paired.json)")
-    results = {name: [(q, read_run(q)) for q in paths.split(",")]
+    results = {name: [(q, read_results(q)) for q in paths.split(",")]
                for name, paths in named_paths(p, args.run, "--run").items()}
     runs = {name: pooled_metrics([episode_metrics(r, args.metric, q) for q, r in rs], name)
             for name, rs in results.items()}  # name -> {episode seed: metric}

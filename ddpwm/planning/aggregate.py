@@ -43,6 +43,7 @@ from ddpwm.data.collect import record_episode, shard_path
 from ddpwm.data.reader import TrajectoryDataset
 from ddpwm.data.writer import ShardWriter
 from ddpwm.utils.io import atomic_write
+from ddpwm.utils.results import read_results, results_file
 
 #: a replay must end this close to the run's recorded final distance (the env's units): float32 actions against
 #: the run's float64 ones move a contact simulation by far less
@@ -52,10 +53,9 @@ SOURCE = "ddpwm.planning.aggregate"
 
 def read_run(run: str | Path) -> dict[str, Any]:
     """A planning run's ``results.json`` (``run`` is the file or its folder), checked for what a replay needs."""
-    path = Path(run)
-    path = path / "results.json" if path.is_dir() else path
+    path = results_file(run)
     try:
-        results = json.loads(path.read_text())
+        results = read_results(path)
     except (OSError, ValueError) as e:
         raise ValueError(f"--runs {run}: cannot read a planning results.json there ({e})") from None
     settings = results.get("settings") or {}
@@ -70,9 +70,9 @@ def read_run(run: str | Path) -> dict[str, Any]:
     return results
 
 
-def replayed_episodes(results: dict[str, Any], first_index: int) -> Iterator[fmt.Episode]:
-    """The run's planning episodes replayed in its env, numbered from ``first_index``; each checked against the
-    final distance the run recorded (``final.state_dist``, else ``final.chamfer``)."""
+def replayed_episodes(results: dict[str, Any]) -> Iterator[fmt.Episode]:
+    """The run's planning episodes replayed in its env (numbered as the run's; the caller renumbers them), each
+    checked against the final distance the run recorded (``final.state_dist``, else ``final.chamfer``)."""
     from ddpwm.planning.instances import make_env, sample_instance
 
     s = results["settings"]
@@ -80,12 +80,12 @@ def replayed_episodes(results: dict[str, Any], first_index: int) -> Iterator[fmt
     dataset = TrajectoryDataset(goal_data) if goal_data and s.get("goal_steps") else None
     env = make_env(s["env_id"], s["env_kwargs"])
     try:
-        for k, ep in enumerate(results["episodes_detail"]):
+        for ep in results["episodes_detail"]:
             inst = sample_instance(env, int(ep["index"]), int(s["seed"]), dataset, s.get("goal_steps"),
                                    bool(s["redraw_solved"]))
             actions = np.asarray(ep["actions"], np.float32)  # (T, A): the executed, clipped env actions
             steps = iter(actions)
-            out = record_episode(env, first_index + k, inst.seed, len(actions),
+            out = record_episode(env, int(ep["index"]), inst.seed, len(actions),
                                  lambda steps=steps: lambda obs: next(steps), start_state=inst.start_state)
             check_final(results["_path"], ep, env.eval_state(inst.goal_state, env.get_state()))
             yield out
@@ -155,7 +155,7 @@ def aggregate(base: str | Path, runs: Sequence[str | Path], out: str | Path, sha
             yield ep
         first = n_base
         for r in results:
-            for ep in replayed_episodes(r, 0):
+            for ep in replayed_episodes(r):
                 for _ in range(copies):
                     ep.index = first
                     first += 1

@@ -109,6 +109,21 @@ def read_records(path: str | Path) -> list[dict[str, Any]]:
     return data
 
 
+def results_file(path: str | Path) -> Path:
+    """A run's ``results.json`` (what ``plan.py`` and ``oracle_plan`` write): ``path`` itself, or the file of that
+    name in the folder ``path``."""
+    p = Path(path)
+    return p / "results.json" if p.is_dir() else p
+
+
+def read_results(path: str | Path) -> dict[str, Any]:
+    """The results a run wrote (``path``: its ``results.json`` or the folder holding one)."""
+    p = results_file(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{path}: no such results file (expected a results.json or a run folder with one)")
+    return json.loads(p.read_text())
+
+
 def append_record(path: str | Path, name: str, record: Mapping[str, Any]) -> list[dict[str, Any]]:
     """Add ``record`` (checked against table ``name``) to the results file ``path``, atomically; a record with the
     same key fields is replaced. Concurrent writers (plan.py runs finishing together) take turns under a lock on the
