@@ -135,13 +135,24 @@ class StageModule(L.LightningModule):
         for p in self.parameters():
             p.requires_grad_(id(p) in keep)
         self._frozen = [m for m in self.model.children() if all(id(p) not in keep for p in m.parameters())]
+        self.keep_frozen_in_eval()
 
-    def train(self, mode: bool = True):
-        """Frozen parts stay in eval mode (no dropout) while the stage's modules train."""
-        super().train(mode)
+    def keep_frozen_in_eval(self) -> None:
+        """Put the frozen parts in eval mode (no dropout): they run as they will at inference."""
         for m in getattr(self, "_frozen", []):
             m.eval()
+
+    def train(self, mode: bool = True):
+        """Frozen parts stay in eval mode while the stage's modules train."""
+        super().train(mode)
+        self.keep_frozen_in_eval()
         return self
+
+    def on_train_epoch_start(self) -> None:
+        # Lightning (>= 2.2) never calls ``train()`` on the module during fit: it keeps each submodule's mode as it
+        # was built (nn.Module's default is training) and restores it after validation. So the frozen parts'
+        # mode is set here, where every training epoch starts, and not only when someone calls ``train()``.
+        self.keep_frozen_in_eval()
 
     def load_previous(self, prefixes: tuple[str, ...], model_keys: tuple[str, ...]) -> dict[str, Any]:
         """Load the parameters under ``prefixes`` (``model.``-relative) from the previous stage's checkpoint.

@@ -8,17 +8,29 @@ import pytest
 import torch
 
 from ddpwm import checkpoints as ck
+from ddpwm.training.base import StageModule
 
 STAGES = ("localizer", "primary", "lrm")
+#: per stage, the set of (model child, training mode) pairs seen in the chain run's training steps
+TRAINING_MODES: dict[str, set[tuple[str, bool]]] = {}
 
 
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory, smoke_data_root, train_script, compose_train, smoke_overrides):
-    """``train.py stage=all debug=smoke`` (3 epochs of 4 steps per stage), run once for this module's tests."""
+    """``train.py stage=all debug=smoke`` (3 epochs of 4 steps per stage), run once for this module's tests;
+    every training step's modes of the model's parts are recorded in ``TRAINING_MODES``."""
     root = tmp_path_factory.mktemp("chain")
     overrides = smoke_overrides(root, smoke_data_root, "stage=all")
+    step = StageModule.training_step
+
+    def recording_step(self, batch, batch_idx):
+        modes = TRAINING_MODES.setdefault(self.stage, set())
+        modes.update((name, m.training) for name, m in self.model.named_children())
+        return step(self, batch, batch_idx)
+
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("DDPWM_CACHE_DIR", str(root / "cache"))
+        mp.setattr(StageModule, "training_step", recording_step)
         metrics = train_script.run(compose_train(overrides), overrides)
     return root / "smoke", metrics
 
@@ -79,6 +91,20 @@ def test_earlier_stages_stay_frozen(chain):
         assert torch.equal(prim[k], lrm[k]), k
     # and the stage's own module did train
     assert any(not torch.equal(prim[k], lrm[k]) for k in prim if k.startswith("model.lrm."))
+
+
+def test_frozen_stages_run_in_eval_mode_while_a_stage_trains(chain):
+    """Dropout is off in the frozen parts during fit (Lightning keeps each submodule's mode as built), so a stage
+    trains on the earlier stages' outputs as they are at inference; the part it trains is in training mode."""
+    assert set(TRAINING_MODES) == set(STAGES)
+    trains = {"fusion": "localizer", "localizer": "localizer", "primary": "primary", "lrm": "lrm"}
+    for stage, modes in TRAINING_MODES.items():
+        mode = dict(modes)
+        assert len(mode) == len(modes), f"a part switched mode within stage {stage}: {sorted(modes)}"
+        for part, its_stage in trains.items():
+            if part in mode:
+                assert mode[part] is (stage == its_stage), (stage, part, mode[part])
+        assert {"fusion", "localizer", "primary"} <= set(mode), sorted(mode)
 
 
 def test_load_world_model_for_planning(chain):
