@@ -15,6 +15,7 @@ import json
 import logging
 import signal
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
@@ -67,7 +68,10 @@ def _fit(cfg: DictConfig) -> dict[str, float]:
 
     if cfg.get("train", True):
         try:
-            trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
+            with warnings.catch_warnings():
+                # the frozen earlier stages are in eval mode on purpose (StageModule.keep_frozen_in_eval)
+                warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode at the start of training")
+                trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
         except SIGTERMException:
             raise interruption(callbacks) from None
         write_finished(cfg, trainer)
