@@ -138,7 +138,9 @@ class StageModule(L.LightningModule):
         self.keep_frozen_in_eval()
 
     def keep_frozen_in_eval(self) -> None:
-        """Put the frozen parts in eval mode (no dropout): they run as they will at inference."""
+        """Put the frozen parts in eval mode (no dropout): they run as they will at inference. Done when they are
+        frozen, because Lightning (>= 2.2) never calls ``train()`` during fit: it keeps each submodule's mode as
+        built (nn.Module's default: training) and restores it after validation."""
         for m in getattr(self, "_frozen", []):
             m.eval()
 
@@ -147,12 +149,6 @@ class StageModule(L.LightningModule):
         super().train(mode)
         self.keep_frozen_in_eval()
         return self
-
-    def on_train_epoch_start(self) -> None:
-        # Lightning (>= 2.2) never calls ``train()`` on the module during fit: it keeps each submodule's mode as it
-        # was built (nn.Module's default is training) and restores it after validation. So the frozen parts'
-        # mode is set here, where every training epoch starts, and not only when someone calls ``train()``.
-        self.keep_frozen_in_eval()
 
     def load_previous(self, prefixes: tuple[str, ...], model_keys: tuple[str, ...]) -> dict[str, Any]:
         """Load the parameters under ``prefixes`` (``model.``-relative) from the previous stage's checkpoint.
