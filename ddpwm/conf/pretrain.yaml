@@ -48,6 +48,8 @@ module:
   cov_weight: 0.0
   vc_target_std: 1.0
   recon_weight: 0.0
+  recon_blur_sigma: 0.0    # > 0: the reconstruction target adds each patch's mean colour in a blurred frame
+  recon_blur_weight: 1.0
   init_tau: 0.1
   change_threshold: 0.02
   warmup_steps: 50

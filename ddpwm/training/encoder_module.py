@@ -126,6 +126,9 @@ class EncoderPretrainModule(L.LightningModule):
         vc_weight / cov_weight: VICReg variance (per patch position, hinge at ``vc_target_std``) and
             covariance terms on the online tokens, against collapse.
         recon_weight: weight of the linear per-patch pixel reconstruction.
+        recon_blur_sigma / recon_blur_weight: with sigma > 0 the reconstruction target also holds each patch's
+            mean colour in the frame blurred by a Gaussian of that std (pixels at ``image_size``), weighted as
+            the blurred pixel encoder's (``encoder=pixels encoder.blur_sigma=... encoder.blur_weight=...``).
         init_tau: initial temperature of the contrastive critic (learned, in log space).
         change_threshold: pixel change (in [0, 1]) above which a patch counts as changed, for ``sparse``.
         export_path: where to write the frozen encoder; null = ``<trainer.default_root_dir>/encoder.pt``.
@@ -155,6 +158,8 @@ class EncoderPretrainModule(L.LightningModule):
         cov_weight: float = 0.0,
         vc_target_std: float = 1.0,
         recon_weight: float = 0.0,
+        recon_blur_sigma: float = 0.0,
+        recon_blur_weight: float = 1.0,
         init_tau: float = 0.1,
         change_threshold: float = 0.02,
         warmup_steps: int = 50,
@@ -188,6 +193,8 @@ class EncoderPretrainModule(L.LightningModule):
                 "cov_weight": float(cov_weight),
                 "vc_target_std": float(vc_target_std),
                 "recon_weight": float(recon_weight),
+                "recon_blur_sigma": float(recon_blur_sigma),
+                "recon_blur_weight": float(recon_blur_weight),
                 "init_tau": float(init_tau),
                 "change_threshold": float(change_threshold),
                 "warmup_steps": int(warmup_steps),
@@ -232,7 +239,10 @@ class EncoderPretrainModule(L.LightningModule):
             )
             self.target_encoder = ema_copy(self.encoder)
         self.pixel_decoder = (
-            PatchPixelDecoder(self.enc_cfg.embed_dim, self.enc_cfg.patch_size) if recon_weight > 0 else None
+            PatchPixelDecoder(self.enc_cfg.embed_dim, self.enc_cfg.image_size, self.enc_cfg.patch_size,
+                              recon_blur_sigma, recon_blur_weight)
+            if recon_weight > 0
+            else None
         )
 
     # ---- objective -------------------------------------------------------------------------------------
@@ -344,8 +354,7 @@ class EncoderPretrainModule(L.LightningModule):
             out["vc_var"], out["vc_cov"] = vc_loss(z.flatten(0, 1), hp.vc_target_std)
             total = total + hp.vc_weight * out["vc_var"] + hp.cov_weight * out["vc_cov"]
         if hp.recon_weight > 0:
-            out["recon"] = recon_loss(self.pixel_decoder, z.flatten(0, 1), visual.flatten(0, 1),
-                                      self.enc_cfg.image_size)
+            out["recon"] = recon_loss(self.pixel_decoder, z.flatten(0, 1), visual.flatten(0, 1))
             total = total + hp.recon_weight * out["recon"]
         if hp.sparse_weight > 0:
             weight = self.sparse_weight_at(self.current_step() if step is None else step)
@@ -393,6 +402,7 @@ class EncoderPretrainModule(L.LightningModule):
             "objective": {"tc": hp.tc_weight, "idm": hp.idm_weight, "sparse": hp.sparse_weight,
                           "jepa": hp.jepa_weight, "jepa_horizon": hp.jepa_horizon, "vc": hp.vc_weight,
                           "cov": hp.cov_weight, "recon": hp.recon_weight,
+                          "recon_blur_sigma": hp.recon_blur_sigma, "recon_blur_weight": hp.recon_blur_weight,
                           "sparse_start_step": hp.sparse_start_step, "sparse_ramp_steps": hp.sparse_ramp_steps,
                           "sparse_max_offset": hp.sparse_max_offset},
             "global_step": int(self.global_step) if self._trainer is not None else 0,

@@ -15,7 +15,10 @@ terms; each is switched on by its weight there. Two families, both self-supervis
   alone would otherwise satisfy the variance term.
 * ``recon`` -- pixel reconstruction: a linear readout of each patch token reproduces that patch's pixels. Whatever
   is visible in a patch (an unactuated object included) must then be linearly present in its token, and the
-  token distance is at least the readout's pixel distance.
+  token distance is at least the readout's pixel distance. With ``blur_sigma`` > 0 the readout also reproduces
+  the patch's mean colour in a Gaussian-blurred copy of the frame: the target is then the token of the blurred
+  pixel encoder (:class:`~ddpwm.models.encoders.pixels.PixelPatchEncoder`, the same weighting), whose cost keeps
+  falling as an object approaches its goal after raw pixels stop overlapping.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ddpwm.models.encoders.base import patch_pixels
+from ddpwm.models.encoders.pixels import PixelPatchEncoder
 
 
 class LatentPredictor(nn.Module):
@@ -111,17 +114,23 @@ def vc_loss(z: torch.Tensor, target_std: float = 1.0) -> tuple[torch.Tensor, tor
 
 
 class PatchPixelDecoder(nn.Module):
-    """Linear readout of the ``recon`` term: each patch token (B, N, D) -> that patch's pixels (B, N, 3*p*p)."""
+    """Linear readout of the ``recon`` term: each patch token (B, N, D) -> that patch's pixel-encoder token
+    (B, N, 3*p*p, + 3 with a blurred copy). ``target`` is that parameter-free pixel encoder, which makes the
+    targets from the frames."""
 
-    def __init__(self, embed_dim: int, patch_size: int):
+    def __init__(self, embed_dim: int, image_size: int, patch_size: int, blur_sigma: float = 0.0,
+                 blur_weight: float = 1.0):
         super().__init__()
-        self.patch_size = patch_size
-        self.proj = nn.Linear(embed_dim, 3 * patch_size * patch_size)
+        self.target = PixelPatchEncoder(image_size, patch_size, blur_sigma=blur_sigma, blur_weight=blur_weight)
+        self.proj = nn.Linear(embed_dim, self.target.embed_dim)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        return self.proj(z)  # (B, N, 3*p*p)
+        return self.proj(z)  # (B, N, 3*p*p [+ 3])
 
 
-def recon_loss(decoder: PatchPixelDecoder, z: torch.Tensor, images: torch.Tensor, image_size: int) -> torch.Tensor:
-    """Mean squared pixel error of the linear readout: tokens (M, N, D), frames (M, 3, H, W) -> scalar."""
-    return F.mse_loss(decoder(z), patch_pixels(images, image_size, decoder.patch_size))
+def recon_loss(decoder: PatchPixelDecoder, z: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of the linear readout against the pixel encoder's tokens: tokens (M, N, D), frames
+    (M, 3, H, W) -> scalar."""
+    with torch.no_grad():
+        target = decoder.target(images)  # (M, N, 3*p*p [+ 3]), [-1, 1] pixels
+    return F.mse_loss(decoder(z), target)

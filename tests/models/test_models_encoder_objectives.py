@@ -7,7 +7,6 @@ import pytest
 import torch
 from torch import nn
 
-from ddpwm.models.encoders.base import patch_pixels
 from ddpwm.models.encoders.ssl import load_encoder_checkpoint
 from ddpwm.training.encoder_module import EncoderPretrainModule
 from ddpwm.training.encoder_objectives import (
@@ -70,7 +69,8 @@ def _train(module: EncoderPretrainModule, batch, steps: int) -> list[float]:
 
 
 @pytest.mark.parametrize("weights", [JEPA, dict(JEPA, tc_weight=1.0, idm_weight=1.0, recon_weight=1.0),
-                                     dict(tc_weight=0.0, recon_weight=1.0)])
+                                     dict(tc_weight=0.0, recon_weight=1.0),
+                                     dict(tc_weight=0.0, recon_weight=1.0, recon_blur_sigma=4.0, recon_blur_weight=3.0)])
 def test_objective_loss_falls_and_the_encoder_round_trips(tmp_path, weights):
     torch.manual_seed(0)
     module = _module(**weights)
@@ -151,15 +151,30 @@ def test_vc_loss_on_hand_made_tokens():
 def test_reconstruction_targets_are_the_tokens_patches():
     img = torch.zeros(1, 3, 32, 32)
     img[0, :, 8:16, 16:24] = 1.0  # patch (row 1, col 2) = token 6 of a 4 x 4 grid
-    px = patch_pixels(img, 32, 8)  # (1, 16, 192), in [-1, 1]
+    dec = PatchPixelDecoder(4, 32, 8)
+    px = dec.target(img)  # (1, 16, 192), in [-1, 1]
     assert px.shape == (1, 16, 192)
     assert torch.all(px[0, 6] == 1.0) and torch.all(px[0, [0, 5, 7, 10]] == -1.0)
-    dec = PatchPixelDecoder(4, 8)
     with torch.no_grad():
         dec.proj.weight.zero_()
         dec.proj.bias.fill_(-1.0)  # predicts an all-black frame: wrong on token 6 only
-    err = recon_loss(dec, torch.zeros(1, 16, 4), img, 32)
+    err = recon_loss(dec, torch.zeros(1, 16, 4), img)
     assert err.item() == pytest.approx(4.0 / 16)  # (1 - (-1))^2 on one patch of 16
+
+
+def test_blurred_reconstruction_targets_reach_the_patches_beside_an_object():
+    img = torch.zeros(1, 3, 32, 32)
+    img[0, :, 8:16, 16:24] = 1.0  # token 6
+    moved = torch.zeros(1, 3, 32, 32)
+    moved[0, :, 8:16, 8:16] = 1.0  # the same square one patch to the left: token 5
+    sharp, blurred = PatchPixelDecoder(4, 32, 8), PatchPixelDecoder(4, 32, 8, blur_sigma=4.0, blur_weight=3.0)
+    assert blurred.proj.out_features == 192 + 3
+    t, t_moved = blurred.target(img), blurred.target(moved)
+    torch.testing.assert_close(t[..., :192], sharp.target(img))  # the raw patch part is unchanged
+    # token 7, right of the square, holds none of its pixels but some of its blur -- and less once it moved away
+    assert torch.all(t[0, 7, :192] == -1.0) and torch.all(t[0, 7, 192:] > t_moved[0, 7, 192:])
+    module = _module(tc_weight=0.0, recon_weight=1.0, recon_blur_sigma=4.0, recon_blur_weight=3.0)
+    assert module.pixel_decoder.proj.out_features == 195
 
 
 def test_settings_are_checked():

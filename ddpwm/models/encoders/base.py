@@ -78,12 +78,6 @@ def preprocess(images: torch.Tensor, image_size: int, mean: torch.Tensor | float
     return (x - mean) / std
 
 
-def patch_pixels(images: torch.Tensor, image_size: int, patch_size: int) -> torch.Tensor:
-    """The frames at ``image_size`` as non-overlapping patches in [-1, 1], in the token order of a patch encoder
-    (row-major): (B, 3, H, W) -> (B, N, 3*p*p)."""
-    return unfold_patches(preprocess(images, image_size), patch_size)
-
-
 def unfold_patches(x: torch.Tensor, patch_size: int) -> torch.Tensor:
     """(B, 3, S, S) -> its non-overlapping patches in row-major token order (B, N, 3*p*p)."""
     return F.unfold(x, kernel_size=patch_size, stride=patch_size).transpose(1, 2)
