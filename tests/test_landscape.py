@@ -101,6 +101,9 @@ def test_baselines_alone_and_the_objective_named_in_the_records(tmp_path):
     assert set(result["encoders"]) == {"pixels"}
     parts = result["encoders"]["pixels"]["spearman_parts"]  # the cost against each part's distance alone
     assert set(parts) == {"x", "y"} and all(-1.0 <= v <= 1.0 for v in parts.values())
+    # each part's own distance against the total's: positive (a part's move moves the whole), below 1 with two
+    bound = result["distance"]["parts_spearman"]
+    assert set(bound) == {"x", "y"} and all(0.0 < v < 1.0 for v in bound.values())
     ckpt = save_encoder_checkpoint(
         SSLViT(SSLEncoderConfig(image_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2)), tmp_path / "e.pt"
     )

@@ -11,7 +11,9 @@ For each encoder (the selected ``encoder`` plus the ``baselines``: ``pixels``, t
   dimensions (``scipy.stats.spearmanr``) -- or, for the deformable tasks, the task's own metric (``distance:
   chamfer`` in ddpwm/conf/landscape.yaml: ``env.eval_state``'s Chamfer distance of the particle sets).
 * ``spearman_parts``: the same against the distance of each named part of the state alone (``parts`` of a task
-  in ddpwm/conf/landscape.yaml; Push-T: the agent's and the T's position), to see which object the cost orders.
+  in ddpwm/conf/landscape.yaml; Push-T: the agent's and the T's position), to see which object the cost orders;
+  ``distance.parts_spearman`` is each part's own distance against the total, the Spearman of a cost that
+  orders that part alone.
 * ``flat_share``: among the pairs farther apart than ``far``, the share whose cost does not fall -- by more
   than ``eps`` relative -- when the state moves ``probe_step`` straight towards the goal: there the planner
   gets no signal (pixels, for instance, once the agent no longer overlaps its goal).
@@ -258,7 +260,11 @@ def run(cfg: DictConfig, encoder_cfgs: dict[str, Any]) -> dict[str, Any]:
                      ("seed", "image_size", "num_states", "num_pairs", "num_probes", "num_transitions", "eps",
                       "change_threshold", "task")},
         "distance": {"min": float(pairs["distance"].min()), "median": float(np.median(pairs["distance"])),
-                     "max": float(pairs["distance"].max())},
+                     "max": float(pairs["distance"].max()),
+                     # each part's distance alone against the total: what a cost that ordered only that part
+                     # (perfectly) would score, the bound of an encoder that sees one object
+                     "parts_spearman": {k: rank_correlation(d, pairs["distance"])
+                                        for k, d in pairs.get("parts", {}).items()}},
         "encoders": rows,
     }
 
