@@ -113,6 +113,8 @@ def plan(cfg: DictConfig, out_dir: str | Path) -> dict:
     planner = hydra.utils.instantiate(cfg.planner)
     env = OmegaConf.to_container(cfg.env, resolve=True)
     results = evaluate_checkpoint(cfg.ckpt, env, planner, out_dir, eval_cfg, dataset=cfg.dataset,
+                                  action_prior=cfg.get("action_prior"),
+                                  prior_neighbours=cfg.get("action_prior_neighbours"),
                                   decoder_ckpt=cfg.decoder_ckpt, device=cfg.device, resume=cfg.get("resume", True))
     log.info("%s: %s", env["name"], summary(results))
     log.info("results: %s", Path(out_dir) / "results.json")

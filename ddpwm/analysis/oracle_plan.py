@@ -36,7 +36,8 @@ from ddpwm.data.split import dataset_stats
 from ddpwm.models.encoders import build_encoder
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.config import EvalConfig
-from ddpwm.planning.evaluate import planning_record
+from ddpwm.envs import env_id as resolve_env_id
+from ddpwm.planning.evaluate import load_action_prior, planning_record
 from ddpwm.planning.evaluator import MPCEvaluator
 from ddpwm.planning.instances import make_env, sample_instance
 from ddpwm.planning.normalize import Normalizer
@@ -259,6 +260,14 @@ def main(argv: list[str] | None = None) -> dict:
                    help="CEM's colored noise over env steps (CEMPlanner.noise_beta; 0 = white)")
     p.add_argument("--return-best", action="store_true",
                    help="CEM returns the cheapest sequence scored, not the final mean (CEMPlanner.return_best)")
+    p.add_argument("--action-prior", default=None,
+                   help="training dataset folder whose action sequences CEM draws --prior-fraction of its samples "
+                        "from (ddpwm.planning.prior; never the --goal-data)")
+    p.add_argument("--prior-fraction", type=float, default=0.0,
+                   help="share of each iteration's samples drawn from --action-prior (CEMPlanner.prior_fraction)")
+    p.add_argument("--prior-neighbours", type=int, default=None,
+                   help="draw from the sequences whose start frames are this many nearest the observed one "
+                        "(plan.py action_prior_neighbours; default: from all)")
     p.add_argument("--no-mask", action="store_true", help="plan with the dense cost (no Eq. 4 mask)")
     p.add_argument("--n-exec", type=int, default=defaults.n_exec, help="model steps executed per decision")
     p.add_argument("--keep-solved", action="store_true",
@@ -329,7 +338,10 @@ def main(argv: list[str] | None = None) -> dict:
             planner = CEMPlanner(horizon=5, num_samples=args.samples, num_elites=args.elites,
                                  iterations=args.iterations, seed=args.seed, keep_elites=args.keep_elites,
                                  return_best=args.return_best, noise_beta=args.noise_beta,
-                                 noise_substeps=frameskip)
+                                 noise_substeps=frameskip, prior_fraction=args.prior_fraction)
+            prior = load_action_prior(planner, args.action_prior, stats, frameskip,
+                                      {"id": resolve_env_id(args.env), "name": args.env}, goals=args.goal_data,
+                                      neighbours=args.prior_neighbours)
             settings = defaults.replace(
                 episodes=args.episodes, seed=args.seed, step_budget=budget, alpha=alpha if cost == "encoder" else 0.0,
                 cost_mask=dataclasses.replace(defaults.cost_mask, enabled=cost == "encoder" and not args.no_mask),
@@ -337,11 +349,12 @@ def main(argv: list[str] | None = None) -> dict:
                 progress=False,
                 **({} if args.proprio_dims is None else {"proprio_space": "zscore", "proprio_dims": args.proprio_dims}))
             ev = MPCEvaluator(args.env, planner, stats, frameskip, settings, env_kwargs=env_kwargs, dataset=goal_ds,
-                              goal_steps=frameskip * args.goal_horizon if goal_ds else None)
+                              goal_steps=frameskip * args.goal_horizon if goal_ds else None, action_prior=prior)
             t0 = time.perf_counter()
             key = {"cost": cost, "encoder": json.loads(args.encoder) if encoder is not None else None,
                    "data": str(Path(args.data).resolve()) if args.data else None,
-                   "goal_data": str(Path(args.goal_data).resolve()) if args.goal_data else None}
+                   "goal_data": str(Path(args.goal_data).resolve()) if args.goal_data else None,
+                   **({"action_prior": prior.describe()} if prior else {})}
             res = ev.run(model, out_dir=out / name, resume=not args.no_resume, key=key)
             write_text_atomic(out / name / "results.json", json.dumps(
                 {k: res[k] for k in ("metrics", "settings", "episodes", "decision_times")}, indent=1, default=float))
@@ -365,6 +378,9 @@ def main(argv: list[str] | None = None) -> dict:
                "cost_mask": not args.no_mask, "planner": {"samples": args.samples, "elites": args.elites,
                                                           "keep_elites": args.keep_elites,
                                                           "noise_beta": args.noise_beta,
+                                                          "prior_fraction": args.prior_fraction,
+                                                          "action_prior": args.action_prior,
+                                                          "prior_neighbours": args.prior_neighbours,
                                                           "iterations": args.iterations, "horizon": 5},
                "episodes": args.episodes, "seed": args.seed, "n_exec": args.n_exec, "redraw_solved": not args.keep_solved,
                "rows": rows,

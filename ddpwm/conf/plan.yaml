@@ -16,6 +16,12 @@ decoder_ckpt: null        # a decoder-stage checkpoint: adds the decoded imagine
 # them; null = env.sample_start_goal. A missing path, or a dataset given to a task that does not use one
 # (wall, pointmaze, rope, granular), is an error rather than silently ignored
 dataset: null
+# training trajectories (a folder of *.mcap shards) whose action sequences CEM draws planner.prior_fraction of
+# its samples from (ddpwm.planning.prior); never the goals' dataset=. null = none (needs planner.prior_fraction=0)
+action_prior: null
+# with action_prior: each decision draws from the sequences whose start frames (14 x 14 thumbnails) are this many
+# nearest the observed frame; null = from all of them
+action_prior_neighbours: null
 # model steps of a goal segment replayed from dataset= (sets env.goal_horizon, also on the checkpoint's env);
 # null = the env config's (5 for pusht, null = env.sample_start_goal elsewhere), e.g. Wall data goals: goal_horizon=5
 goal_horizon: null

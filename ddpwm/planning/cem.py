@@ -98,6 +98,12 @@ class CEMPlanner:
     instead, and its cost. The mean of the elites is not itself an elite: where the cost is sharp (contacts), it
     can cost more than each of them, and a re-planning MPC that warm-starts from it loses ground each decision.
 
+    ``prior_fraction`` (0 = off, as DINO-WM) and ``plan(prior=...)``: sequences of the data's own actions
+    (``ddpwm.planning.prior``, normalised), one library for every problem (L, H, Da) or one per problem
+    (B, L, H, Da). In each of the first ``prior_iterations`` iterations (None: all), ``prior_samples`` =
+    ``round(prior_fraction * num_samples)`` of the samples after sample 0 are drawn uniformly from the library
+    instead of from N(mu, sigma^2); they compete for the elites like any other sample.
+
     A non-finite cost is logged with its problem and sample index and never becomes an elite; if every sample
     of a problem is non-finite the planner raises.
     """
@@ -115,6 +121,8 @@ class CEMPlanner:
         return_best: bool = False,
         noise_beta: float = 0.0,
         noise_substeps: int = 1,
+        prior_fraction: float = 0.0,
+        prior_iterations: int | None = None,
     ) -> None:
         if not 1 <= num_elites <= num_samples:
             raise ValueError(f"CEMPlanner: need 1 <= num_elites <= num_samples, got {num_elites}, {num_samples}")
@@ -137,7 +145,18 @@ class CEMPlanner:
         self.return_best = bool(return_best)
         self.noise_beta = float(noise_beta)
         self.noise_substeps = int(noise_substeps)
+        if not 0.0 <= prior_fraction <= 1.0:
+            raise ValueError(f"CEMPlanner: prior_fraction must be in [0, 1], got {prior_fraction}")
+        if prior_iterations is not None and prior_iterations < 1:
+            raise ValueError(f"CEMPlanner: prior_iterations must be >= 1 or None (all), got {prior_iterations}")
+        self.prior_fraction = float(prior_fraction)
+        self.prior_iterations = None if prior_iterations is None else int(prior_iterations)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
+
+    @property
+    def prior_samples(self) -> int:
+        """Samples per iteration drawn from the prior: they fill slots 1.. of the S, before any kept elites."""
+        return min(round(self.prior_fraction * self.num_samples), self.num_samples - 1 - self.keep_elites)
 
     def _noise(self, B: int, H: int, Da: int, gens, device, dtype) -> Callable[[], torch.Tensor]:
         """A function drawing one iteration's standard-normal (B, S, H, Da) sample noise, white or colored."""
@@ -157,6 +176,19 @@ class CEMPlanner:
 
         return draw
 
+    @staticmethod
+    def _prior_draw(prior: torch.Tensor, n: int, B: int, gens) -> torch.Tensor:
+        """``n`` library sequences per problem, uniformly with replacement: (B, n, H, Da), row b from generator b.
+        ``prior``: (L, H, Da) shared or (B, L, H, Da) per problem."""
+        L = prior.shape[-3]
+        if isinstance(gens, torch.Generator):
+            idx = torch.randint(L, (B, n), generator=gens, device=gens.device).cpu()
+        else:
+            idx = torch.stack([torch.randint(L, (n,), generator=g, device=g.device).cpu() for g in gens])
+        if prior.ndim == 3:
+            return prior[idx]
+        return prior[torch.arange(B)[:, None], idx]
+
     @torch.no_grad()
     def plan(
         self,
@@ -166,10 +198,13 @@ class CEMPlanner:
         init_mean: torch.Tensor | None = None,
         generator: torch.Generator | Sequence[torch.Generator] | None = None,
         device: torch.device | str = "cpu",
+        prior: torch.Tensor | None = None,
     ) -> PlanResult:
         """Optimise ``batch`` problems; ``init_mean`` (B, H, Da) warm-starts mu (default zeros).
 
-        ``generator``: one for the batch, or one per problem (default: the planner's own).
+        ``generator``: one for the batch, or one per problem (default: the planner's own). ``prior``: the action
+        sequences ``prior_fraction`` of the samples come from, (L, H, Da) or (B, L, H, Da); required when
+        ``prior_fraction`` > 0, refused when it is 0.
         """
         B, S, H, E = batch, self.num_samples, self.horizon, self.num_elites
         gens = _generators(generator, self.generator, B)
@@ -182,10 +217,24 @@ class CEMPlanner:
         best = mu.clone()  # (B, H, Da)
         K = self.keep_elites
         draw = self._noise(B, H, action_dim, gens, device, mu.dtype)
+        P = self.prior_samples
+        if (prior is None) != (P == 0):
+            raise ValueError(f"CEMPlanner: prior_fraction={self.prior_fraction} draws {P} samples per iteration from "
+                             f"the data's sequences; plan(prior=...) was {'not ' if prior is None else ''}given")
+        if prior is not None:
+            shared_ok = prior.ndim == 3 and tuple(prior.shape[1:]) == (H, action_dim)
+            per_problem_ok = prior.ndim == 4 and tuple(prior.shape[:1] + prior.shape[2:]) == (B, H, action_dim)
+            if not (shared_ok or per_problem_ok) or prior.shape[-3] == 0:
+                raise ValueError(f"CEMPlanner: the prior must be (L, {H}, {action_dim}) or ({B}, L, {H}, "
+                                 f"{action_dim}) sequences, got {tuple(prior.shape)}")
+            prior = prior.float()
+        prior_its = self.iterations if self.prior_iterations is None else self.prior_iterations
         for it in range(self.iterations):
             eps = draw()  # (B, S, H, Da)
             samples = mu[:, None] + sigma[:, None] * eps
             samples[:, 0] = mu
+            if P and it < prior_its:
+                samples[:, 1 : 1 + P] = self._prior_draw(prior, P, B, gens).to(device, samples.dtype)  # (B, P, H, Da)
             if kept is not None:  # the previous iteration's best, re-scored beside the new draws
                 samples[:, S - K :] = kept
             cost = _check_costs(rollout_cost(samples), B, S).float()  # (B, S)

@@ -17,6 +17,7 @@ import torch
 from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.planning.config import EvalConfig, check_count
 from ddpwm.planning.evaluator import MPCEvaluator
+from ddpwm.planning.prior import ActionPrior
 from ddpwm.planning.progress import to_json
 from ddpwm.planning.sparsity import SparsityMeter
 from ddpwm.utils.io import file_sha256, write_text_atomic
@@ -126,6 +127,8 @@ def evaluate_checkpoint(
     config: EvalConfig,
     *,
     dataset: str | Path | None = None,
+    action_prior: str | Path | None = None,
+    prior_neighbours: int | None = None,
     decoder_ckpt: str | Path | None = None,
     device: str = "cpu",
     resume: bool = True,
@@ -137,6 +140,10 @@ def evaluate_checkpoint(
     Writes ``out_dir/results.json`` and ``out_dir/videos/*.mp4``; returns the results dict. An interrupted run
     resumes from ``out_dir/progress.json`` when it is run again into the same folder with the same checkpoint
     (its sha256), goals, decoder and settings (``ddpwm.planning.progress``; ``resume=False`` starts over).
+
+    ``action_prior``: a dataset folder (the training data, never the goals') whose action sequences the planner
+    draws ``planner.prior_fraction`` of its candidates from, at each decision from the ``prior_neighbours`` whose
+    start frames are nearest the observed one (None: all; :func:`load_action_prior`).
     """
     from ddpwm.checkpoints import checkpoint_file, load_decoder, load_world_model
 
@@ -146,6 +153,8 @@ def evaluate_checkpoint(
     check_checkpoint_env(ckpt, data, env)
     if not meta.get("stats"):
         raise ValueError(f"checkpoint {ckpt} has no normalisation stats (hyper_parameters.stats); it cannot plan")
+    prior = load_action_prior(planner, action_prior, meta["stats"], int(data["frameskip"]), env,
+                              goals=dataset if run["dataset"] is not None else None, neighbours=prior_neighbours)
     decoder = None
     if decoder_ckpt:
         dec, dec_meta = load_decoder(decoder_ckpt, map_location=device)
@@ -166,13 +175,14 @@ def evaluate_checkpoint(
     evaluator = MPCEvaluator(
         env["id"], planner, meta["stats"], int(data["frameskip"]), run["config"],
         env_kwargs=dict(env.get("kwargs") or {}), dataset=ds, goal_steps=goal_steps if ds is not None else None,
-        decoder=decoder, device=device,
+        decoder=decoder, device=device, action_prior=prior,
     )
     model = evaluator.planning_model(model)  # the copy it plans with (eval.dtype): the meter hooks that one
     key = {"checkpoint": str(Path(ckpt).resolve()), "checkpoint_sha256": file_sha256(checkpoint_file(ckpt)),
            "encoder_cache_key": meta["encoder"].get("cache_key"),
            "goal_dataset": str(Path(dataset).resolve()) if ds is not None else None,
-           "decoder_checkpoint": str(Path(decoder_ckpt).resolve()) if decoder_ckpt else None, "device": device}
+           "decoder_checkpoint": str(Path(decoder_ckpt).resolve()) if decoder_ckpt else None, "device": device,
+           **({"action_prior": prior.describe()} if prior else {})}
     with SparsityMeter(model) as sparsity:
         out = evaluator.run(model, out_dir=out_dir, resume=resume, key=key, meters={"sparsity": sparsity})
     metrics = out["metrics"]
@@ -187,6 +197,7 @@ def evaluate_checkpoint(
         "data": data,
         "decoder_checkpoint": str(decoder_ckpt) if decoder_ckpt else None,
         "goal_dataset": str(dataset) if ds is not None else None,
+        "action_prior": prior.describe() if prior else None,
         "settings": out["settings"],
         "device": device,
         "torch_threads": torch.get_num_threads(),
@@ -197,6 +208,48 @@ def evaluate_checkpoint(
     }
     write_text_atomic(Path(out_dir) / "results.json", json.dumps(results, indent=2, default=to_json) + "\n")
     return results
+
+
+def load_action_prior(planner: Any, action_prior: str | Path | None, stats: Mapping[str, Any], frameskip: int,
+                      env: Mapping[str, Any], goals: str | Path | None = None,
+                      neighbours: int | None = None) -> ActionPrior | None:
+    """The action sequences of the dataset folder ``action_prior`` for ``planner`` (``ddpwm.planning.prior``).
+
+    Both or neither: a prior folder with ``planner.prior_fraction`` 0 (or a planner without one), or a fraction
+    above 0 without a folder, raises ``ValueError`` naming the settings; so does the goals' own folder
+    (``goals``) or a dataset of another task. ``neighbours``: each decision draws from the sequences whose start
+    frames are the ``neighbours`` nearest its observed frame (None: from all). None when off.
+    """
+    from ddpwm.planning.normalize import Normalizer
+    from ddpwm.planning.prior import action_library, check_prior_source
+
+    fraction = float(getattr(planner, "prior_fraction", 0.0) or 0.0)
+    if action_prior in (None, ""):
+        if fraction > 0:
+            raise ValueError(f"planner.prior_fraction={fraction} draws candidates from the data's action sequences: "
+                             f"give their folder as action_prior=<the training data> (or planner.prior_fraction=0)")
+        if neighbours is not None:
+            raise ValueError(f"action_prior_neighbours={neighbours} needs action_prior=<the training data>")
+        return None
+    if fraction == 0:
+        raise ValueError(f"action_prior={action_prior} was given, but planner.prior_fraction is 0 (or the planner "
+                         f"{type(planner).__name__} draws no samples): set planner.prior_fraction, e.g. 0.5")
+    check_prior_source(action_prior, goals)
+    from ddpwm.data import TrajectoryDataset
+
+    try:
+        ds = TrajectoryDataset(Path(str(action_prior)).expanduser())
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"action_prior={action_prior}: {e} (expected a folder of *.mcap shards)") from None
+    if resolve_env_id(str(ds.meta.get("env_id"))) != resolve_env_id(env["id"]):
+        raise ValueError(f"action_prior={action_prior} holds {ds.meta.get('env_id')} episodes, but env={env['name']} "
+                         f"is planned")
+    prior = action_library(ds, frameskip, planner.horizon, Normalizer.from_stats(stats), keys=neighbours is not None)
+    ds.close()
+    prior = ActionPrior(prior.sequences, prior.keys, neighbours, source=str(Path(str(action_prior)).resolve()))
+    log.info("action prior: %d sequences of %d model steps from %s%s", len(prior.sequences), planner.horizon,
+             action_prior, "" if neighbours is None else f", the {neighbours} nearest the observed frame")
+    return prior
 
 
 def planning_record(task: str, model: str, episodes: Sequence[Mapping[str, Any]], *, setting: str, chamfer: bool,

@@ -44,6 +44,7 @@ from ddpwm.planning.config import EvalConfig, check_count
 from ddpwm.planning.cost import cost_mask
 from ddpwm.planning.instances import Instance, make_env, sample_instance
 from ddpwm.planning.normalize import Normalizer
+from ddpwm.planning.prior import ActionPrior
 from ddpwm.planning.progress import Progress, run_key
 from ddpwm.planning.rollout import chunked_rollout, rollout_cost
 from ddpwm.planning.video import episode_frame, write_video
@@ -115,6 +116,7 @@ class MPCEvaluator:
         goal_steps: int | None = None,
         decoder: Decoder | None = None,
         device: str | torch.device = "cpu",
+        action_prior: ActionPrior | None = None,
     ) -> None:
         self.cfg = config.checked()
         if not 1 <= self.cfg.n_exec <= planner.horizon:
@@ -128,6 +130,10 @@ class MPCEvaluator:
         self.goal_steps = goal_steps
         self.decoder = decoder
         self.device = torch.device(device)
+        if action_prior is not None and not getattr(planner, "prior_fraction", 0):
+            raise ValueError(f"an action prior was given, but the planner {type(planner).__name__} draws no samples "
+                             f"from it (planner.prior_fraction is 0)")
+        self.action_prior = action_prior
         self._envs: list[TaskEnv] = []
 
     # ---------------------------------------------------------------- settings
@@ -137,6 +143,8 @@ class MPCEvaluator:
         names = ("horizon", "num_samples", "num_elites", "iterations", "init_std", "keep_elites", "return_best",
                  "noise_beta", "noise_substeps", "lr")
         planner = {"type": type(p).__name__, **{k: getattr(p, k) for k in names if hasattr(p, k)}}
+        if getattr(p, "prior_fraction", 0):  # only where used: the settings of runs without it stay as they were
+            planner.update(prior_fraction=p.prior_fraction, prior_iterations=p.prior_iterations)
         return {
             "env_id": self.env_id,
             "env_kwargs": self.env_kwargs,
@@ -158,6 +166,7 @@ class MPCEvaluator:
             "goal_steps": self.goal_steps if self.dataset is not None else None,
             "redraw_solved": c.redraw_solved,
             "planner": planner,
+            **({} if self.action_prior is None else {"action_prior": self.action_prior.describe()}),
         }
 
     # ---------------------------------------------------------------- model glue
@@ -219,6 +228,8 @@ class MPCEvaluator:
             init_mean=init_mean,
             generator=[s.generator for s in slots],
             device=self.device,
+            **({} if self.action_prior is None else
+               {"prior": self.action_prior.candidates(np.stack([s.obs["visual"] for s in slots]))}),
         )
         if c.n_exec < self.planner.horizon:  # DINO-WM warm-starts the next plan with the unexecuted actions
             for s, a in zip(slots, result.actions.detach().cpu()):

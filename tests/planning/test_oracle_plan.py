@@ -203,3 +203,21 @@ def test_nothing_needs_no_dataset_or_encoder(tmp_path):
     assert out["rows"][0]["episodes"] == 3 and out["rows"][0]["step_budget"] == 0
     with pytest.raises(SystemExit):
         op.main(["--env", "wall", "--cost", "state", "--out", str(tmp_path)])  # a model needs the data's scaling
+
+
+def test_the_oracle_draws_candidates_from_an_action_prior_but_not_from_the_goals(wall_data, tmp_path_factory):
+    """--action-prior gives the oracle's CEM the same library plan.py's action_prior= gives a world model's, and the
+    goals' own folder is refused as its source (its sequences are the goals' solutions)."""
+    prior = _dataset(tmp_path_factory, "wall", 2)
+    out = tmp_path_factory.mktemp("prior_oracle")
+    args = ["--env", "wall", "--env-kwargs", '{"image_size": 16}', "--cost", "state", "--data", str(wall_data),
+            "--goal-data", str(wall_data), "--goal-horizon", "1", "--episodes", "1", "--samples", "8", "--elites", "2",
+            "--iterations", "1", "--step-budget", "5", "--prior-fraction", "0.5"]
+    summary = op.main([*args, "--action-prior", str(prior), "--out", str(out)])
+    assert summary["planner"]["prior_fraction"] == 0.5 and summary["rows"][0]["episodes"] == 1
+    saved = json.loads((out / "state-budget5" / "progress.json").read_text())
+    assert saved["key"]["action_prior"]["sequences"] > 0
+    with pytest.raises(ValueError, match="is the goal dataset"):
+        op.main([*args, "--action-prior", str(wall_data), "--out", str(out / "b")])
+    with pytest.raises(ValueError, match="give their folder"):
+        op.main([*args, "--out", str(out / "c")])
