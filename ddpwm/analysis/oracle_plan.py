@@ -33,10 +33,10 @@ import numpy as np
 import torch
 
 from ddpwm.data.split import dataset_stats
+from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.models.encoders import build_encoder
 from ddpwm.planning.cem import CEMPlanner
 from ddpwm.planning.config import EvalConfig
-from ddpwm.envs import env_id as resolve_env_id
 from ddpwm.planning.evaluate import load_action_prior, planning_record
 from ddpwm.planning.evaluator import MPCEvaluator
 from ddpwm.planning.instances import make_env, sample_instance
@@ -353,8 +353,7 @@ def main(argv: list[str] | None = None) -> dict:
             t0 = time.perf_counter()
             key = {"cost": cost, "encoder": json.loads(args.encoder) if encoder is not None else None,
                    "data": str(Path(args.data).resolve()) if args.data else None,
-                   "goal_data": str(Path(args.goal_data).resolve()) if args.goal_data else None,
-                   **({"action_prior": prior.describe()} if prior else {})}
+                   "goal_data": str(Path(args.goal_data).resolve()) if args.goal_data else None}
             res = ev.run(model, out_dir=out / name, resume=not args.no_resume, key=key)
             write_text_atomic(out / name / "results.json", json.dumps(
                 {k: res[k] for k in ("metrics", "settings", "episodes", "decision_times")}, indent=1, default=float))

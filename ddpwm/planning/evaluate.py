@@ -7,6 +7,7 @@ naming both.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from pathlib import Path
@@ -181,8 +182,7 @@ def evaluate_checkpoint(
     key = {"checkpoint": str(Path(ckpt).resolve()), "checkpoint_sha256": file_sha256(checkpoint_file(ckpt)),
            "encoder_cache_key": meta["encoder"].get("cache_key"),
            "goal_dataset": str(Path(dataset).resolve()) if ds is not None else None,
-           "decoder_checkpoint": str(Path(decoder_ckpt).resolve()) if decoder_ckpt else None, "device": device,
-           **({"action_prior": prior.describe()} if prior else {})}
+           "decoder_checkpoint": str(Path(decoder_ckpt).resolve()) if decoder_ckpt else None, "device": device}
     with SparsityMeter(model) as sparsity:
         out = evaluator.run(model, out_dir=out_dir, resume=resume, key=key, meters={"sparsity": sparsity})
     metrics = out["metrics"]
@@ -244,9 +244,9 @@ def load_action_prior(planner: Any, action_prior: str | Path | None, stats: Mapp
     if resolve_env_id(str(ds.meta.get("env_id"))) != resolve_env_id(env["id"]):
         raise ValueError(f"action_prior={action_prior} holds {ds.meta.get('env_id')} episodes, but env={env['name']} "
                          f"is planned")
-    prior = action_library(ds, frameskip, planner.horizon, Normalizer.from_stats(stats), keys=neighbours is not None)
+    library = action_library(ds, frameskip, planner.horizon, Normalizer.from_stats(stats), keys=neighbours is not None)
     ds.close()
-    prior = ActionPrior(prior.sequences, prior.keys, neighbours, source=str(Path(str(action_prior)).resolve()))
+    prior = dataclasses.replace(library, neighbours=neighbours, source=str(Path(str(action_prior)).resolve()))
     log.info("action prior: %d sequences of %d model steps from %s%s", len(prior.sequences), planner.horizon,
              action_prior, "" if neighbours is None else f", the {neighbours} nearest the observed frame")
     return prior

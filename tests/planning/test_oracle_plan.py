@@ -216,7 +216,7 @@ def test_the_oracle_draws_candidates_from_an_action_prior_but_not_from_the_goals
     summary = op.main([*args, "--action-prior", str(prior), "--out", str(out)])
     assert summary["planner"]["prior_fraction"] == 0.5 and summary["rows"][0]["episodes"] == 1
     saved = json.loads((out / "state-budget5" / "progress.json").read_text())
-    assert saved["key"]["action_prior"]["sequences"] > 0
+    assert saved["key"]["settings"]["action_prior"]["sequences"] > 0  # the prior is part of the resume key
     with pytest.raises(ValueError, match="is the goal dataset"):
         op.main([*args, "--action-prior", str(wall_data), "--out", str(out / "b")])
     with pytest.raises(ValueError, match="give their folder"):
